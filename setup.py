@@ -1,0 +1,49 @@
+"""One distribution installing preflow_ros, trainer and sim_bridge (ament_python layout)."""
+from glob import glob
+
+from setuptools import find_packages, setup
+
+PACKAGE = "preflow_ros"
+
+setup(
+    name=PACKAGE,
+    version="0.1.0",
+    packages=find_packages(include=["preflow_ros", "preflow_ros.*", "trainer", "trainer.*",
+                                    "sim_bridge", "sim_bridge.*"]),
+    package_data={"trainer": ["configs/*.yaml", "default_policy/*"]},
+    data_files=[
+        ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
+        (f"share/{PACKAGE}", ["package.xml"]),
+        (f"share/{PACKAGE}/config", glob("config/*.yaml")),
+    ],
+    python_requires=">=3.11",
+    install_requires=[
+        "torch>=2.4,<2.14",  # admits the local 2.13.0 CPU wheel, never an open-ended CUDA download
+        "numpy",
+        "mujoco",
+        "ogbench",
+        "gymnasium",
+        "ros-jazzy-rclpy[fastrtps]",
+        "ros-jazzy-common-interfaces",
+        "mcap",
+        "mcap-ros2-support",
+        "rerun-sdk",
+        "safetensors",
+        "pyyaml",
+        "tqdm",
+        "tensorboard",
+    ],
+    extras_require={"test": ["pytest", "rosbags"], "sweep": ["ray"]},
+    zip_safe=False,
+    maintainer="preflow_ros developers",
+    maintainer_email="preflow-ros@localhost",
+    description="PReFlow (proposal-conditioned refinement flows) policies for ROS 2 Jazzy",
+    license="Apache-2.0",
+    entry_points={
+        "console_scripts": [
+            "preflow = preflow_ros.cli:main",
+            "policy_node = preflow_ros.policy_node:main",
+            "sim_bridge = sim_bridge.node:main",
+        ],
+    },
+)

@@ -1,0 +1,171 @@
+"""Policy checkpoints: a directory with `model.safetensors` + `config.json` (never pickle).
+
+    ckpt/
+      config.json          schema version, env, dims, bounds, agent config, step, dataset id
+      model.safetensors    every agent tensor (behavior flow, critic, target critic, refiner, log tau)
+      train_state.safetensors / train_state.json   optimizer moments, RNG states (only for --resume)
+
+Saving is atomic: everything is written and fsynced into a temporary sibling directory, which is
+then renamed over the old one, so a killed process leaves either the old or the new checkpoint.
+"""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import torch
+from safetensors import SafetensorError
+from safetensors.torch import load_file, save_file
+
+from trainer.agents.preflow import PReFlowAgent
+from trainer.config import agent_config_from_dict, to_dict
+
+SCHEMA_VERSION = 1
+FORMAT = "preflow-checkpoint"
+
+
+class CheckpointError(ValueError):
+    """A checkpoint is missing, corrupt, from another schema version, or does not fit its config."""
+
+
+def _fsync_write(path: Path, write) -> None:
+    with open(path, "wb") as f:
+        write(f)
+        f.flush()
+        os.fsync(f.fileno())
+
+
+def _atomic_dir_write(target: Path, files: dict[str, Any]) -> None:
+    target.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{target.name}.", dir=target.parent))
+    try:
+        for name, payload in files.items():
+            if isinstance(payload, dict) and all(isinstance(v, torch.Tensor) for v in payload.values()):
+                save_file({k: v.contiguous() for k, v in payload.items()}, str(tmp / name))
+                with open(tmp / name, "rb") as f:
+                    os.fsync(f.fileno())
+            else:
+                _fsync_write(tmp / name, lambda f, p=payload: f.write(json.dumps(p, indent=2).encode()))
+        old = target.with_name(target.name + ".old")
+        if target.exists():
+            shutil.rmtree(old, ignore_errors=True)
+            os.replace(target, old)
+        os.replace(tmp, target)
+        shutil.rmtree(old, ignore_errors=True)
+        dir_fd = os.open(target.parent, os.O_RDONLY)
+        try:
+            os.fsync(dir_fd)
+        finally:
+            os.close(dir_fd)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+def policy_config(agent: PReFlowAgent, env: str, step: int, dataset_id: str | None) -> dict[str, Any]:
+    cfg = agent.cfg
+    return {
+        "format": FORMAT, "schema_version": SCHEMA_VERSION,
+        "env": env, "obs_dim": agent.obs_dim, "action_dim": agent.action_dim, "horizon": cfg.horizon,
+        "action_low": agent.action_low, "action_high": agent.action_high,
+        "num_proposals": cfg.num_proposals, "delta": float(agent.delta), "tau": float(agent.tau),
+        "auto_tau": cfg.auto_tau, "flow_steps": cfg.flow_steps, "hidden": list(cfg.hidden),
+        "refinement": cfg.refinement, "step": step, "dataset_id": dataset_id,
+        "agent": to_dict(cfg),
+    }
+
+
+def save_checkpoint(path: str | Path, agent: PReFlowAgent, env: str, step: int, dataset_id: str | None = None,
+                    train_state: dict[str, Any] | None = None) -> Path:
+    """Write a checkpoint directory atomically. `train_state` = {'tensors': {...}, 'meta': {...}}."""
+    files: dict[str, Any] = {"model.safetensors": dict(agent.state_dict()),
+                             "config.json": policy_config(agent, env, step, dataset_id)}
+    if train_state is not None:
+        files["train_state.safetensors"] = train_state["tensors"]
+        files["train_state.json"] = train_state["meta"]
+    _atomic_dir_write(Path(path), files)
+    return Path(path)
+
+
+def read_config(path: str | Path) -> dict[str, Any]:
+    path = Path(path)
+    cfg_path = path / "config.json"
+    if not cfg_path.exists():
+        raise CheckpointError(f"not a checkpoint: {path} has no config.json")
+    try:
+        cfg = json.loads(cfg_path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise CheckpointError(f"{cfg_path} is not valid JSON: {e}") from e
+    if cfg.get("format") != FORMAT:
+        raise CheckpointError(f"{cfg_path}: not a {FORMAT} (format={cfg.get('format')!r})")
+    if cfg.get("schema_version") != SCHEMA_VERSION:
+        raise CheckpointError(f"{cfg_path}: schema version {cfg.get('schema_version')} is not supported "
+                              f"(this build reads version {SCHEMA_VERSION})")
+    return cfg
+
+
+def _load_tensors(file: Path) -> dict[str, torch.Tensor]:
+    if not file.exists():
+        raise CheckpointError(f"checkpoint file missing: {file}")
+    try:
+        return load_file(str(file))
+    except (SafetensorError, OSError, ValueError, RuntimeError) as e:
+        raise CheckpointError(f"{file} is corrupt or truncated ({e})") from e
+
+
+def load_checkpoint(path: str | Path, device: str = "cpu") -> tuple[PReFlowAgent, dict[str, Any]]:
+    """Rebuild the agent from config.json and load weights, validating every tensor's shape."""
+    path = Path(path)
+    cfg = read_config(path)
+    try:
+        agent_cfg = agent_config_from_dict(cfg["agent"])
+        agent = PReFlowAgent(cfg["obs_dim"], cfg["action_dim"], agent_cfg, cfg["action_low"], cfg["action_high"])
+    except (KeyError, TypeError, ValueError) as e:
+        raise CheckpointError(f"{path}/config.json does not describe a valid agent: {e}") from e
+    tensors = _load_tensors(path / "model.safetensors")
+    expected = agent.state_dict()
+    missing, unexpected = sorted(set(expected) - set(tensors)), sorted(set(tensors) - set(expected))
+    wrong = [f"{k}: file {tuple(tensors[k].shape)} vs config {tuple(v.shape)}"
+             for k, v in expected.items() if k in tensors and tensors[k].shape != v.shape]
+    if missing or unexpected or wrong:
+        raise CheckpointError(f"{path}: weights do not match config.json: missing={missing[:5]} "
+                              f"unexpected={unexpected[:5]} shape mismatches={wrong[:5]}")
+    agent.load_state_dict(tensors)
+    agent.set_delta(cfg["delta"])
+    return agent.to(device).eval(), cfg
+
+
+def load_train_state(path: str | Path) -> dict[str, Any] | None:
+    path = Path(path)
+    if not (path / "train_state.json").exists():
+        return None
+    return {"tensors": _load_tensors(path / "train_state.safetensors"),
+            "meta": json.loads((path / "train_state.json").read_text())}
+
+
+# ---- optimizer state <-> flat tensors (safetensors holds tensors only) ----
+def optimizer_to_tensors(opt: torch.optim.Optimizer) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
+    sd = opt.state_dict()
+    tensors, scalars = {}, {}
+    for idx, state in sd["state"].items():
+        for key, value in state.items():
+            if isinstance(value, torch.Tensor):
+                tensors[f"opt.{idx}.{key}"] = value.clone()
+            else:
+                scalars[f"{idx}.{key}"] = value
+    return tensors, {"param_groups": sd["param_groups"], "scalars": scalars}
+
+
+def optimizer_from_tensors(opt: torch.optim.Optimizer, tensors: dict[str, torch.Tensor], meta: dict) -> None:
+    state: dict[int, dict] = {}
+    for name, value in tensors.items():
+        if name.startswith("opt."):
+            _, idx, key = name.split(".", 2)
+            state.setdefault(int(idx), {})[key] = value
+    for name, value in meta.get("scalars", {}).items():
+        idx, key = name.split(".", 1)
+        state.setdefault(int(idx), {})[key] = value
+    opt.load_state_dict({"state": state, "param_groups": meta["param_groups"]})

@@ -1,0 +1,154 @@
+"""`preflow`: the umbrella command line.
+
+    preflow data generate --domain cube-single --episodes 100 --out data/cube-single
+    preflow train --env cube-single-play-singletask-task1-v0 --dataset-path data/cube-single/cube-single-play-v0.npz
+    preflow train ... --agent.delta 0.2 --agent.num_proposals 8 --steps 50000   # any config field
+    preflow eval                     # the embedded default policy on its own task, 50 episodes
+    preflow eval --checkpoint runs/preflow/checkpoint --episodes 50 --seed 0 --json out.json
+
+Errors the user can fix (unknown env, missing/corrupt dataset, bad checkpoint) print one clear
+line and exit 2, never a traceback from inside torch.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from trainer.checkpoint import CheckpointError
+from trainer.data.dataset import DatasetError
+from trainer.envs import GENERATABLE, UnknownEnvError
+from trainer.update import NonFiniteBatchError
+
+USER_ERRORS = (UnknownEnvError, DatasetError, CheckpointError, NonFiniteBatchError, FileNotFoundError, ValueError)
+
+
+def _write_json(path: str | None, payload: dict) -> None:
+    if path:
+        Path(path).parent.mkdir(parents=True, exist_ok=True)
+        Path(path).write_text(json.dumps(payload, indent=2))
+
+
+def _parse_overrides(extra: list[str]) -> dict[str, str]:
+    """`--agent.delta 0.2`, `--agent.delta=0.2`, `--steps=10` -> {'agent.delta': '0.2', ...}."""
+    out, i = {}, 0
+    while i < len(extra):
+        arg = extra[i]
+        if not arg.startswith("--"):
+            raise ValueError(f"unexpected argument {arg!r}")
+        key, eq, value = arg[2:].partition("=")
+        if not eq:
+            if i + 1 >= len(extra):
+                raise ValueError(f"{arg} needs a value")
+            value, i = extra[i + 1], i + 1
+        out[key.replace("-", "_")] = value
+        i += 1
+    return out
+
+
+def cmd_data_generate(args) -> dict:
+    from trainer.data.generate import generate_play_dataset
+
+    train_path, val_path = generate_play_dataset(args.domain, args.episodes, args.out, seed=args.seed,
+                                                 episode_steps=args.episode_steps)
+    result = {"train": str(train_path), "val": str(val_path), "episodes": args.episodes, "seed": args.seed}
+    print(json.dumps(result, indent=2))
+    return result
+
+
+def cmd_train(args, extra: list[str]) -> dict:
+    from trainer.config import build_config
+    from trainer.train import train
+
+    overrides = _parse_overrides(extra)
+    for key in ("dataset_path", "dataset_dir", "out", "steps", "seed"):
+        if getattr(args, key) is not None:
+            overrides[key] = str(getattr(args, key))
+    cfg = build_config(args.env, args.config, overrides)
+    summary = train(cfg, resume=args.resume, progress=not args.no_progress)
+    print(json.dumps(summary, indent=2))
+    return summary
+
+
+def cmd_eval(args) -> dict:
+    from trainer.evaluation import evaluate
+    from trainer.policy import Policy
+
+    policy = Policy.load(args.checkpoint, num_proposals=args.num_proposals, delta=args.delta,
+                         selection=args.selection)
+    result = evaluate(policy, args.env or policy.env, args.episodes, args.seed, progress=not args.no_progress)
+    lo, hi = result.success_ci95
+    print(f"{result.env}: success {result.success_rate:.3f} (95% CI {lo:.3f}-{hi:.3f}) over {result.episodes} "
+          f"episodes, mean length {result.mean_episode_length:.1f}")
+    return result.as_dict()
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="preflow", description="PReFlow trainer and ROS 2 tools.")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    data = sub.add_parser("data", help="datasets").add_subparsers(dest="data_command", required=True)
+    g = data.add_parser("generate", help="generate an OGBench play dataset with the scripted oracles")
+    g.add_argument("--domain", default="cube-single", choices=GENERATABLE)
+    g.add_argument("--episodes", type=int, default=100, help="training episodes (val gets episodes//10 more)")
+    g.add_argument("--out", default="data", help="output directory")
+    g.add_argument("--seed", type=int, default=0)
+    g.add_argument("--episode-steps", type=int, default=1001)
+    g.add_argument("--json", help="write the result paths here")
+
+    t = sub.add_parser("train", help="offline training with periodic evaluation",
+                       epilog="Any config field can be overridden: --agent.delta 0.2 --eval_interval 5000.")
+    t.add_argument("--env", default=None, help="OGBench single-task env (default cube-single task1)")
+    t.add_argument("--config", default=None, help="YAML config file (domain YAML is applied first)")
+    t.add_argument("--dataset-path", default=None, help="train .npz (its -val.npz must sit beside it)")
+    t.add_argument("--dataset-dir", default=None, help="directory with <dataset>.npz files")
+    t.add_argument("--out", default=None, help="run directory (default runs/preflow)")
+    t.add_argument("--steps", type=int, default=None, help="offline gradient steps")
+    t.add_argument("--seed", type=int, default=None)
+    t.add_argument("--resume", action="store_true", help="continue from <out>/checkpoint")
+    t.add_argument("--no-progress", action="store_true")
+    t.add_argument("--json", help="write the run summary here")
+
+    e = sub.add_parser("eval", help="evaluate a checkpoint (default: the embedded policy)")
+    e.add_argument("--checkpoint", default=None, help="checkpoint directory (default: embedded policy)")
+    e.add_argument("--env", default=None, help="env (default: the checkpoint's own task)")
+    e.add_argument("--episodes", type=int, default=50)
+    e.add_argument("--seed", type=int, default=0)
+    e.add_argument("--num-proposals", "-K", type=int, default=None, help="override K")
+    e.add_argument("--delta", type=float, default=None, help="override the refinement scale")
+    e.add_argument("--selection", default=None, choices=["argmax", "softmax", "uniform"])
+    e.add_argument("--no-progress", action="store_true")
+    e.add_argument("--json", help="write the result here")
+    return p
+
+
+EXTRA_COMMANDS: dict = {}  # name -> (add_parser(sub), run(args)); filled by preflow_ros.cli
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args, extra = parser.parse_known_args(argv)
+    if extra and args.command != "train":
+        parser.error(f"unrecognised arguments: {' '.join(extra)}")
+    try:
+        if args.command == "data":
+            result = cmd_data_generate(args)
+        elif args.command == "train":
+            result = cmd_train(args, extra)
+        elif args.command == "eval":
+            result = cmd_eval(args)
+        else:
+            result = EXTRA_COMMANDS[args.command][1](args)
+        _write_json(getattr(args, "json", None), result or {})
+    except USER_ERRORS as e:
+        print(f"preflow {args.command}: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

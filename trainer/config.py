@@ -1,0 +1,153 @@
+"""Typed configs: plain dataclasses, per-domain YAML defaults, dotted command-line overrides.
+
+Precedence: dataclass defaults < `trainer/configs/<domain>.yaml` < `--config FILE` < `--agent.x=V`.
+"""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+CONFIG_DIR = Path(__file__).parent / "configs"
+REFINEMENTS = ("flow", "gaussian", "none")
+SELECTIONS = ("argmax", "softmax", "uniform")
+
+
+@dataclass
+class AgentConfig:
+    """PReFlow hyperparameters (paper App. hparams, Table tab:app-domain; QAM notes §8)."""
+
+    hidden: tuple[int, ...] = (512, 512, 512, 512)  # every MLP's hidden layers (critic, both flows)
+    num_critics: int = 10          # critic ensemble size M
+    flow_steps: int = 10           # Euler steps of both the behavior and the refinement flow
+    horizon: int = 5               # action chunk length h
+    discount: float = 0.99         # gamma; the bootstrap uses gamma**h
+    rho: float = 0.5               # pessimism: target = mean - rho * std of the target ensemble
+    kappa: float = 0.5             # expectile of the TD loss (0.5 = squared error)
+    refinement: str = "flow"       # flow | gaussian (App. abl-edit-family) | none (delta = 0)
+    delta: float = 0.1             # refinement scale: a~ = a + delta * y
+    tau: float = 3.0               # inverse temperature (fixed, or the initial value when auto_tau)
+    auto_tau: bool = False         # adapt tau toward dispersion target c (App. autotau)
+    dispersion_target: float = 2.0  # c
+    num_proposals: int = 1         # K behavior proposals at action time
+    selection: str = "argmax"      # argmax | softmax (w ~ exp(tau Q)) | uniform
+    lr: float = 3e-4
+    target_ema: float = 0.005      # Polyak rate of the target critic
+    grad_clip: float = 1.0         # global grad-norm clip over all modules (QAM); 0 disables
+    clip_per_module: bool = False  # clip critic/behavior/refinement separately instead of jointly
+
+    def __post_init__(self):
+        self.hidden = tuple(int(h) for h in self.hidden)
+        if self.refinement not in REFINEMENTS:
+            raise ValueError(f"refinement must be one of {REFINEMENTS}, got {self.refinement!r}")
+        if self.selection not in SELECTIONS:
+            raise ValueError(f"selection must be one of {SELECTIONS}, got {self.selection!r}")
+        for name in ("num_critics", "flow_steps", "horizon", "num_proposals"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if not 0 < self.kappa < 1:
+            raise ValueError(f"kappa must be in (0, 1), got {self.kappa}")
+        if self.tau <= 0:
+            raise ValueError(f"tau must be > 0, got {self.tau}")
+        if self.delta < 0:
+            raise ValueError(f"delta must be >= 0, got {self.delta}")
+
+
+@dataclass
+class TrainConfig:
+    env: str = "cube-single-play-singletask-task1-v0"
+    dataset_path: str | None = None   # an OGBench .npz (its -val.npz beside it)
+    dataset_dir: str = "~/.ogbench/data"  # used when dataset_path is not given
+    out: str = "runs/preflow"         # run directory: metrics.csv, tensorboard/, checkpoints/
+    seed: int = 0
+    steps: int = 1_000_000            # offline gradient steps
+    online_steps: int = 0             # online env steps after the offline phase
+    batch_size: int = 256
+    eval_interval: int = 50_000
+    eval_episodes: int = 50
+    log_interval: int = 1_000
+    save_interval: int = 10_000
+    threads: int = 0                  # torch intra-op threads (0 = torch default)
+    agent: AgentConfig = field(default_factory=AgentConfig)
+
+
+def _cast(value: str, like: Any) -> Any:
+    if isinstance(like, bool):
+        if value.lower() in ("1", "true", "yes", "on"):
+            return True
+        if value.lower() in ("0", "false", "no", "off"):
+            return False
+        raise ValueError(f"expected a boolean, got {value!r}")
+    if isinstance(like, tuple):
+        return tuple(int(v) for v in value.strip("()[] ").split(",") if v)
+    if isinstance(like, (int, float)) and not isinstance(like, bool):
+        return type(like)(float(value)) if isinstance(like, int) and float(value).is_integer() else type(like)(value)
+    return None if value.lower() in ("none", "null") else value
+
+
+def apply_overrides(cfg: TrainConfig, overrides: dict[str, Any]) -> TrainConfig:
+    """Apply {'steps': 10, 'agent.delta': 0.2} (values may be strings from the CLI). Unknown keys raise."""
+    top = {f.name for f in dataclasses.fields(TrainConfig)}
+    agent_fields = {f.name for f in dataclasses.fields(AgentConfig)}
+    agent_updates, top_updates = {}, {}
+    for key, value in overrides.items():
+        key = key.replace("-", "_")
+        section, _, name = key.rpartition(".")
+        if section == "agent" and name in agent_fields:
+            like = getattr(cfg.agent, name)
+            agent_updates[name] = _cast(value, like) if isinstance(value, str) else value
+        elif section == "" and name in top and name != "agent":
+            like = getattr(cfg, name)
+            top_updates[name] = _cast(value, like) if isinstance(value, str) and like is not None else value
+        else:
+            raise ValueError(f"unknown config key {key!r}; valid: {sorted(top - {'agent'})} and "
+                             f"agent.{{{', '.join(sorted(agent_fields))}}}")
+    agent = dataclasses.replace(cfg.agent, **agent_updates)
+    return dataclasses.replace(cfg, agent=agent, **top_updates)
+
+
+def _flatten(d: dict, prefix: str = "") -> dict[str, Any]:
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(_flatten(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def domain_defaults(domain: str) -> dict[str, Any]:
+    path = CONFIG_DIR / f"{domain}.yaml"
+    return _flatten(yaml.safe_load(path.read_text()) or {}) if path.exists() else {}
+
+
+def build_config(env: str | None = None, config_file: str | None = None,
+                 overrides: dict[str, Any] | None = None) -> TrainConfig:
+    from trainer.envs import parse_env_name
+
+    overrides = dict(overrides or {})
+    file_values = _flatten(yaml.safe_load(Path(config_file).read_text()) or {}) if config_file else {}
+    env = env or file_values.get("env") or TrainConfig.env
+    spec = parse_env_name(env)
+    merged = {**domain_defaults(spec.domain), **file_values, **overrides, "env": spec.name}
+    return apply_overrides(TrainConfig(), merged)
+
+
+def to_dict(cfg) -> dict[str, Any]:
+    d = dataclasses.asdict(cfg)
+    if "hidden" in d:
+        d["hidden"] = list(d["hidden"])
+    if "agent" in d:
+        d["agent"]["hidden"] = list(d["agent"]["hidden"])
+    return d
+
+
+def agent_config_from_dict(d: dict[str, Any]) -> AgentConfig:
+    known = {f.name for f in dataclasses.fields(AgentConfig)}
+    unknown = set(d) - known
+    if unknown:
+        raise ValueError(f"unknown agent config keys {sorted(unknown)}")
+    return AgentConfig(**d)

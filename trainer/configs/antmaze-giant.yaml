@@ -1,0 +1,2 @@
+# delta_online = 0.2 (paper App. hparams); applied by online fine-tuning.
+agent: {horizon: 1, discount: 0.995, rho: 0.5, kappa: 0.5, auto_tau: true, dispersion_target: 1.5, tau: 10.0, delta: 0.1, num_proposals: 1}

@@ -1,0 +1,1 @@
+agent: {horizon: 5, discount: 0.99, rho: 0.5, kappa: 0.5, tau: 30.0, delta: 0.1, num_proposals: 1}

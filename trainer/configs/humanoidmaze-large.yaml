@@ -1,0 +1,1 @@
+agent: {horizon: 1, discount: 0.995, rho: 0.0, kappa: 0.5, tau: 100.0, delta: 0.05, num_proposals: 4}

@@ -1,0 +1,52 @@
+"""Flow math shared by every method: Euler rollouts, flow matching, the Gaussian reference.
+
+Equation labels refer to `paper/preflow-paper.tex`.
+"""
+from __future__ import annotations
+
+from typing import Callable
+
+import torch
+
+Velocity = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]  # (x, t) -> dx/dt
+
+
+def euler_rollout(velocity: Velocity, x0: torch.Tensor, steps: int) -> torch.Tensor:
+    """ODE_f(x0): integrate dx/dt = f(x, t) from t=0 to 1 with `steps` Euler steps (eq. fm-ode)."""
+    x = x0
+    dt = 1.0 / steps
+    for i in range(steps):
+        t = torch.full((1, 1), i * dt, dtype=x0.dtype, device=x0.device)
+        x = x + dt * velocity(x, t)
+    return x
+
+
+def flow_matching_loss(velocity: Velocity, x1: torch.Tensor, x0: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+    """Per-sample rectified-flow loss (eq. flow-matching): ||f(x_t, t) - (x1 - x0)||^2, mean over dims."""
+    x_t = (1.0 - t) * x0 + t * x1
+    return ((velocity(x_t, t) - (x1 - x0)) ** 2).mean(dim=-1)
+
+
+def reference_variance(t: torch.Tensor) -> torch.Tensor:
+    """d(t) = t^2 + (1-t)^2: the marginal variance of the linear Gaussian reference (App. control-details)."""
+    return t * t + (1.0 - t) ** 2
+
+
+def reference_velocity(y: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+    """v_0(y, t) = (2t - 1) y / d(t), the memoryless linear Gaussian reference flow (Sec. am)."""
+    return (2.0 * t - 1.0) / reference_variance(t) * y
+
+
+def reference_bridge(y1: torch.Tensor, t: torch.Tensor, eps: torch.Tensor) -> torch.Tensor:
+    """y_t = t y_1 + (1 - t) eps, the reference process conditioned on its endpoint (eq. reference-bridge)."""
+    return t * y1 + (1.0 - t) * eps
+
+
+def refinement_velocity_target(y_t: torch.Tensor, t: torch.Tensor, grad_q: torch.Tensor,
+                               tau: torch.Tensor | float, delta: float) -> torch.Tensor:
+    """Closed-form adjoint-matching target (eq. vtgt).
+
+    v_tgt = (2t-1)/d(t) * y_t + tau * delta * (1-t)/d(t) * grad_{a~} Q(s, a + delta y_1)
+    """
+    d = reference_variance(t)
+    return reference_velocity(y_t, t) + tau * delta * (1.0 - t) / d * grad_q

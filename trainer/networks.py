@@ -1,0 +1,99 @@
+"""Network building blocks, initialised as in QAM (xavier-uniform kernels, zero biases, tanh-GELU).
+
+The critic ensemble stacks its members' weights and evaluates all of them with one batched
+matmul per layer (`torch.baddbmm`), never a Python loop over members.
+"""
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+LAYER_NORM_EPS = 1e-6  # Flax's default, which QAM uses
+
+
+def _xavier_uniform_(w: torch.Tensor, fan_in: int, fan_out: int) -> None:
+    bound = math.sqrt(6.0 / (fan_in + fan_out))
+    with torch.no_grad():
+        w.uniform_(-bound, bound)
+
+
+class MLP(nn.Module):
+    """Dense layers with tanh-GELU between them; optional LayerNorm after each hidden activation."""
+
+    def __init__(self, in_dim: int, hidden: tuple[int, ...], out_dim: int, layer_norm: bool = False,
+                 zero_last: bool = False):
+        super().__init__()
+        dims = (in_dim, *hidden, out_dim)
+        self.layers = nn.ModuleList(nn.Linear(a, b) for a, b in zip(dims[:-1], dims[1:]))
+        self.norms = nn.ModuleList(nn.LayerNorm(h, eps=LAYER_NORM_EPS) for h in hidden) if layer_norm else None
+        for layer in self.layers:
+            _xavier_uniform_(layer.weight, layer.in_features, layer.out_features)
+            nn.init.zeros_(layer.bias)
+        if zero_last:  # start a residual-style head at exactly zero output
+            nn.init.zeros_(self.layers[-1].weight)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        for i, layer in enumerate(self.layers[:-1]):
+            x = F.gelu(layer(x), approximate="tanh")
+            if self.norms is not None:
+                x = self.norms[i](x)
+        return self.layers[-1](x)
+
+
+class VelocityField(nn.Module):
+    """v(x, t | cond): an MLP on concat(cond, x, t). The raw scalar t is the time input, as in QAM."""
+
+    def __init__(self, cond_dim: int, x_dim: int, hidden: tuple[int, ...], zero_last: bool = False):
+        super().__init__()
+        self.net = MLP(cond_dim + x_dim + 1, hidden, x_dim, zero_last=zero_last)
+
+    def forward(self, cond: torch.Tensor, x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        t = t.expand(x.shape[0], 1) if t.dim() < 2 or t.shape[0] == 1 else t
+        return self.net(torch.cat([cond, x, t], dim=-1))
+
+
+class EnsembleMLP(nn.Module):
+    """M independent MLPs (B, in) -> (M, B, out), evaluated as one batched matmul per layer."""
+
+    def __init__(self, num: int, in_dim: int, hidden: tuple[int, ...], out_dim: int, layer_norm: bool = True):
+        super().__init__()
+        dims = (in_dim, *hidden, out_dim)
+        self.num = num
+        self.weights = nn.ParameterList()
+        self.biases = nn.ParameterList()
+        for a, b in zip(dims[:-1], dims[1:]):
+            w = torch.empty(num, a, b)
+            for m in range(num):  # each member initialised independently, as nn.vmap does
+                _xavier_uniform_(w[m], a, b)
+            self.weights.append(nn.Parameter(w))
+            self.biases.append(nn.Parameter(torch.zeros(num, 1, b)))
+        self.hidden = hidden
+        self.layer_norm = layer_norm
+        if layer_norm:
+            self.ln_weights = nn.ParameterList(nn.Parameter(torch.ones(num, 1, h)) for h in hidden)
+            self.ln_biases = nn.ParameterList(nn.Parameter(torch.zeros(num, 1, h)) for h in hidden)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if x.dim() == 2:  # same input for every member: a stride-0 view, no copy
+            x = x.expand(self.num, *x.shape)
+        h = torch.baddbmm(self.biases[0], x, self.weights[0])
+        for i in range(1, len(self.weights)):
+            h = F.gelu(h, approximate="tanh")
+            if self.layer_norm:
+                h = F.layer_norm(h, h.shape[-1:], eps=LAYER_NORM_EPS) * self.ln_weights[i - 1] + self.ln_biases[i - 1]
+            h = torch.baddbmm(self.biases[i], h, self.weights[i])
+        return h
+
+
+class CriticEnsemble(nn.Module):
+    """Q_j(s, a) for j = 1..M: (B, obs), (B, act) -> (M, B)."""
+
+    def __init__(self, num: int, obs_dim: int, act_dim: int, hidden: tuple[int, ...]):
+        super().__init__()
+        self.net = EnsembleMLP(num, obs_dim + act_dim, hidden, 1, layer_norm=True)
+
+    def forward(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        return self.net(torch.cat([obs, actions], dim=-1)).squeeze(-1)

@@ -1,0 +1,70 @@
+"""The deployable policy: numpy observation in, (h, A) action chunk plus its trace out.
+
+This is the single implementation of action generation used by `preflow eval`, the ROS policy
+node and replay; nothing else re-implements it. Randomness comes from a per-episode seeded
+generator, so the same checkpoint + seed reproduces the same chunks anywhere.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from trainer.checkpoint import load_checkpoint
+
+EMBEDDED_POLICY = Path(__file__).parent / "default_policy"
+
+
+@dataclass
+class Decision:
+    chunk: np.ndarray        # (h, A) actions to execute in order
+    proposals: np.ndarray    # (K, h, A)
+    q_values: np.ndarray     # (K,)
+    selected: int
+    refinement: np.ndarray   # (h, A) delta * y1
+
+
+class Policy:
+    def __init__(self, agent, config: dict, device: str = "cpu", num_proposals: int | None = None,
+                 selection: str | None = None, delta: float | None = None):
+        self.agent, self.config, self.device = agent, config, device
+        self.num_proposals = num_proposals or agent.cfg.num_proposals
+        self.selection = selection or agent.cfg.selection
+        if delta is not None:
+            agent.set_delta(delta)
+        self.horizon, self.action_dim, self.obs_dim = agent.cfg.horizon, agent.action_dim, agent.obs_dim
+        self.generator = torch.Generator(device=device)
+        self.generator.manual_seed(0)
+
+    @classmethod
+    def load(cls, path: str | Path | None = None, device: str = "cpu", **overrides) -> "Policy":
+        agent, config = load_checkpoint(path or EMBEDDED_POLICY, device=device)
+        return cls(agent, config, device=device, **overrides)
+
+    @property
+    def env(self) -> str:
+        return self.config["env"]
+
+    def reset(self, seed: int) -> None:
+        """Start an episode: the action noise stream is a function of the seed alone."""
+        self.generator.manual_seed(int(seed))
+
+    @torch.inference_mode()
+    def decide(self, obs: np.ndarray) -> Decision:
+        obs = np.asarray(obs, dtype=np.float32)
+        if obs.shape != (self.obs_dim,):
+            raise ValueError(f"observation has shape {obs.shape}, policy expects ({self.obs_dim},)")
+        if not np.isfinite(obs).all():
+            raise ValueError("observation contains NaN or inf")
+        o = torch.from_numpy(obs).to(self.device).unsqueeze(0)
+        d = self.agent.act(o, self.num_proposals, self.selection, self.generator)
+        h, A = self.horizon, self.action_dim
+        return Decision(
+            chunk=d.action[0].view(h, A).cpu().numpy(),
+            proposals=d.proposals[0].view(-1, h, A).cpu().numpy(),
+            q_values=d.q_values[0].cpu().numpy(),
+            selected=int(d.selected[0]),
+            refinement=d.refinement[0].view(h, A).cpu().numpy(),
+        )

@@ -1,0 +1,49 @@
+"""The one function with side effects in training: losses -> backward -> clip -> Adam -> target EMA."""
+from __future__ import annotations
+
+import torch
+
+from trainer.agents.preflow import PReFlowAgent
+
+
+class NonFiniteBatchError(ValueError):
+    """A training batch held NaN or inf: the dataset or replay buffer is corrupt."""
+
+
+def make_optimizer(agent: PReFlowAgent) -> torch.optim.Optimizer:
+    """One Adam over every module, as QAM (notes §1)."""
+    params = [p for group in agent.module_groups().values() for p in group]
+    return torch.optim.Adam(params, lr=agent.cfg.lr)
+
+
+def check_finite(batch: dict[str, torch.Tensor]) -> None:
+    for key, value in batch.items():
+        if not torch.isfinite(value).all():
+            bad = (~torch.isfinite(value)).sum().item()
+            raise NonFiniteBatchError(f"batch field {key!r} has {bad} non-finite values (NaN/inf); "
+                                      "check the dataset file or the replay buffer")
+
+
+def _clip(agent: PReFlowAgent) -> dict[str, torch.Tensor]:
+    cfg = agent.cfg
+    groups = agent.module_groups()
+    if cfg.clip_per_module:
+        return {f"grad/{name}_norm": torch.nn.utils.clip_grad_norm_(ps, cfg.grad_clip or float("inf"))
+                for name, ps in groups.items()}
+    params = [p for ps in groups.values() for p in ps]
+    return {"grad/norm": torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip or float("inf"))}
+
+
+def update_step(agent: PReFlowAgent, optimizer: torch.optim.Optimizer,
+                batch: dict[str, torch.Tensor], validate: bool = True) -> dict[str, torch.Tensor]:
+    """One gradient step. Returns detached metric tensors (convert with float() only when logging)."""
+    if validate:
+        check_finite(batch)
+    total, info = agent.losses(batch)
+    optimizer.zero_grad(set_to_none=True)
+    total.backward()
+    info.update(_clip(agent))
+    optimizer.step()
+    agent.update_target()
+    info["loss/total"] = total.detach()
+    return info
