@@ -123,11 +123,15 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-EXTRA_COMMANDS: dict = {}  # name -> (add_parser(sub), run(args)); filled by preflow_ros.cli
-
-
-def main(argv: list[str] | None = None) -> int:
+def main(argv: list[str] | None = None, extra_commands: dict | None = None) -> int:
+    """Run `preflow`. `extra_commands` maps name -> module with `HELP`, `add_arguments(p)`, `run(args) -> dict`
+    (how preflow_ros adds demo/replay without the trainer importing ROS)."""
+    extra_commands = extra_commands or {}
     parser = build_parser()
+    sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    for name, module in extra_commands.items():
+        module.add_arguments(sub.add_parser(name, help=module.HELP, description=module.__doc__,
+                                            formatter_class=argparse.RawDescriptionHelpFormatter))
     args, extra = parser.parse_known_args(argv)
     if extra and args.command != "train":
         parser.error(f"unrecognised arguments: {' '.join(extra)}")
@@ -139,7 +143,7 @@ def main(argv: list[str] | None = None) -> int:
         elif args.command == "eval":
             result = cmd_eval(args)
         else:
-            result = EXTRA_COMMANDS[args.command][1](args)
+            result = extra_commands[args.command].run(args)
         _write_json(getattr(args, "json", None), result or {})
     except USER_ERRORS as e:
         print(f"preflow {args.command}: error: {e}", file=sys.stderr)
