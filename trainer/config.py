@@ -85,7 +85,7 @@ def _cast(value: str, like: Any) -> Any:
         return tuple(int(v) for v in value.strip("()[] ").split(",") if v)
     if isinstance(like, (int, float)) and not isinstance(like, bool):
         return type(like)(float(value)) if isinstance(like, int) and float(value).is_integer() else type(like)(value)
-    return None if value.lower() in ("none", "null") else value
+    return value
 
 
 def apply_overrides(cfg: TrainConfig, overrides: dict[str, Any]) -> TrainConfig:

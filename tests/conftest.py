@@ -1,0 +1,39 @@
+"""Shared fixtures: a tiny generated dataset and a tiny trained checkpoint (real ogbench, real torch)."""
+from __future__ import annotations
+
+import os
+
+import pytest
+
+os.environ.setdefault("MUJOCO_GL", "disable")  # no display here; nothing in the tests renders pixels
+
+TINY_ENV = "cube-single-play-singletask-task1-v0"
+TINY_AGENT = {"agent.hidden": "32,32", "agent.num_critics": "2", "agent.flow_steps": "3"}
+
+
+@pytest.fixture(scope="session")
+def tiny_dataset(tmp_path_factory):
+    """3 train + 1 val episodes of 300 steps of cube-single play data."""
+    from trainer.data.generate import generate_play_dataset
+
+    train, _ = generate_play_dataset("cube-single", 3, tmp_path_factory.mktemp("data"), seed=0,
+                                     episode_steps=300, progress=False)
+    return train
+
+
+def tiny_config(dataset, out, **overrides):
+    from trainer.config import build_config
+
+    values = {**TINY_AGENT, "dataset_path": str(dataset), "out": str(out), "steps": "30", "eval_interval": "30",
+              "eval_episodes": "1", "log_interval": "10", "save_interval": "10", "threads": "1"}
+    values.update({k: str(v) for k, v in overrides.items()})
+    return build_config(TINY_ENV, overrides=values)
+
+
+@pytest.fixture(scope="session")
+def tiny_checkpoint(tiny_dataset, tmp_path_factory):
+    from trainer.train import train
+
+    out = tmp_path_factory.mktemp("run")
+    train(tiny_config(tiny_dataset, out, eval_episodes=0), progress=False)
+    return out / "checkpoint"
