@@ -1,0 +1,297 @@
+"""Read an episode bag back into numpy: observations, chunks, the policy trace, rewards, events, metadata.
+
+    from preflow_ros.bag_reader import read_episode
+    ep = read_episode("bags/sample/episode_0000.mcap")
+    ep.obs.shape, ep.chunks.shape, ep.proposals.shape     # (N, 28), (M, 5, 5), (M, K, 5, 5)
+    ep.decision_obs()                                     # the observation each chunk answered
+
+Decoding uses the bag's own `ros2msg` schemas (mcap + mcap_ros2), so it needs no ROS install.
+A `.mcap.partial` left by a killed recorder is read up to its last complete chunk and comes back
+with `complete=False`; any other damage raises `BagError` with the file name and the reason.
+"""
+from __future__ import annotations
+
+import json
+import struct
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from preflow_ros.bag_writer import META_TOPIC, PARTIAL_SUFFIX, PROFILE, BagError
+
+
+@dataclass
+class RawMessage:
+    topic: str
+    type_name: str
+    data: bytes
+    log_time_ns: int
+    publish_time_ns: int
+    qos: list[dict]
+
+
+@dataclass
+class RawBag:
+    path: Path
+    schemas: dict[str, str]                 # type name -> ros2msg text
+    messages: list[RawMessage]              # in log-time order
+    metadata: dict[str, dict]               # record name -> its 'json' payload (or the raw map)
+    complete: bool                          # footer read (False for a truncated .partial)
+    problem: str | None = None              # why reading stopped early, for partial files
+
+
+def _read_records(path: Path):
+    """Yield MCAP records with CRC checks; the caller decides whether truncation is fatal."""
+    from mcap.stream_reader import StreamReader
+
+    with open(path, "rb") as f:
+        yield from StreamReader(f, validate_crcs=True, record_size_limit=1 << 30).records
+
+
+def read_raw(path: str | Path) -> RawBag:
+    """Every message (undecoded), schema and metadata record of one episode file."""
+    from mcap.exceptions import McapError
+    from mcap.records import Channel, Footer, Header, Message, Metadata, Schema
+    from mcap.stream_reader import CRCValidationError
+
+    path = Path(path)
+    if not path.is_file():
+        raise BagError(f"bag not found: {path}")
+    schemas, channels, messages, metadata = {}, {}, [], {}
+    complete, problem = False, None
+    try:
+        for rec in _read_records(path):
+            if isinstance(rec, Header) and rec.profile != PROFILE:
+                raise BagError(f"{path}: MCAP profile is {rec.profile!r}, not a ROS 2 bag ({PROFILE!r})")
+            elif isinstance(rec, Schema):
+                schemas[rec.id] = rec
+            elif isinstance(rec, Channel):
+                channels[rec.id] = rec
+            elif isinstance(rec, Message):
+                messages.append(rec)
+            elif isinstance(rec, Metadata):
+                metadata[rec.name] = _metadata_payload(rec.metadata)
+            elif isinstance(rec, Footer):
+                complete = True
+    except (McapError, CRCValidationError, struct.error, EOFError, ValueError, OSError) as e:
+        if isinstance(e, BagError):
+            raise
+        problem = f"{type(e).__name__}: {e}"
+        if not path.name.endswith(PARTIAL_SUFFIX) or not schemas:
+            raise BagError(f"{path} is not a readable MCAP bag (corrupt or truncated: {problem})") from None
+    return RawBag(path, {s.name: s.data.decode() for s in schemas.values()},
+                  _raw_messages(messages, channels, schemas), metadata, complete, problem)
+
+
+def _metadata_payload(record: dict[str, str]) -> dict:
+    if "json" in record:
+        try:
+            return json.loads(record["json"])
+        except json.JSONDecodeError:
+            pass
+    return dict(record)
+
+
+def _raw_messages(messages, channels, schemas) -> list[RawMessage]:
+    from preflow_ros.ros2msg import parse_qos
+
+    out = []
+    for m in sorted(messages, key=lambda m: m.log_time):  # stable: file order within a timestamp
+        ch = channels.get(m.channel_id)
+        if ch is None or ch.schema_id not in schemas:
+            continue  # a channel record lost with a truncated tail; its messages cannot be decoded
+        out.append(RawMessage(ch.topic, schemas[ch.schema_id].name, bytes(m.data), m.log_time, m.publish_time,
+                              parse_qos(ch.metadata.get("offered_qos_profiles", ""))))
+    return out
+
+
+class Decoder:
+    """CDR -> Python objects through mcap_ros2, built from the bag's schema texts."""
+
+    def __init__(self, schemas: dict[str, str]):
+        self.schemas, self._fns = schemas, {}
+
+    def __call__(self, msg: RawMessage):
+        fn = self._fns.get(msg.type_name)
+        if fn is None:
+            from mcap_ros2._dynamic import generate_dynamic
+
+            fn = self._fns[msg.type_name] = generate_dynamic(msg.type_name, self.schemas[msg.type_name])[msg.type_name]
+        try:
+            return fn(msg.data)
+        except Exception as e:  # a CDR payload that does not fit its schema is a corrupt bag
+            raise BagError(f"cannot decode a {msg.type_name} message on {msg.topic}: {e}") from None
+
+
+@dataclass
+class TopicInfo:
+    type_name: str
+    count: int
+    qos: list[dict]
+
+
+@dataclass
+class Episode:
+    path: Path
+    complete: bool
+    run: dict
+    episode: dict
+    outcome: dict
+    rosbag2: dict
+    topics: dict[str, TopicInfo]
+    obs: np.ndarray                 # (N, D) float64, observation.position
+    obs_names: list[str]
+    obs_stamp_ns: np.ndarray        # (N,) header stamps (sim time)
+    obs_log_ns: np.ndarray          # (N,) record times
+    chunks: np.ndarray              # (M, h, A) action_chunk points
+    action_names: list[str]
+    chunk_stamp_ns: np.ndarray      # (M,) header stamp = stamp of the observation answered
+    chunk_log_ns: np.ndarray
+    chunk_dt: float                 # time_from_start step between points (s)
+    proposals: np.ndarray           # (M, K, h, A)
+    q_values: np.ndarray            # (M, K)
+    refinement: np.ndarray          # (M, h, A)
+    selected: np.ndarray            # (M,) proposal index the chunk came from
+    latency: np.ndarray             # (L,) policy/latency values
+    latency_log_ns: np.ndarray
+    rewards: np.ndarray             # (R,)
+    reward_log_ns: np.ndarray
+    joint_names: list[str]
+    joint_positions: np.ndarray     # (J, n)
+    joint_log_ns: np.ndarray
+    events: list[dict] = field(default_factory=list)   # episode/event JSON, each with 'log_ns'
+
+    @property
+    def env(self) -> str | None:
+        cfg = self.run.get("checkpoint", {}).get("config", {})
+        return self.episode.get("env") or self.episode.get("task") or cfg.get("env")
+
+    @property
+    def policy_seed(self) -> int | None:
+        """The seed given to `Policy.reset` for this episode (falls back to the env seed)."""
+        for key in ("policy_seed", "seed"):
+            if self.episode.get(key) is not None:
+                return int(self.episode[key])
+        return None
+
+    def decision_obs(self) -> np.ndarray:
+        """(M, D): for each chunk, the observation with the same header stamp."""
+        index = {int(s): i for i, s in enumerate(self.obs_stamp_ns)}
+        missing = [int(s) for s in self.chunk_stamp_ns if int(s) not in index]
+        if missing:
+            raise BagError(f"{self.path}: {len(missing)} action chunks answer no recorded observation "
+                           f"(first stamp {missing[0]} ns)")
+        return self.obs[[index[int(s)] for s in self.chunk_stamp_ns]] if len(self.chunk_stamp_ns) else \
+            np.zeros((0, self.obs.shape[1] if self.obs.ndim == 2 else 0))
+
+
+def _stamp_ns(stamp) -> int:
+    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
+
+
+def _multiarray(msg, topic: str) -> np.ndarray:
+    dims = [int(d.size) for d in msg.layout.dim]
+    data = np.asarray(msg.data, dtype=np.float32)
+    if int(np.prod(dims)) != data.size:
+        raise BagError(f"{topic}: layout {dims} does not match {data.size} values")
+    return data.reshape(dims)
+
+
+def _find(topics: dict[str, list[RawMessage]], rel: str) -> list[RawMessage]:
+    """Messages of the relative topic `rel` under whatever namespace the bag used."""
+    for name, msgs in topics.items():
+        if name == "/" + rel or name.endswith("/" + rel):
+            return msgs
+    return []
+
+
+def _stack(arrays: list[np.ndarray], tail: tuple[int, ...]) -> np.ndarray:
+    return np.stack(arrays) if arrays else np.zeros((0, *tail), dtype=np.float32)
+
+
+def _infer_selected(proposals: np.ndarray, refinement: np.ndarray, chunks: np.ndarray, low: float, high: float):
+    """The chunk is clip(proposal[k] + refinement): pick the k that reproduces it best."""
+    if not len(chunks) or proposals.shape[0] != chunks.shape[0]:
+        return np.zeros((0,), dtype=np.int64)
+    recon = np.clip(proposals + refinement[:, None], low, high)
+    return np.abs(recon - chunks[:, None]).reshape(len(chunks), proposals.shape[1], -1).max(-1).argmin(1)
+
+
+def read_episode(path: str | Path) -> Episode:
+    """Decode one episode bag (`.mcap`, `.incomplete.mcap` or a crashed `.mcap.partial`)."""
+    raw = read_raw(path)
+    decode = Decoder(raw.schemas)
+    by_topic: dict[str, list[RawMessage]] = {}
+    for m in raw.messages:
+        by_topic.setdefault(m.topic, []).append(m)
+    topics = {t: TopicInfo(ms[0].type_name, len(ms), ms[0].qos) for t, ms in by_topic.items()}
+
+    obs_msgs = [(decode(m), m.log_time_ns) for m in _find(by_topic, "observation")]
+    chunk_msgs = [(decode(m), m.log_time_ns) for m in _find(by_topic, "action_chunk")]
+    obs = _stack([np.asarray(o.position, dtype=np.float64) for o, _ in obs_msgs], (0,))
+    chunks = _stack([np.asarray([p.positions for p in c.points], dtype=np.float64) for c, _ in chunk_msgs], (0, 0))
+    proposals = _stack([_multiarray(decode(m), m.topic) for m in _find(by_topic, "policy/proposals")], (0, 0, 0))
+    q_values = _stack([_multiarray(decode(m), m.topic) for m in _find(by_topic, "policy/q_values")], (0,))
+    refinement = _stack([_multiarray(decode(m), m.topic) for m in _find(by_topic, "policy/refinement")], (0, 0))
+    selected_msgs = _find(by_topic, "policy/selected")
+    cfg = raw.metadata.get("preflow/run", {}).get("checkpoint", {}).get("config", {})
+    selected = (np.asarray([decode(m).data for m in selected_msgs], dtype=np.int64) if selected_msgs else
+                _infer_selected(proposals, refinement, chunks, cfg.get("action_low", -1.0), cfg.get("action_high", 1.0)))
+    latency_msgs = _find(by_topic, "policy/latency")
+    reward_msgs = _find(by_topic, "reward")
+    joint_msgs = [(decode(m), m.log_time_ns) for m in _find(by_topic, "joint_states")]
+    events = []
+    for m in _find(by_topic, "episode/event"):
+        text = decode(m).data
+        try:
+            events.append({**json.loads(text), "log_ns": m.log_time_ns})
+        except json.JSONDecodeError:
+            events.append({"text": text, "log_ns": m.log_time_ns})
+
+    dt = 0.0
+    if chunk_msgs and len(chunk_msgs[0][0].points) > 1:
+        t1 = chunk_msgs[0][0].points[1].time_from_start
+        dt = t1.sec + t1.nanosec * 1e-9
+    rosbag2 = {}
+    if "serialized_metadata" in raw.metadata.get("rosbag2", {}):
+        import yaml
+
+        rosbag2 = yaml.safe_load(raw.metadata["rosbag2"]["serialized_metadata"]) or {}
+    outcome = raw.metadata.get("preflow/outcome", {"complete": False, "reason": raw.problem or "no outcome record"})
+    return Episode(
+        path=raw.path, complete=raw.complete and bool(outcome.get("complete", False)),
+        run=raw.metadata.get("preflow/run", {}), episode=raw.metadata.get("preflow/episode", {}),
+        outcome=outcome, rosbag2=rosbag2, topics=topics,
+        obs=obs, obs_names=list(obs_msgs[0][0].name) if obs_msgs else [],
+        obs_stamp_ns=np.asarray([_stamp_ns(o.header.stamp) for o, _ in obs_msgs], dtype=np.int64),
+        obs_log_ns=np.asarray([t for _, t in obs_msgs], dtype=np.int64),
+        chunks=chunks, action_names=list(chunk_msgs[0][0].joint_names) if chunk_msgs else [],
+        chunk_stamp_ns=np.asarray([_stamp_ns(c.header.stamp) for c, _ in chunk_msgs], dtype=np.int64),
+        chunk_log_ns=np.asarray([t for _, t in chunk_msgs], dtype=np.int64), chunk_dt=dt,
+        proposals=proposals, q_values=q_values, refinement=refinement, selected=selected,
+        latency=np.asarray([float(decode(m).data) for m in latency_msgs], dtype=np.float64),
+        latency_log_ns=np.asarray([m.log_time_ns for m in latency_msgs], dtype=np.int64),
+        rewards=np.asarray([float(decode(m).data) for m in reward_msgs], dtype=np.float64),
+        reward_log_ns=np.asarray([m.log_time_ns for m in reward_msgs], dtype=np.int64),
+        joint_names=list(joint_msgs[0][0].name) if joint_msgs else [],
+        joint_positions=_stack([np.asarray(j.position, dtype=np.float64) for j, _ in joint_msgs], (0,)),
+        joint_log_ns=np.asarray([t for _, t in joint_msgs], dtype=np.int64),
+        events=events,
+    )
+
+
+def episode_files(path: str | Path) -> list[Path]:
+    """A bag file, or every episode bag in a directory, sorted."""
+    path = Path(path)
+    if path.is_dir():
+        files = sorted(p for p in path.iterdir() if p.name.endswith(".mcap") or p.name.endswith(".mcap" + PARTIAL_SUFFIX))
+        if not files:
+            raise BagError(f"no episode bags (*.mcap) in {path}")
+        return files
+    if not path.exists():
+        raise BagError(f"bag not found: {path}")
+    return [path]
+
+
+__all__ = ["Episode", "RawBag", "RawMessage", "read_episode", "read_raw", "episode_files", "META_TOPIC"]

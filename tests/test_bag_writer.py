@@ -1,0 +1,140 @@
+"""EpisodeRecorder unit tests: synthetic messages, real mcap/mcap_ros2/rosbags readers, no env, no DDS."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from preflow_ros.bag_writer import BagError, EpisodeRecorder
+import bag_helpers as bh
+
+K, H, A, D = 3, 4, 5, 7
+RUN_META = {"checkpoint": {"path": "/ckpt", "sha256": "ab" * 32, "config": {"env": "cube-single", "horizon": H}},
+            "params": {"num_proposals": K}}
+
+
+def _write_steps(rec: EpisodeRecorder, steps: int, t0: int = 1_000_000_000) -> dict:
+    """Deterministic decision steps; returns what was written, for comparison."""
+    rng = np.random.default_rng(0)
+    out = {"obs": [], "chunks": [], "proposals": [], "stamps": []}
+    for i in range(steps):
+        sim_ns, log_ns = i * 250_000_000, t0 + i * 10_000_000
+        ob, chunk = rng.normal(size=D), rng.uniform(-1, 1, size=(H, A))
+        proposals = rng.normal(size=(K, H, A)).astype(np.float32)
+        rec.write("observation", bh.observation_msg(ob, sim_ns), log_ns)
+        rec.write("action_chunk", bh.chunk_msg(chunk, sim_ns), log_ns + 1)
+        rec.write("policy/proposals", bh.multiarray_msg(proposals, ["proposal", "step", "action"]), log_ns + 1)
+        rec.write("policy/q_values", bh.multiarray_msg(np.arange(K), ["proposal"]), log_ns + 1)
+        rec.write("policy/refinement", bh.multiarray_msg(np.zeros((H, A)), ["step", "action"]), log_ns + 1)
+        rec.write("reward", bh.scalar_msg(-1.0), log_ns + 2)
+        for key, value in zip(out, (ob, chunk, proposals, sim_ns)):
+            out[key].append(value)
+    return out
+
+
+@pytest.fixture()
+def bag(tmp_path) -> tuple[Path, dict]:
+    rec = EpisodeRecorder(tmp_path, RUN_META)
+    path = rec.start_episode({"episode": 0, "seed": 11, "env": "cube-single"})
+    written = _write_steps(rec, 6)
+    assert not path.exists() and path.with_name(path.name + ".partial").exists()
+    assert rec.end_episode({"success": True, "return": -6.0, "length": 6}) == path
+    rec.close()
+    return path, written
+
+
+def test_mcap_reader_sees_rosbag2_layout(bag):
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+
+    path, written = bag
+    with open(path, "rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        assert reader.get_header().profile == "ros2"
+        summary = reader.get_summary()
+        assert summary.statistics.message_count == 6 * 6 + 2  # + episode/meta start and end
+        assert summary.chunk_indexes and all(c.compression == "zstd" for c in summary.chunk_indexes)
+        for schema in summary.schemas.values():
+            assert schema.encoding == "ros2msg"
+        js = next(s for s in summary.schemas.values() if s.name == "sensor_msgs/msg/JointState").data.decode()
+        assert "MSG: std_msgs/Header" in js and "MSG: builtin_interfaces/Time" in js
+        for ch in summary.channels.values():
+            assert ch.message_encoding == "cdr" and ch.topic.startswith("/")
+            assert yaml.safe_load(ch.metadata["offered_qos_profiles"])[0]["reliability"] == "reliable"
+            assert ch.metadata["topic_type_hash"].startswith("RIHS01_")
+        meta = {m.name: m.metadata for m in reader.iter_metadata()}
+        info = yaml.safe_load(meta["rosbag2"]["serialized_metadata"])
+        assert info["version"] == 9 and info["storage_identifier"] == "mcap" and info["message_count"] == 38
+        assert json.loads(meta["preflow/run"]["json"]) == RUN_META
+        assert json.loads(meta["preflow/episode"]["json"])["seed"] == 11
+        assert json.loads(meta["preflow/outcome"]["json"])["complete"] is True
+        obs = [(m.log_time, d) for _, c, m, d in reader.iter_decoded_messages(topics=["/observation"])]
+    assert [d.header.stamp.nanosec + d.header.stamp.sec * 10**9 for _, d in obs] == written["stamps"]
+    np.testing.assert_array_equal(np.array([d.position for _, d in obs]), np.array(written["obs"]))
+
+
+def test_rosbags_reads_every_message(bag):
+    from rosbags.highlevel import AnyReader
+
+    path, written = bag
+    with AnyReader([path]) as reader:
+        types = {c.topic: c.msgtype for c in reader.connections}
+        assert types["/action_chunk"] == "trajectory_msgs/msg/JointTrajectory"
+        assert types["/policy/proposals"] == "std_msgs/msg/Float32MultiArray"
+        chunks = [reader.deserialize(raw, c.msgtype) for c, _, raw in reader.messages()
+                  if c.topic == "/action_chunk"]
+        every = [reader.deserialize(raw, c.msgtype) for c, _, raw in reader.messages()]
+    assert len(every) == 38
+    np.testing.assert_array_equal(np.array([[p.positions for p in c.points] for c in chunks]),
+                                  np.array(written["chunks"]))
+
+
+def test_bag_reader_returns_numpy_episode(bag):
+    from preflow_ros.bag_reader import read_episode
+
+    path, written = bag
+    ep = read_episode(path)
+    assert ep.complete and ep.outcome["success"] is True and ep.policy_seed == 11
+    assert ep.obs.shape == (6, D) and ep.chunks.shape == (6, H, A) and ep.proposals.shape == (6, K, H, A)
+    assert ep.q_values.shape == (6, K) and ep.refinement.shape == (6, H, A) and ep.rewards.shape == (6,)
+    np.testing.assert_array_equal(ep.proposals, np.array(written["proposals"]))
+    np.testing.assert_array_equal(ep.decision_obs(), np.array(written["obs"]))
+    assert ep.chunk_dt == pytest.approx(bh.CONTROL_DT)
+
+
+def test_serialized_bytes_are_exact_and_deterministic():
+    from rclpy.serialization import deserialize_message
+    from sensor_msgs.msg import JointState
+
+    from preflow_ros.ros2msg import serialize
+
+    msg = JointState(name=["a"], position=[1.0])  # empty velocity/effort: rclpy pads these with heap bytes
+    data = serialize(msg)
+    assert data == serialize(JointState(name=["a"], position=[1.0])) and len(data) % 4 == 0
+    assert deserialize_message(data, JointState) == msg
+
+
+def test_misuse_and_numbering(tmp_path):
+    rec = EpisodeRecorder(tmp_path, RUN_META)
+    with pytest.raises(BagError, match="outside an episode"):
+        rec.write("reward", bh.scalar_msg(0.0), 1)
+    with pytest.raises(BagError, match="no open episode"):
+        rec.end_episode({})
+    first = rec.start_episode({"episode": 0})
+    with pytest.raises(BagError, match="while an episode is open"):
+        rec.start_episode({"episode": 1})
+    rec.write("reward", bh.scalar_msg(0.0), 1)
+    rec.end_episode({"success": False})
+    again = EpisodeRecorder(tmp_path, RUN_META)  # a restarted node continues the numbering
+    second = again.start_episode({"episode": 0})
+    assert first.name == "episode_0000.mcap" and second.name == "episode_0001.mcap"
+    left = again.close()  # an open episode at close is kept, clearly marked incomplete
+    assert left.name == "episode_0001.incomplete.mcap"
+
+    from preflow_ros.bag_reader import read_episode
+
+    ep = read_episode(left)
+    assert not ep.complete and ep.outcome["complete"] is False
