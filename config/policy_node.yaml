@@ -1,0 +1,28 @@
+# policy_node parameters (defaults; mirrors PARAMS in preflow_ros/policy_node.py).
+# policy_node --ros-args --params-file config/policy_node.yaml
+/**:
+  ros__parameters:
+    # checkpoint directory; '' = the embedded default policy
+    checkpoint: ""
+    # K behavior proposals per decision; 0 = the checkpoint's
+    num_proposals: 0
+    # refinement scale override; negative = the checkpoint's
+    delta: -1.0
+    # proposal selection; '' = the checkpoint's ('', argmax, softmax, uniform)
+    selection: ""
+    # noise seed used until an episode start event reseeds the policy
+    seed: 0
+    # torch device (cpu, cuda, cuda:1, ...)
+    device: "cpu"
+    # torch intra-op threads; 0 = torch's default
+    torch_threads: 0
+    # directory for one MCAP bag per episode; '' = no recording
+    record_dir: ""
+    # Rerun view of proposals/refinements (off, live, file)
+    rerun_mode: "off"
+    # rerun_mode file: the .rrd path ('' = <record_dir or .>/preflow.rrd)
+    rerun_path: ""
+    # reject observations whose labels differ from the policy's (else warn once)
+    strict_labels: false
+    # seconds between latency log lines and diagnostics messages
+    stats_period: 10.0

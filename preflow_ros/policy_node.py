@@ -1,0 +1,204 @@
+"""`policy_node`: serves a PReFlow checkpoint on `observation` -> `action_chunk` (DESIGN.md).
+
+    policy_node                                     # embedded default policy, root namespace
+    policy_node --ros-args -p checkpoint:=runs/preflow/checkpoint -p num_proposals:=8 -p record_dir:=bags/run1
+
+Thin adapter: decisions come from `trainer.policy.Policy` through `preflow_ros.policy_runtime`;
+episode bags through `preflow_ros.recording`; the Rerun view through `preflow_ros.rerun_viz`.
+"""
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+
+from diagnostic_msgs.msg import DiagnosticArray
+from rclpy.node import Node
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float32, Float32MultiArray, String
+from trajectory_msgs.msg import JointTrajectory
+
+from preflow_ros import conversions as cv
+from preflow_ros import topics as tp
+from preflow_ros.ros_params import Param, declare
+
+PARAMS = (
+    Param("checkpoint", "", "checkpoint directory; '' = the embedded default policy"),
+    Param("num_proposals", 0, "K behavior proposals per decision; 0 = the checkpoint's", min=0),
+    Param("delta", -1.0, "refinement scale override; negative = the checkpoint's"),
+    Param("selection", "", "proposal selection; '' = the checkpoint's", choices=("", "argmax", "softmax", "uniform")),
+    Param("seed", 0, "noise seed used until an episode start event reseeds the policy"),
+    Param("device", "cpu", "torch device (cpu, cuda, cuda:1, ...)"),
+    Param("torch_threads", 0, "torch intra-op threads; 0 = torch's default", min=0),
+    Param("record_dir", "", "directory for one MCAP bag per episode; '' = no recording"),
+    Param("rerun_mode", "off", "Rerun view of proposals/refinements", choices=("off", "live", "file")),
+    Param("rerun_path", "", "rerun_mode file: the .rrd path ('' = <record_dir or .>/preflow.rrd)"),
+    Param("strict_labels", False, "reject observations whose labels differ from the policy's (else warn once)"),
+    Param("stats_period", 10.0, "seconds between latency log lines and diagnostics messages", min=0.1),
+)
+
+
+class PolicyNode(Node):
+    def __init__(self, qos: dict):
+        super().__init__("policy_node")
+        self.p = declare(self, PARAMS)
+        self.runtime = self.load_runtime()
+        self.recording = self.make_recording()
+        self.viz = self.make_viz()
+        self.chunk_pub = self.create_publisher(JointTrajectory, tp.ACTION_CHUNK, qos[tp.ACTION_CHUNK])
+        self.trace_pubs = {t: self.create_publisher(Float32MultiArray, t, qos[t])
+                           for t in (tp.PROPOSALS, tp.Q_VALUES, tp.REFINEMENT)}
+        self.diag_pub = self.create_publisher(DiagnosticArray, tp.DIAGNOSTICS, qos[tp.DIAGNOSTICS])
+        # Event subscription first: the executor serves ready subscriptions in creation order, so a
+        # start event that arrived with the episode's first observation is applied before it.
+        self.create_subscription(String, tp.EPISODE_EVENT, self.on_event, qos[tp.EPISODE_EVENT])
+        self.create_subscription(JointState, tp.OBSERVATION, self.on_observation, qos[tp.OBSERVATION])
+        if self.recording is not None:
+            for topic, kind in ((tp.JOINT_STATES, JointState), (tp.REWARD, Float32)):
+                self.create_subscription(kind, topic, lambda m, t=topic: self.record(t, m), qos[topic])
+            self.create_timer(0.1, lambda: self.recording.poll(self.now_ns()))
+        self.create_timer(self.p.stats_period, self.report)
+        pol = self.runtime.policy
+        self.get_logger().info(f"serving {self.p.checkpoint or 'the embedded policy'} ({pol.env}): K={pol.num_proposals} "
+                               f"selection={pol.selection} delta={float(pol.agent.delta):.3g}")
+
+    # ---- construction ----
+    def load_runtime(self):
+        import torch
+
+        from preflow_ros.policy_runtime import PolicyRuntime
+        from trainer.policy import Policy
+
+        if self.p.torch_threads:
+            torch.set_num_threads(self.p.torch_threads)
+        policy = Policy.load(self.p.checkpoint or None, device=self.p.device,
+                             num_proposals=self.p.num_proposals or None, selection=self.p.selection or None,
+                             delta=self.p.delta if self.p.delta >= 0 else None)
+        return PolicyRuntime(policy, self.p.seed, self.p.strict_labels, warn=self.get_logger().warn)
+
+    def make_recording(self):
+        if not self.p.record_dir:
+            return None
+        try:
+            from preflow_ros.bag_writer import EpisodeRecorder, make_run_meta
+        except ImportError as e:
+            self.get_logger().error(f"record_dir is set but the recorder is unavailable ({e}); not recording")
+            return None
+        from preflow_ros.recording import EpisodeRecording
+
+        params = {spec.name: getattr(self.p, spec.name) for spec in PARAMS}
+        recorder = EpisodeRecorder(Path(self.p.record_dir), make_run_meta(self.p.checkpoint or None, params))
+        return EpisodeRecording(recorder, self.runtime.policy.env)
+
+    def make_viz(self):
+        if self.p.rerun_mode == "off":
+            return None
+        try:
+            from preflow_ros.rerun_viz import RerunLogger
+        except ImportError as e:
+            self.get_logger().error(f"rerun_mode={self.p.rerun_mode} but rerun_viz is unavailable ({e})")
+            return None
+        path = self.p.rerun_path or str(Path(self.p.record_dir or ".") / "preflow.rrd")
+        return RerunLogger(self.p.rerun_mode, path)
+
+    # ---- callbacks ----
+    def on_event(self, msg: String) -> None:
+        try:
+            event = self.runtime.on_event(msg)
+        except cv.MessageRejected as e:
+            self.reject("episode event", e)
+            return
+        if self.recording is not None:
+            self.guard("recording", lambda: self.recording.on_event(event, msg, self.now_ns()))
+        if self.viz is not None:
+            self.guard("rerun", lambda: self.viz.log_event(event))
+        if event["event"] == "end":
+            self.publish_diagnostics()
+
+    def on_observation(self, msg: JointState) -> None:
+        received = time.perf_counter_ns()
+        try:
+            answer = self.runtime.answer(msg)
+        except cv.MessageRejected as e:
+            self.reject("observation", e)
+            return
+        self.chunk_pub.publish(answer.chunk)
+        if answer.repeated:
+            return
+        latency_ns = time.perf_counter_ns() - received  # observation in -> chunk out, as the bridge sees it
+        self.runtime.latency.add(latency_ns)
+        for topic, trace in answer.trace.items():
+            self.trace_pubs[topic].publish(trace)
+        self.record(tp.OBSERVATION, msg)
+        self.record(tp.ACTION_CHUNK, answer.chunk)
+        for topic, trace in answer.trace.items():
+            self.record(topic, trace)
+        if self.viz is not None:
+            self.guard("rerun", lambda: self.viz.log_step(stamp_ns=answer.stamp_ns, obs=answer.obs,
+                                                         decision=answer.decision, latency_ms=latency_ns / 1e6))
+
+    # ---- helpers ----
+    def now_ns(self) -> int:
+        return self.get_clock().now().nanoseconds
+
+    def record(self, topic: str, msg) -> None:
+        if self.recording is not None:
+            self.guard("recording", lambda: self.recording.write(topic, msg, self.now_ns()))
+
+    def guard(self, what: str, call) -> None:
+        """Recording and visualisation must never take the controller down: count, log, go on."""
+        try:
+            call()
+        except Exception as e:  # noqa: BLE001 - disk full, closed viewer, ...: all non-fatal here
+            self.runtime.counts[f"{what}_errors"] += 1
+            self.get_logger().error(f"{what} failed: {e}", throttle_duration_sec=5.0)
+
+    def reject(self, what: str, e: cv.MessageRejected) -> None:
+        self.runtime.counts[f"rejected_{e.reason}"] += 1
+        self.get_logger().warn(f"ignored {what}: {e}", throttle_duration_sec=1.0)
+
+    def report(self) -> None:
+        lat = self.runtime.latency.summary()
+        if lat["count"]:
+            self.get_logger().info(f"latency over {lat['count']} chunks: p50 {lat['p50_ms']} ms, "
+                                   f"p99 {lat['p99_ms']} ms, max {lat['max_ms']} ms")
+        self.publish_diagnostics()
+
+    def publish_diagnostics(self) -> None:
+        values = self.runtime.diagnostics()
+        warn = any(k.startswith("rejected_") or k.endswith("_errors") for k in values)
+        self.diag_pub.publish(cv.diagnostics_msg("policy_node", self.runtime.policy.env, values, self.now_ns(), warn))
+
+    def close(self) -> None:
+        if self.recording is not None:
+            self.guard("recording", self.recording.close)
+        if self.viz is not None and hasattr(self.viz, "close"):
+            self.guard("rerun", self.viz.close)
+
+
+def main(args=None) -> int:
+    import rclpy
+    from rclpy.executors import ExternalShutdownException
+
+    from preflow_ros.ros_params import ParameterError
+    from trainer.checkpoint import CheckpointError
+
+    rclpy.init(args=args)
+    node = None
+    try:
+        node = PolicyNode(tp.qos_profiles())
+        rclpy.spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except (ParameterError, CheckpointError, FileNotFoundError) as e:
+        print(f"policy_node: error: {e}", file=sys.stderr)
+        return 2
+    finally:
+        if node is not None:
+            node.close()  # finalises the open bag even on Ctrl-C / SIGTERM
+        rclpy.try_shutdown()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,126 @@
+"""What the policy node does, without ROS plumbing: validate an observation message, run the
+trainer's `Policy.decide`, build the chunk and trace messages, reseed per episode, time itself.
+
+Action generation itself is `trainer.policy.Policy` (the single implementation); this module only
+adapts messages to it, so ROS evaluation and in-process evaluation make the same decisions.
+"""
+from __future__ import annotations
+
+from collections import Counter, deque
+from dataclasses import dataclass, field, replace
+from typing import Callable
+
+import numpy as np
+
+from preflow_ros import conversions as cv
+from preflow_ros import topics as tp
+from preflow_ros.labels import action_labels, observation_labels
+
+DEFAULT_DT_NS = 50_000_000  # OGBench manipulation control period; episode start events carry the env's own
+
+
+class LatencyStats:
+    """Per-chunk latency samples (ns) over a sliding window; percentiles in ms."""
+
+    def __init__(self, window: int = 100_000):
+        self.samples: deque[int] = deque(maxlen=window)
+        self.total = 0
+
+    def add(self, ns: int) -> None:
+        self.samples.append(int(ns))
+        self.total += 1
+
+    def summary(self) -> dict:
+        if not self.samples:
+            return {"count": 0}
+        ms = np.asarray(self.samples, dtype=np.float64) / 1e6
+        return {"count": self.total, "p50_ms": round(float(np.percentile(ms, 50)), 3),
+                "p99_ms": round(float(np.percentile(ms, 99)), 3), "max_ms": round(float(ms.max()), 3)}
+
+
+@dataclass
+class Answer:
+    stamp_ns: int
+    obs: np.ndarray
+    chunk: object                                  # trajectory_msgs/JointTrajectory
+    trace: dict = field(default_factory=dict)      # topic -> Float32MultiArray
+    decision: object = None                        # trainer.policy.Decision
+    repeated: bool = False                         # the same observation again: same chunk, no new decision
+
+
+def selected_label(selected: int) -> str:
+    """The q_values dim label; it carries the chosen proposal, which the three arrays alone do not."""
+    return f"proposal;selected={selected}"
+
+
+def trace_messages(decision) -> dict:
+    return {tp.PROPOSALS: cv.multiarray_msg(decision.proposals, ["proposal", "step", "action"]),
+            tp.Q_VALUES: cv.multiarray_msg(decision.q_values, [selected_label(decision.selected)]),
+            tp.REFINEMENT: cv.multiarray_msg(decision.refinement, ["step", "action"])}
+
+
+class PolicyRuntime:
+    def __init__(self, policy, seed: int = 0, strict_labels: bool = False, warn: Callable[[str], None] = print):
+        self.policy, self.strict_labels, self.warn = policy, strict_labels, warn
+        self.expected_labels = observation_labels(policy.env, policy.obs_dim)
+        self.joint_names = action_labels(policy.env, policy.action_dim)
+        self.dt_ns = DEFAULT_DT_NS
+        self.counts: Counter = Counter()
+        self.latency = LatencyStats()
+        self.episode: dict | None = None
+        self.last: Answer | None = None
+        self.max_answered_ns = -1
+        self.labels_warned = False
+        policy.reset(seed)  # without episode events (a real robot) the node's seed parameter rules
+
+    # ---- episodes ----
+    def on_event(self, msg) -> dict:
+        """Parse an episode event; a start reseeds the policy so its noise matches in-process evaluation."""
+        event = cv.event_from_msg(msg)
+        if event["event"] == "start":
+            if not isinstance(event.get("seed"), int):
+                raise cv.MessageRejected("bad_event", "start event without an integer seed")
+            self.policy.reset(event["seed"])
+            self.episode, self.last = event, None
+            self.dt_ns = int(event.get("dt_ns") or self.dt_ns)
+            self.counts["episodes"] += 1
+            if int(event.get("stamp_ns", -1)) <= self.max_answered_ns:
+                # Its first observation was answered before this event arrived: with the wrong seed.
+                self.counts["late_episode_start"] += 1
+                self.warn(f"episode {event.get('episode')} start arrived after its first observation was "
+                          "answered; that episode's decisions are not reproducible")
+        return event
+
+    # ---- observations ----
+    def check_labels(self, names) -> None:
+        if list(names) == self.expected_labels:
+            return
+        if self.strict_labels:
+            raise cv.MessageRejected("labels", f"observation labels {list(names)[:3]}... differ from the "
+                                               f"policy's {self.expected_labels[:3]}... (strict_labels)")
+        if not self.labels_warned:
+            self.labels_warned = True
+            self.warn(f"observation labels differ from the policy's (read by position anyway): got "
+                      f"{list(names)[:4]}..., expected {self.expected_labels[:4]}...")
+
+    def answer(self, msg) -> Answer:
+        """Observation message -> Answer; raises MessageRejected for input the node must not act on."""
+        stamp, obs = cv.observation_from_msg(msg, self.policy.obs_dim)
+        self.check_labels(msg.name)
+        if self.last is not None and stamp == self.last.stamp_ns:
+            # A re-sent observation: answering again would consume noise and diverge from evaluation.
+            self.counts["repeated"] += 1
+            return replace(self.last, repeated=True)
+        try:
+            decision = self.policy.decide(obs)
+        except ValueError as e:
+            raise cv.MessageRejected("invalid", str(e)) from e
+        chunk = cv.chunk_msg(decision.chunk, stamp, self.dt_ns, self.joint_names)
+        self.last = Answer(stamp, obs, chunk, trace_messages(decision), decision)
+        self.max_answered_ns = max(self.max_answered_ns, stamp)
+        self.counts["chunks"] += 1
+        return self.last
+
+    def diagnostics(self) -> dict:
+        lat = {f"latency_{k}": v for k, v in self.latency.summary().items()}
+        return {"episode": (self.episode or {}).get("episode", -1), **lat, **dict(sorted(self.counts.items()))}

@@ -1,0 +1,39 @@
+"""The ROS interface in one place: topic names and QoS of DESIGN.md's interface table.
+
+Names are relative, so a namespace or remapping moves the whole interface. QoS objects are
+built by `qos_profiles()` and handed to the nodes by their `main` (nodes never hard-code QoS).
+"""
+from __future__ import annotations
+
+OBSERVATION = "observation"
+ACTION_CHUNK = "action_chunk"
+JOINT_STATES = "joint_states"
+REWARD = "reward"
+EPISODE_EVENT = "episode/event"
+PROPOSALS = "policy/proposals"
+Q_VALUES = "policy/q_values"
+REFINEMENT = "policy/refinement"
+# Standard ROS health topic; both nodes publish their counters and latency here.
+DIAGNOSTICS = "diagnostics"
+RESET_SERVICE = "~/reset"
+
+# depth per topic; all RELIABLE. Observation depth 1: only the newest state matters.
+DEPTH = {OBSERVATION: 1, ACTION_CHUNK: 10, JOINT_STATES: 10, REWARD: 50, EPISODE_EVENT: 10,
+         PROPOSALS: 10, Q_VALUES: 10, REFINEMENT: 10, DIAGNOSTICS: 10}
+# The event publisher keeps only the latest event for late joiners: a node that starts mid-run
+# must learn the current episode, not replay old starts (which would reseed it wrongly).
+EVENT_PUBLISHER_DEPTH = 1
+
+
+def qos_profiles() -> dict[str, object]:
+    """QoSProfile per topic; `episode/event` is TRANSIENT_LOCAL (subscriber side, depth 10)."""
+    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+
+    profiles = {name: QoSProfile(depth=depth, reliability=ReliabilityPolicy.RELIABLE)
+                for name, depth in DEPTH.items()}
+    profiles[EPISODE_EVENT] = QoSProfile(depth=DEPTH[EPISODE_EVENT], reliability=ReliabilityPolicy.RELIABLE,
+                                         durability=DurabilityPolicy.TRANSIENT_LOCAL)
+    profiles["episode/event:publisher"] = QoSProfile(depth=EVENT_PUBLISHER_DEPTH,
+                                                     reliability=ReliabilityPolicy.RELIABLE,
+                                                     durability=DurabilityPolicy.TRANSIENT_LOCAL)
+    return profiles

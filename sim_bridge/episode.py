@@ -1,0 +1,155 @@
+"""The simulation side without ROS: seeded OGBench episodes, chunk execution, the sim clock.
+
+`EpisodeRunner` does exactly what `trainer.evaluation.run_episode` does to the env (episode i of
+base seed S resets with seed S + i, a chunk's actions are stepped in order, the episode ends at
+terminated/truncated, success = the last step's info['success']), so ROS lockstep evaluation
+and in-process evaluation step the env identically.
+
+Sim clock: `stamp_ns` = MuJoCo time of the state plus an offset that carries over from episode to
+episode, so stamps never repeat and a chunk answering an old episode's state is always stale.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from preflow_ros.conversions import NS
+from preflow_ros.labels import action_labels, observation_labels
+from trainer.envs import make_env, parse_env_name
+
+
+@dataclass
+class StepResult:
+    stamp_ns: int
+    obs: np.ndarray
+    reward: float
+    done: bool
+    qpos: np.ndarray  # the robot joints after the step (EpisodeRunner.joint_names order)
+    qvel: np.ndarray
+
+
+@dataclass
+class EpisodeOutcome:
+    episode: int
+    seed: int
+    success: bool
+    ret: float
+    length: int
+    reason: str  # terminated | truncated | reset
+
+    def as_event(self, task: str, stamp_ns: int) -> dict:
+        return {"event": "end", "episode": self.episode, "seed": self.seed, "task": task, "success": self.success,
+                "return": self.ret, "length": self.length, "reason": self.reason, "stamp_ns": stamp_ns}
+
+
+def _mujoco(env):
+    """(model, data) of an OGBench env: manipspace keeps them as _model/_data, locomotion as model/data."""
+    u = env.unwrapped
+    model = getattr(u, "_model", None) or getattr(u, "model", None)
+    data = getattr(u, "_data", None) or getattr(u, "data", None)
+    return model, data
+
+
+def _robot_joints(model) -> list[tuple[str, int, int]]:
+    """(name, qpos address, dof address) of every hinge/slide joint: the robot's real joints.
+    Free joints are the objects (cubes), not the robot."""
+    import mujoco
+
+    kinds = (mujoco.mjtJoint.mjJNT_HINGE, mujoco.mjtJoint.mjJNT_SLIDE)
+    return [(model.joint(j).name, int(model.jnt_qposadr[j]), int(model.jnt_dofadr[j]))
+            for j in range(model.njnt) if model.jnt_type[j] in kinds]
+
+
+class EpisodeRunner:
+    def __init__(self, env_name: str, base_seed: int = 0):
+        self.task = parse_env_name(env_name).name
+        self.env = make_env(self.task)
+        self.base_seed = base_seed
+        self.obs_dim = int(self.env.observation_space.shape[0])
+        self.action_dim = int(self.env.action_space.shape[0])
+        self.action_dtype = self.env.action_space.dtype
+        self.dt_ns = round(float(getattr(self.env.unwrapped, "_control_timestep", None)
+                                 or self.env.unwrapped.dt) * NS)
+        self.labels = observation_labels(self.task, self.obs_dim)
+        self.action_labels = action_labels(self.task, self.action_dim)
+        self._model, self._data = _mujoco(self.env)
+        self._joints = _robot_joints(self._model) if self._model is not None else []
+        self.episode = -1          # index of the current episode; -1 before the first
+        self.seed = None
+        self.active = False
+        self._offset_ns = 0
+        self._steps = 0
+        self.ret, self.length, self.success = 0.0, 0, False
+        self.end_reason = "reset"
+        self.obs = None
+
+    # ---- clock ----
+    def _physics_ns(self) -> int:
+        if self._data is not None:
+            return round(float(self._data.time) * NS)
+        return self._steps * self.dt_ns  # envs without MuJoCo data: count control steps
+
+    @property
+    def stamp_ns(self) -> int:
+        return self._offset_ns + self._physics_ns()
+
+    # ---- episodes ----
+    def start(self) -> dict:
+        """Reset into the next episode (seed = base seed + episode index); returns the start event."""
+        if self.episode >= 0:
+            self._offset_ns = self.stamp_ns + self.dt_ns  # next episode's clock starts after this one's end
+        self.episode += 1
+        self.seed = self.base_seed + self.episode
+        self._steps = 0
+        self.obs, _ = self.env.reset(seed=self.seed)
+        self.ret, self.length, self.success, self.active = 0.0, 0, False, True
+        self.end_reason = "reset"
+        return {"event": "start", "episode": self.episode, "seed": self.seed, "task": self.task,
+                "stamp_ns": self.stamp_ns, "dt_ns": self.dt_ns}
+
+    def step(self, action: np.ndarray) -> StepResult:
+        # The env's own action dtype (float32): float64 arithmetic inside the env would round
+        # differently from in-process evaluation, which passes the policy's float32 actions.
+        action = np.asarray(action, dtype=self.action_dtype)
+        low, high = self.env.action_space.low, self.env.action_space.high
+        self.obs, reward, terminated, truncated, info = self.env.step(np.clip(action, low, high))
+        self._steps += 1
+        self.length += 1
+        self.ret += float(reward)
+        self.success = bool(info.get("success", False))
+        done = bool(terminated or truncated)
+        if done:
+            self.active = False
+            self.end_reason = "terminated" if terminated else "truncated"
+        return StepResult(self.stamp_ns, self.obs, float(reward), done, *self.joint_state())
+
+    def execute(self, actions: np.ndarray) -> list[StepResult]:
+        """Step the chunk's actions in order; stops at the end of the episode (the rest is dropped)."""
+        results = []
+        for action in actions:
+            results.append(self.step(action))
+            if results[-1].done:
+                break
+        return results
+
+    def outcome(self, reason: str | None = None) -> EpisodeOutcome:
+        return EpisodeOutcome(self.episode, self.seed, self.success, self.ret, self.length,
+                              reason or self.end_reason)
+
+    def abort(self) -> EpisodeOutcome:
+        """End the current episode early (the reset service); success is what the env says now."""
+        self.active = False
+        return self.outcome("reset")
+
+    @property
+    def joint_names(self) -> list[str]:
+        return [n for n, _, _ in self._joints]
+
+    def joint_state(self) -> tuple[np.ndarray, np.ndarray]:
+        """(positions, velocities) of the robot joints now."""
+        if self._data is None:
+            return np.zeros(0), np.zeros(0)
+        pos = np.array([self._data.qpos[q] for _, q, _ in self._joints])
+        vel = np.array([self._data.qvel[d] for _, _, d in self._joints])
+        return pos, vel

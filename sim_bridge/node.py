@@ -1,0 +1,200 @@
+"""`sim_bridge`: an OGBench single-task env speaking the PReFlow ROS interface (DESIGN.md).
+
+    sim_bridge --ros-args --params-file config/sim_bridge.yaml -p mode:=realtime
+
+Thin adapter: env logic lives in `sim_bridge.episode`, chunk acceptance and the real-time rule in
+`sim_bridge.schedule`, message conversion in `preflow_ros.conversions`.
+"""
+from __future__ import annotations
+
+import sys
+import time
+from collections import Counter
+
+import numpy as np
+from diagnostic_msgs.msg import DiagnosticArray
+from rclpy.duration import Duration
+from rclpy.node import Node
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float32, String
+from std_srvs.srv import Trigger
+from trajectory_msgs.msg import JointTrajectory
+
+from preflow_ros import conversions as cv
+from preflow_ros import topics as tp
+from preflow_ros.ros_params import Param, declare
+from sim_bridge.episode import EpisodeRunner, StepResult
+from sim_bridge.schedule import ChunkGate, RealtimeSchedule, TimedChunk
+
+PARAMS = (
+    Param("env", "cube-single-play-singletask-task1-v0", "OGBench single-task env id (short forms like cube-single-task2 work)"),
+    Param("mode", "lockstep", "lockstep waits for each chunk (deterministic); realtime steps at the control rate",
+          choices=("lockstep", "realtime")),
+    Param("seed", 0, "base seed: episode i resets the env with seed + i, as trainer.evaluation does", min=0),
+    Param("episodes", 0, "episodes to run by auto-reset (0 = no limit); ~/reset always starts one", min=0),
+    Param("auto_reset", True, "start the next episode when one ends, else wait for ~/reset"),
+    Param("wait_for_policy", True, "start episode 0 only once a policy subscribes to observation and publishes action_chunk"),
+    Param("resend_timeout", 1.0, "seconds without an answer before the observation is published again", min=0.05),
+    Param("request_lead", 0, "realtime: publish the next observation when this many points are left to run", min=0),
+    Param("max_chunk_points", 64, "longest chunk accepted; longer ones are rejected", min=1),
+    Param("diagnostics_period", 1.0, "seconds between diagnostics messages", min=0.1),
+)
+ACK_TIMEOUT = Duration(seconds=2.0)
+
+
+class SimBridge(Node):
+    def __init__(self, qos: dict):
+        super().__init__("sim_bridge")
+        self.p = declare(self, PARAMS)
+        self.runner = EpisodeRunner(self.p.env, self.p.seed)
+        self.gate, self.schedule = ChunkGate(), RealtimeSchedule(self.p.request_lead)
+        self.counts: Counter = Counter()
+        self.started = self.late_flagged = False
+        self.last_obs_wall = 0.0
+        self.obs_pub = self.create_publisher(JointState, tp.OBSERVATION, qos[tp.OBSERVATION])
+        self.joints_pub = self.create_publisher(JointState, tp.JOINT_STATES, qos[tp.JOINT_STATES])
+        self.reward_pub = self.create_publisher(Float32, tp.REWARD, qos[tp.REWARD])
+        self.event_pub = self.create_publisher(String, tp.EPISODE_EVENT, qos["episode/event:publisher"])
+        self.diag_pub = self.create_publisher(DiagnosticArray, tp.DIAGNOSTICS, qos[tp.DIAGNOSTICS])
+        self.create_subscription(JointTrajectory, tp.ACTION_CHUNK, self.on_chunk, qos[tp.ACTION_CHUNK])
+        self.create_service(Trigger, tp.RESET_SERVICE, self.on_reset)
+        self.create_timer(0.05, self.on_watchdog)
+        if self.p.mode == "realtime":
+            self.create_timer(self.runner.dt_ns / cv.NS, self.on_tick)
+        self.create_timer(self.p.diagnostics_period, self.publish_diagnostics)
+        self.get_logger().info(f"{self.runner.task}: {self.p.mode}, base seed {self.p.seed}, "
+                               f"dt {self.runner.dt_ns / 1e6:.0f} ms")
+
+    # ---- callbacks ----
+    def on_chunk(self, msg: JointTrajectory) -> None:
+        try:
+            stamp, actions = cv.chunk_from_msg(msg, self.runner.action_dim, self.p.max_chunk_points)
+            self.gate.accept(stamp)
+        except cv.MessageRejected as e:
+            self.counts[f"rejected_{e.reason}"] += 1
+            self.get_logger().warn(f"rejected action chunk: {e}", throttle_duration_sec=1.0)
+            return
+        self.counts["chunks_accepted"] += 1
+        if self.p.mode == "lockstep":
+            self.execute(actions)
+        else:
+            self.schedule.add(TimedChunk(stamp, self.runner.dt_ns, actions))
+
+    def on_reset(self, request, response):
+        self.started = True
+        if self.runner.active:
+            self.end_episode(self.runner.abort(), auto_continue=False)
+        self.start_episode()
+        response.success = True
+        response.message = f"episode {self.runner.episode} seed {self.runner.seed}"
+        return response
+
+    def on_watchdog(self) -> None:
+        """Starts episode 0 once a policy is there; re-publishes an unanswered observation."""
+        if not self.started:
+            if not self.p.wait_for_policy or self.policy_present():
+                self.started = True
+                self.start_episode()
+            return
+        waited = time.monotonic() - self.last_obs_wall
+        if self.runner.active and self.gate.pending_ns is not None and waited > self.p.resend_timeout:
+            self.counts["resends"] += 1  # lost in discovery, or the policy rejected it; same state in lockstep
+            self.publish_observation()
+
+    def on_tick(self) -> None:
+        if not self.runner.active:
+            return
+        action = self.schedule.action_at(self.runner.stamp_ns)
+        if action is None:
+            action = np.zeros(self.runner.action_dim)  # hold: see sim_bridge.schedule
+            self.counts["hold_ticks"] += 1
+            if self.gate.pending_ns is not None and not self.late_flagged:
+                self.counts["late_chunks"] += 1
+                self.late_flagged = True
+        step = self.runner.step(action)
+        self.publish_step(step)
+        if step.done:
+            self.end_episode(self.runner.outcome())
+        elif self.gate.pending_ns is None and self.schedule.needs_observation(self.runner.stamp_ns):
+            self.publish_observation()
+
+    # ---- episode flow ----
+    def policy_present(self) -> bool:
+        return self.obs_pub.get_subscription_count() > 0 and self.count_publishers(tp.ACTION_CHUNK) > 0
+
+    def start_episode(self) -> None:
+        event = self.runner.start()
+        self.gate.clear()
+        self.schedule.clear()
+        self.publish_event(event)
+        self.publish_step(StepResult(self.runner.stamp_ns, self.runner.obs, 0.0, False, *self.runner.joint_state()),
+                          reward=False)
+        self.publish_observation()
+        self.get_logger().info(f"episode {event['episode']} started (seed {event['seed']})")
+
+    def execute(self, actions: np.ndarray) -> None:
+        for step in self.runner.execute(actions):
+            self.publish_step(step)
+        if self.runner.active:
+            self.publish_observation()
+        else:
+            self.end_episode(self.runner.outcome())
+
+    def end_episode(self, outcome, auto_continue: bool = True) -> None:
+        self.gate.clear()
+        self.counts["episodes"] += 1
+        self.publish_event(outcome.as_event(self.runner.task, self.runner.stamp_ns))
+        self.get_logger().info(f"episode {outcome.episode} ended: success={outcome.success} "
+                               f"return={outcome.ret:.1f} length={outcome.length}")
+        budget_left = self.p.episodes == 0 or self.runner.episode + 1 < self.p.episodes
+        if auto_continue and self.p.auto_reset and budget_left:
+            self.start_episode()
+        elif auto_continue and not budget_left:
+            self.publish_event({"event": "finished", "episodes": self.runner.episode + 1, "task": self.runner.task})
+
+    # ---- publishing ----
+    def publish_observation(self) -> None:
+        stamp = self.runner.stamp_ns
+        self.gate.published(stamp)
+        self.last_obs_wall, self.late_flagged = time.monotonic(), False
+        self.obs_pub.publish(cv.observation_msg(self.runner.obs, self.runner.labels, stamp))
+
+    def publish_step(self, step: StepResult, reward: bool = True) -> None:
+        self.joints_pub.publish(cv.joint_state_msg(self.runner.joint_names, step.qpos, step.qvel, step.stamp_ns))
+        if reward:
+            self.reward_pub.publish(Float32(data=step.reward))
+
+    def publish_event(self, event: dict) -> None:
+        self.event_pub.publish(cv.event_msg(event))
+        # Delivered before the next observation goes out: the policy must reseed before it answers.
+        self.event_pub.wait_for_all_acked(ACK_TIMEOUT)
+
+    def publish_diagnostics(self) -> None:
+        values = {"mode": self.p.mode, "episode": self.runner.episode, **dict(sorted(self.counts.items()))}
+        warn = any(k.startswith("rejected_") for k in self.counts)
+        self.diag_pub.publish(cv.diagnostics_msg("sim_bridge", self.runner.task, values,
+                                                 self.get_clock().now().nanoseconds, warn))
+
+
+def main(args=None) -> int:
+    import rclpy
+    from rclpy.executors import ExternalShutdownException
+
+    from preflow_ros.ros_params import ParameterError
+    from trainer.envs import UnknownEnvError
+
+    rclpy.init(args=args)
+    try:
+        rclpy.spin(SimBridge(tp.qos_profiles()))
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except (ParameterError, UnknownEnvError) as e:
+        print(f"sim_bridge: error: {e}", file=sys.stderr)
+        return 2
+    finally:
+        rclpy.try_shutdown()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
