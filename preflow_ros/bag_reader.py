@@ -186,13 +186,23 @@ class Episode:
             np.zeros((0, self.obs.shape[1] if self.obs.ndim == 2 else 0))
 
 
+    def decision_latency_ms(self) -> np.ndarray:
+        """(M,) per-chunk latency: `policy/latency` (ms) when recorded, else observation-in to
+        chunk-out on the recorder's clock (the node records both on receive/publish)."""
+        if len(self.latency) == len(self.chunks):
+            return self.latency.astype(np.float64)
+        index = {int(s): i for i, s in enumerate(self.obs_stamp_ns)}
+        return np.asarray([(int(t) - int(self.obs_log_ns[index[int(s)]])) / 1e6 if int(s) in index else np.nan
+                           for s, t in zip(self.chunk_stamp_ns, self.chunk_log_ns)], dtype=np.float64)
+
+
 def _stamp_ns(stamp) -> int:
     return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
 
 
 def _multiarray(msg, topic: str) -> np.ndarray:
     dims = [int(d.size) for d in msg.layout.dim]
-    data = np.asarray(msg.data, dtype=np.float32)
+    data = np.asarray(msg.data, dtype=np.float32)[int(msg.layout.data_offset):]
     if int(np.prod(dims)) != data.size:
         raise BagError(f"{topic}: layout {dims} does not match {data.size} values")
     return data.reshape(dims)
@@ -208,6 +218,18 @@ def _find(topics: dict[str, list[RawMessage]], rel: str) -> list[RawMessage]:
 
 def _stack(arrays: list[np.ndarray], tail: tuple[int, ...]) -> np.ndarray:
     return np.stack(arrays) if arrays else np.zeros((0, *tail), dtype=np.float32)
+
+
+def _selected_from_labels(q_msgs) -> np.ndarray | None:
+    """The policy node labels the q_values dim `proposal;selected=<k>` (the arrays alone do not say)."""
+    out = []
+    for msg in q_msgs:
+        label = msg.layout.dim[0].label if msg.layout.dim else ""
+        _, sep, value = label.partition("selected=")
+        if not sep or not value.strip().isdigit():
+            return None
+        out.append(int(value))
+    return np.asarray(out, dtype=np.int64)
 
 
 def _infer_selected(proposals: np.ndarray, refinement: np.ndarray, chunks: np.ndarray, low: float, high: float):
@@ -232,12 +254,17 @@ def read_episode(path: str | Path) -> Episode:
     obs = _stack([np.asarray(o.position, dtype=np.float64) for o, _ in obs_msgs], (0,))
     chunks = _stack([np.asarray([p.positions for p in c.points], dtype=np.float64) for c, _ in chunk_msgs], (0, 0))
     proposals = _stack([_multiarray(decode(m), m.topic) for m in _find(by_topic, "policy/proposals")], (0, 0, 0))
-    q_values = _stack([_multiarray(decode(m), m.topic) for m in _find(by_topic, "policy/q_values")], (0,))
+    q_msgs = [decode(m) for m in _find(by_topic, "policy/q_values")]
+    q_values = _stack([_multiarray(q, "policy/q_values") for q in q_msgs], (0,))
     refinement = _stack([_multiarray(decode(m), m.topic) for m in _find(by_topic, "policy/refinement")], (0, 0))
     selected_msgs = _find(by_topic, "policy/selected")
     cfg = raw.metadata.get("preflow/run", {}).get("checkpoint", {}).get("config", {})
-    selected = (np.asarray([decode(m).data for m in selected_msgs], dtype=np.int64) if selected_msgs else
-                _infer_selected(proposals, refinement, chunks, cfg.get("action_low", -1.0), cfg.get("action_high", 1.0)))
+    selected = _selected_from_labels(q_msgs) if q_msgs else None
+    if selected_msgs:
+        selected = np.asarray([decode(m).data for m in selected_msgs], dtype=np.int64)
+    if selected is None:
+        selected = _infer_selected(proposals, refinement, chunks, cfg.get("action_low", -1.0),
+                                   cfg.get("action_high", 1.0))
     latency_msgs = _find(by_topic, "policy/latency")
     reward_msgs = _find(by_topic, "reward")
     joint_msgs = [(decode(m), m.log_time_ns) for m in _find(by_topic, "joint_states")]

@@ -9,7 +9,6 @@ same messages the policy node and sim bridge put on ROS (DESIGN.md's topic table
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import time
@@ -19,57 +18,26 @@ import numpy as np
 
 os.environ.setdefault("MUJOCO_GL", "disable")
 
-ACTION_NAMES = ["effector_dx", "effector_dy", "effector_dz", "effector_dyaw", "gripper"]
 CONTROL_DT = 0.05  # OGBench manipulation control step (s)
 
 
-def stamp(msg_stamp, ns: int) -> None:
-    msg_stamp.sec, msg_stamp.nanosec = divmod(int(ns), 1_000_000_000)
-
-
+# Small builders for the synthetic unit tests; the in-process episodes use the nodes' own code.
 def observation_msg(ob: np.ndarray, sim_ns: int):
-    from sensor_msgs.msg import JointState
+    from preflow_ros import conversions as cv
 
-    m = JointState(name=[f"ob/{i}" for i in range(len(ob))], position=[float(x) for x in ob])
-    stamp(m.header.stamp, sim_ns)
-    return m
-
-
-def joint_state_msg(env, sim_ns: int):
-    import mujoco
-    from sensor_msgs.msg import JointState
-
-    model, data = env.unwrapped.model, env.unwrapped.data
-    hinges = [j for j in range(model.njnt) if model.jnt_type[j] == mujoco.mjtJoint.mjJNT_HINGE]
-    m = JointState(name=[model.joint(j).name for j in hinges],
-                   position=[float(data.qpos[model.jnt_qposadr[j]]) for j in hinges],
-                   velocity=[float(data.qvel[model.jnt_dofadr[j]]) for j in hinges])
-    m.header.stamp.sec, m.header.stamp.nanosec = divmod(int(sim_ns), 1_000_000_000)
-    return m
+    return cv.observation_msg(ob, [f"obs/{i:02d}" for i in range(len(ob))], sim_ns)
 
 
 def chunk_msg(chunk: np.ndarray, obs_ns: int):
-    from builtin_interfaces.msg import Duration
-    from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
+    from preflow_ros import conversions as cv
 
-    m = JointTrajectory(joint_names=list(ACTION_NAMES))
-    stamp(m.header.stamp, obs_ns)
-    for k, a in enumerate(chunk):
-        sec, nsec = divmod(int(round(k * CONTROL_DT * 1e9)), 1_000_000_000)
-        m.points.append(JointTrajectoryPoint(positions=[float(x) for x in a],
-                                             time_from_start=Duration(sec=sec, nanosec=nsec)))
-    return m
+    return cv.chunk_msg(chunk, obs_ns, int(CONTROL_DT * 1e9), [f"action/{i:02d}" for i in range(chunk.shape[1])])
 
 
 def multiarray_msg(values: np.ndarray, labels: list[str]):
-    from std_msgs.msg import Float32MultiArray, MultiArrayDimension
+    from preflow_ros import conversions as cv
 
-    values = np.asarray(values, dtype=np.float32)
-    m = Float32MultiArray(data=values.ravel().tolist())
-    strides = [int(np.prod(values.shape[i:])) for i in range(values.ndim)]
-    m.layout.dim = [MultiArrayDimension(label=lab, size=int(n), stride=s)
-                    for lab, n, s in zip(labels, values.shape, strides)]
-    return m
+    return cv.multiarray_msg(np.asarray(values, dtype=np.float32), labels)
 
 
 def scalar_msg(x: float):
@@ -78,61 +46,52 @@ def scalar_msg(x: float):
     return Float32(data=float(x))
 
 
-def event_msg(payload: dict):
-    from std_msgs.msg import String
+def record_inprocess(rec, runtime, runner, max_steps: int | None = None) -> Path:
+    """One episode through the same code the nodes run (sim_bridge.episode.EpisodeRunner for the env,
+    preflow_ros.policy_runtime.PolicyRuntime for decisions), every message recorded like the node does:
+    log time = this process's clock, header stamps = sim time."""
+    from preflow_ros import conversions as cv
 
-    return String(data=json.dumps(payload))
-
-
-def _decide_and_record(rec, policy, ob, obs_ns: int) -> np.ndarray:
-    t0 = time.perf_counter()
-    d = policy.decide(ob)
-    latency_ms = (time.perf_counter() - t0) * 1e3
-    now = time.time_ns()
-    rec.write("action_chunk", chunk_msg(d.chunk, obs_ns), now)
-    rec.write("policy/proposals", multiarray_msg(d.proposals, ["proposal", "step", "action"]), now)
-    rec.write("policy/q_values", multiarray_msg(d.q_values, ["proposal"]), now)
-    rec.write("policy/refinement", multiarray_msg(d.refinement, ["step", "action"]), now)
-    rec.write("policy/latency", scalar_msg(latency_ms), now)
-    return d.chunk
-
-
-def record_inprocess(rec, policy, env, env_name: str, seed: int, index: int, max_steps: int | None = None) -> Path:
-    """One episode: observation -> decide -> execute the chunk's h actions, every message recorded."""
-    limit = max_steps or env.spec.max_episode_steps
-    policy.reset(seed)
-    ob, _ = env.reset(seed=seed)
-    rec.start_episode({"episode": index, "seed": seed, "policy_seed": seed, "env": env_name})
-    rec.write("episode/event", event_msg({"event": "start", "episode": index, "seed": seed, "task": env_name}),
-              time.time_ns())
-    step, ret, success, done = 0, 0.0, False, False
-    while not done:
-        sim_ns = int(round(step * CONTROL_DT * 1e9))
-        rec.write("observation", observation_msg(ob, sim_ns), time.time_ns())
-        rec.write("joint_states", joint_state_msg(env, sim_ns), time.time_ns())
-        for a in _decide_and_record(rec, policy, ob, sim_ns):
-            ob, r, term, trunc, info = env.step(a)
-            step, ret, success = step + 1, ret + float(r), bool(info.get("success", False))
-            rec.write("reward", scalar_msg(r), time.time_ns())
-            if term or trunc or step >= limit:
-                done = True
-                break
-    outcome = {"success": success, "return": ret, "length": step}
-    rec.write("episode/event", event_msg({"event": "end", "episode": index, **outcome}), time.time_ns())
-    return rec.end_episode(outcome)
+    start = runner.start()
+    event = cv.event_msg(start)
+    runtime.on_event(event)
+    rec.start_episode({k: start.get(k) for k in ("episode", "seed", "task", "stamp_ns")})
+    rec.write("episode/event", event, time.time_ns())
+    while runner.active and (max_steps is None or runner.length < max_steps):
+        obs = cv.observation_msg(runner.obs, runner.labels, runner.stamp_ns)
+        rec.write("observation", obs, time.time_ns())
+        answer = runtime.answer(obs)
+        now = time.time_ns()
+        rec.write("action_chunk", answer.chunk, now)
+        for topic, msg in answer.trace.items():
+            rec.write(topic, msg, now)
+        for step in runner.execute(cv.chunk_from_msg(answer.chunk, runner.action_dim, 64)[1]):
+            rec.write("reward", scalar_msg(step.reward), time.time_ns())
+            rec.write("joint_states", cv.joint_state_msg(runner.joint_names, step.qpos, step.qvel, step.stamp_ns),
+                      time.time_ns())
+    outcome = runner.outcome() if not runner.active else runner.abort()
+    end = cv.event_msg(outcome.as_event(runner.task, runner.stamp_ns))
+    rec.write("episode/event", end, time.time_ns())
+    return rec.end_episode({"success": outcome.success, "return": outcome.ret, "length": outcome.length,
+                            "reason": outcome.reason})
 
 
 def make_bags(out_dir, episodes: int = 1, seed: int = 0, max_steps: int | None = None,
               checkpoint=None, num_proposals: int | None = None) -> list[Path]:
+    import torch
+
     from preflow_ros.bag_writer import EpisodeRecorder, make_run_meta
-    from trainer.envs import make_env
+    from preflow_ros.policy_runtime import PolicyRuntime
+    from sim_bridge.episode import EpisodeRunner
     from trainer.policy import Policy
 
+    torch.set_num_threads(1)  # 2-core machine shared with training: more threads only contend
     policy = Policy.load(checkpoint, num_proposals=num_proposals)
-    env = make_env(policy.env)
+    runner = EpisodeRunner(policy.env, base_seed=seed)
+    runtime = PolicyRuntime(policy, seed=seed, warn=lambda _: None)
     params = {"num_proposals": policy.num_proposals, "selection": policy.selection, "seed": seed, "device": "cpu"}
     rec = EpisodeRecorder(out_dir, make_run_meta(checkpoint, params))
-    paths = [record_inprocess(rec, policy, env, policy.env, seed + i, i, max_steps) for i in range(episodes)]
+    paths = [record_inprocess(rec, runtime, runner, max_steps) for _ in range(episodes)]
     rec.close()
     return paths
 
