@@ -49,14 +49,15 @@ class PolicyNode(Node):
         self.trace_pubs = {t: self.create_publisher(Float32MultiArray, t, qos[t])
                            for t in (tp.PROPOSALS, tp.Q_VALUES, tp.REFINEMENT)}
         self.diag_pub = self.create_publisher(DiagnosticArray, tp.DIAGNOSTICS, qos[tp.DIAGNOSTICS])
-        # Event subscription first: the executor serves ready subscriptions in creation order, so a
-        # start event that arrived with the episode's first observation is applied before it.
-        self.create_subscription(String, tp.EPISODE_EVENT, self.on_event, qos[tp.EPISODE_EVENT])
-        self.create_subscription(JointState, tp.OBSERVATION, self.on_observation, qos[tp.OBSERVATION])
+        # The executor serves ready subscriptions in creation order; the bridge delivers (acked) an
+        # episode's steps before its end event and a start event before the first observation, so
+        # this order applies a start's seed before answering, and files each step in its episode.
         if self.recording is not None:
             for topic, kind in ((tp.JOINT_STATES, JointState), (tp.REWARD, Float32)):
-                self.create_subscription(kind, topic, lambda m, t=topic: self.record(t, m), qos[topic])
+                self.create_subscription(kind, topic, lambda m, t=topic: self.record(t, m), qos[f"{topic}:record"])
             self.create_timer(0.1, lambda: self.recording.poll(self.now_ns()))
+        self.create_subscription(String, tp.EPISODE_EVENT, self.on_event, qos[tp.EPISODE_EVENT])
+        self.create_subscription(JointState, tp.OBSERVATION, self.on_observation, qos[tp.OBSERVATION])
         self.create_timer(self.p.stats_period, self.report)
         pol = self.runtime.policy
         self.get_logger().info(f"serving {self.p.checkpoint or 'the embedded policy'} ({pol.env}): K={pol.num_proposals} "
@@ -171,7 +172,7 @@ class PolicyNode(Node):
 
     def close(self) -> None:
         if self.recording is not None:
-            self.guard("recording", self.recording.close)
+            self.guard("recording", lambda: self.recording.close(self.now_ns()))
         if self.viz is not None and hasattr(self.viz, "close"):
             self.guard("rerun", self.viz.close)
 

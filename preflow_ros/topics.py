@@ -23,6 +23,9 @@ DEPTH = {OBSERVATION: 1, ACTION_CHUNK: 10, JOINT_STATES: 10, REWARD: 50, EPISODE
 # The event publisher keeps only the latest event for late joiners: a node that starts mid-run
 # must learn the current episode, not replay old starts (which would reseed it wrongly).
 EVENT_PUBLISHER_DEPTH = 1
+# A recorder must keep every step while the policy's decisions hold its executor (a few per chunk
+# pile up); an episode's worth of queue means nothing is dropped between two drains.
+RECORD_DEPTH = 1000
 
 
 def qos_profiles() -> dict[str, object]:
@@ -36,4 +39,6 @@ def qos_profiles() -> dict[str, object]:
     profiles["episode/event:publisher"] = QoSProfile(depth=EVENT_PUBLISHER_DEPTH,
                                                      reliability=ReliabilityPolicy.RELIABLE,
                                                      durability=DurabilityPolicy.TRANSIENT_LOCAL)
+    for name in (JOINT_STATES, REWARD):
+        profiles[f"{name}:record"] = QoSProfile(depth=RECORD_DEPTH, reliability=ReliabilityPolicy.RELIABLE)
     return profiles

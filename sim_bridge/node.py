@@ -143,6 +143,8 @@ class SimBridge(Node):
     def end_episode(self, outcome, auto_continue: bool = True) -> None:
         self.gate.clear()
         self.counts["episodes"] += 1
+        for pub in (self.joints_pub, self.reward_pub):  # the episode's last steps reach a recorder before its end
+            pub.wait_for_all_acked(ACK_TIMEOUT)
         self.publish_event(outcome.as_event(self.runner.task, self.runner.stamp_ns))
         self.get_logger().info(f"episode {outcome.episode} ended: success={outcome.success} "
                                f"return={outcome.ret:.1f} length={outcome.length}")
