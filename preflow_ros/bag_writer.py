@@ -43,12 +43,18 @@ PARTIAL_SUFFIX = ".partial"
 INCOMPLETE_SUFFIX = ".incomplete.mcap"
 META_TOPIC = "episode/meta"
 
-# Offered QoS per relative topic, from DESIGN.md's interface table (all RELIABLE; sizes are depth).
-TOPIC_QOS: dict[str, dict] = {
-    "observation": ros2msg.qos_dict(depth=1),
-    "episode/event": ros2msg.qos_dict(depth=10, durability="transient_local"),
-    META_TOPIC: ros2msg.qos_dict(depth=10, durability="transient_local"),
-}
+# Offered QoS per relative topic: what the publishers of preflow_ros.topics offer (all RELIABLE; the
+# event stream TRANSIENT_LOCAL), so `ros2 bag play` and `preflow replay --publish` offer the same.
+def _topic_qos() -> dict[str, dict]:
+    from preflow_ros import topics as tp
+
+    qos = {name: ros2msg.qos_dict(depth=depth) for name, depth in tp.DEPTH.items()}
+    qos[tp.EPISODE_EVENT] = ros2msg.qos_dict(depth=tp.EVENT_PUBLISHER_DEPTH, durability="transient_local")
+    qos[META_TOPIC] = ros2msg.qos_dict(depth=1, durability="transient_local")
+    return qos
+
+
+TOPIC_QOS = _topic_qos()
 DEFAULT_QOS = ros2msg.qos_dict(depth=10)
 
 

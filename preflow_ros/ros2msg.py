@@ -170,5 +170,7 @@ def serialize(msg) -> bytes:
     *estimated* buffer size, so messages with empty sequences carry uninitialised heap bytes in the
     alignment gaps and at the tail (seen: fragments of 'fastrtps_' strings). rosbags rejects those
     as "CDR message size mismatch", and the bytes would differ run to run. rclpy's
-    `deserialize_message` reads these bytes back into an equal message."""
-    return _encoder(type_name(msg))(_plain(msg))
+    `deserialize_message` reads these bytes back into an equal message. The tail is zero-padded to
+    4 bytes, as DDS delivers (and `ros2 bag record` stores) a CDR payload."""
+    data = _encoder(type_name(msg))(_plain(msg))
+    return data + b"\0" * (-len(data) % 4)

@@ -4,7 +4,7 @@
 same messages the policy node and sim bridge put on ROS (DESIGN.md's topic table) through
 `EpisodeRecorder`. Regenerate the sample with:
 
-    python tests/bag_helpers.py bags/sample --episodes 2
+    python tests/bag_helpers.py sample bags/sample --episodes 2
 """
 from __future__ import annotations
 
@@ -96,15 +96,78 @@ def make_bags(out_dir, episodes: int = 1, seed: int = 0, max_steps: int | None =
     return paths
 
 
+def crash_writer(out_dir: str) -> None:
+    """For the SIGKILL test: one finished episode, then an open one written until killed."""
+    from preflow_ros.bag_writer import EpisodeRecorder
+
+    rec = EpisodeRecorder(out_dir, {"checkpoint": {"sha256": "00"}, "params": {}}, flush_interval_s=0.02)
+    rng = np.random.default_rng(0)
+    for episode in range(2):
+        rec.start_episode({"episode": episode, "seed": episode, "task": "synthetic"})
+        for i in range(10**9 if episode else 20):
+            ns = 1_000_000_000 + i * 1_000_000
+            rec.write("observation", observation_msg(rng.normal(size=7), ns), ns)
+            rec.write("action_chunk", chunk_msg(rng.uniform(-1, 1, size=(4, 5)), ns), ns + 1)
+            if episode and i == 200:
+                print("WRITING", flush=True)  # the parent kills us from here on
+            if episode:
+                time.sleep(0.001)
+        rec.end_episode({"success": True, "return": 0.0, "length": 20})
+
+
+def listen(topics: list[str], types: list[str], count: int, out: str, timeout_s: float) -> None:
+    """A plain rclpy subscriber: raw bytes of every message on `topics`, dumped to JSON."""
+    import base64
+    import json
+
+    import rclpy
+    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+
+    from preflow_ros.ros2msg import message_class
+
+    rclpy.init()
+    node = rclpy.create_node("bag_test_listener")
+    got: list[dict] = []
+    # VOLATILE matches every offer (a TRANSIENT_LOCAL request would refuse the volatile publishers).
+    qos = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE)
+    for topic, type_name in zip(topics, types):
+        node.create_subscription(message_class(type_name), topic,
+                                 lambda data, t=topic: got.append({"topic": t, "t": time.monotonic(),
+                                                                    "data": base64.b64encode(data).decode()}),
+                                 qos, raw=True)
+    print("READY", flush=True)
+    deadline = time.monotonic() + timeout_s
+    while len(got) < count and time.monotonic() < deadline:
+        rclpy.spin_once(node, timeout_sec=0.05)
+    Path(out).write_text(json.dumps(got))
+    node.destroy_node()
+    rclpy.shutdown()
+
+
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description="write episode bags from the embedded policy, in process")
-    p.add_argument("out")
-    p.add_argument("--episodes", type=int, default=1)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--max-steps", type=int, default=None)
+    p = argparse.ArgumentParser(description="bag test helpers; `sample` writes bags from the embedded policy")
+    sub = p.add_subparsers(dest="cmd", required=True)
+    s = sub.add_parser("sample", help="episode bags from the embedded policy, run in process")
+    s.add_argument("out")
+    s.add_argument("--episodes", type=int, default=1)
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--max-steps", type=int, default=None)
+    c = sub.add_parser("crash-writer")
+    c.add_argument("out")
+    li = sub.add_parser("listen")
+    li.add_argument("--topics", nargs="+", required=True)
+    li.add_argument("--types", nargs="+", required=True)
+    li.add_argument("--count", type=int, required=True)
+    li.add_argument("--out", required=True)
+    li.add_argument("--timeout", type=float, default=60.0)
     a = p.parse_args(argv)
-    for path in make_bags(a.out, a.episodes, a.seed, a.max_steps):
-        print(path, path.stat().st_size, "bytes")
+    if a.cmd == "sample":
+        for path in make_bags(a.out, a.episodes, a.seed, a.max_steps):
+            print(path, path.stat().st_size, "bytes")
+    elif a.cmd == "crash-writer":
+        crash_writer(a.out)
+    else:
+        listen(a.topics, a.types, a.count, a.out, a.timeout)
     return 0
 
 

@@ -1,0 +1,176 @@
+"""Episode bags end to end: real policy + env in process, two independent readers, SIGKILL crash
+safety, `preflow replay` (exact reproduction, other seed differs, republish over real DDS), and
+`.rrd` files that pass `rerun rrd verify`."""
+from __future__ import annotations
+
+import base64
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import bag_helpers as bh
+
+ROOT = Path(__file__).resolve().parents[1]
+HELPERS = Path(bh.__file__)
+DECISION_TOPICS = ("/observation", "/action_chunk", "/policy/proposals", "/policy/q_values", "/policy/refinement")
+
+
+@pytest.fixture(scope="module")
+def bags(tmp_path_factory) -> list[Path]:
+    """Two short episodes (60 env steps = 12 decisions each) of the embedded policy on cube-single."""
+    return bh.make_bags(tmp_path_factory.mktemp("bags"), episodes=2, seed=3, max_steps=60)
+
+
+def _cli(*args, env=None, timeout=240):
+    return subprocess.run([sys.executable, "-m", "preflow_ros.cli", *args], capture_output=True, text=True,
+                          timeout=timeout, cwd=ROOT, env=env)
+
+
+def test_inprocess_bags_read_by_mcap_and_rosbags(bags):
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+    from rosbags.highlevel import AnyReader
+
+    path = bags[0]
+    with open(path, "rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        by_topic: dict[str, list] = {}
+        for _, channel, message, decoded in reader.iter_decoded_messages():
+            by_topic.setdefault(channel.topic, []).append((message.log_time, decoded))
+        stats = reader.get_summary().statistics
+    assert stats.message_count == sum(len(v) for v in by_topic.values())
+    m = len(by_topic["/observation"])
+    assert m == 12 and all(len(by_topic[t]) == m for t in DECISION_TOPICS)
+    assert len(by_topic["/reward"]) == len(by_topic["/joint_states"]) == 60
+    obs_stamps = [o.header.stamp.sec * 10**9 + o.header.stamp.nanosec for _, o in by_topic["/observation"]]
+    chunk_stamps = [c.header.stamp.sec * 10**9 + c.header.stamp.nanosec for _, c in by_topic["/action_chunk"]]
+    assert chunk_stamps == obs_stamps and np.all(np.diff(obs_stamps) == 5 * 50_000_000)
+    chunk = by_topic["/action_chunk"][0][1]
+    assert len(chunk.points) == 5 and len(chunk.joint_names) == 5
+    assert [p.time_from_start.nanosec for p in chunk.points] == [k * 50_000_000 for k in range(5)]
+    proposals = by_topic["/policy/proposals"][0][1]
+    assert [(d.label, d.size) for d in proposals.layout.dim] == [("proposal", 8), ("step", 5), ("action", 5)]
+    assert by_topic["/policy/q_values"][0][1].layout.dim[0].label.startswith("proposal;selected=")
+    assert [(d.label, d.size) for d in by_topic["/policy/refinement"][0][1].layout.dim] == [("step", 5), ("action", 5)]
+    assert len(by_topic["/observation"][0][1].position) == 28
+    log_times = [t for v in by_topic.values() for t, _ in v]
+    assert min(log_times) == stats.message_start_time and max(log_times) == stats.message_end_time
+
+    with AnyReader([path]) as r:
+        counts = {c.topic: c.msgcount for c in r.connections}
+        types = {c.topic: c.msgtype for c in r.connections}
+        decoded = [r.deserialize(raw, c.msgtype) for c, _, raw in r.messages()]
+    assert counts == {t: len(v) for t, v in by_topic.items()} and len(decoded) == stats.message_count
+    assert types["/observation"] == types["/joint_states"] == "sensor_msgs/msg/JointState"
+    assert types["/reward"] == "std_msgs/msg/Float32" and types["/episode/event"] == "std_msgs/msg/String"
+
+
+def test_replay_reproduces_recorded_chunks_and_another_seed_differs(bags, tmp_path):
+    from preflow_ros.cli import main
+
+    assert main(["replay", str(bags[1]), "--json", str(tmp_path / "same.json")]) == 0
+    same = json.loads((tmp_path / "same.json").read_text())["episodes"][0]["reproduce"]
+    assert same["exact"] and same["decisions"] == 12 and same["seed"] == 4
+    assert same["checkpoint"]["matches_recording"]
+    assert all(s["chunk_max_abs_diff"] == 0.0 and s["proposals_max_abs_diff"] == 0.0 for s in same["steps"])
+    assert all(s["selected"] == s["recorded_selected"] for s in same["steps"])
+
+    assert main(["replay", str(bags[1]), "--seed", "99", "--json", str(tmp_path / "other.json")]) == 0
+    other = json.loads((tmp_path / "other.json").read_text())["episodes"][0]["reproduce"]
+    assert not other["exact"] and other["max_abs_diff"] > 0 and other["first_divergence"] == 0
+
+
+def test_rrd_export_passes_rerun_verify(bags, tmp_path):
+    from preflow_ros.cli import main
+
+    out = tmp_path / "episode.rrd"
+    assert main(["replay", str(bags[0]), "--no-check", "--rrd", str(out), "--json", str(tmp_path / "r.json")]) == 0
+    report = json.loads((tmp_path / "r.json").read_text())["episodes"][0]["rerun"]
+    assert report["resim_obs_max_abs_diff"] == 0.0 and report["decisions"] == 12  # lockstep motion rebuilt exactly
+    verify = subprocess.run(["rerun", "rrd", "verify", str(out)], capture_output=True, text=True, timeout=120)
+    assert verify.returncode == 0, verify.stderr
+    printed = subprocess.run(["rerun", "rrd", "print", str(out)], capture_output=True, text=True, timeout=120)
+    assert "Blueprint" in printed.stdout + printed.stderr  # the layout travels inside the file
+
+
+def test_sigkill_mid_episode_keeps_finished_bags_and_marks_open_one(tmp_path):
+    from mcap.reader import make_reader
+    from rosbags.highlevel import AnyReader
+
+    from preflow_ros.bag_reader import read_episode
+    from preflow_ros.bag_writer import recover_partial
+
+    proc = subprocess.Popen([sys.executable, str(HELPERS), "crash-writer", str(tmp_path)], stdout=subprocess.PIPE,
+                            text=True, cwd=ROOT)
+    try:
+        assert proc.stdout.readline().strip() == "WRITING"
+        time.sleep(0.3)
+    finally:
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=30)
+    assert proc.returncode == -signal.SIGKILL
+    done, partial = tmp_path / "episode_0000.mcap", tmp_path / "episode_0001.mcap.partial"
+    assert done.exists() and partial.exists() and not (tmp_path / "episode_0001.mcap").exists()
+    with AnyReader([done]) as r:
+        assert r.message_count == 20 * 2 + 2
+    finished = read_episode(done)
+    assert finished.complete and finished.outcome["success"] is True
+
+    crashed = read_episode(partial)  # readable up to its last flushed chunk, and says it is incomplete
+    assert not crashed.complete and crashed.outcome["complete"] is False and len(crashed.obs) > 200
+    assert crashed.episode["episode"] == 1
+
+    recovered = recover_partial(partial)
+    assert recovered.name == "episode_0001.incomplete.mcap"
+    with open(recovered, "rb") as f:
+        reader = make_reader(f)
+        assert reader.get_summary().statistics.message_count >= 2 * len(crashed.obs)
+    with AnyReader([recovered]) as r:
+        assert r.message_count >= 2 * len(crashed.obs)
+    again = read_episode(recovered)
+    assert not again.complete and again.outcome["complete"] is False and "recovered" in again.outcome["reason"]
+    np.testing.assert_array_equal(again.obs, crashed.obs)
+
+
+def test_bad_bags_give_one_clear_error(tmp_path):
+    (tmp_path / "junk.mcap").write_bytes(b"not an mcap file at all")
+    for target, expected in ((tmp_path / "missing.mcap", "bag not found"), (tmp_path / "junk.mcap", "not a readable")):
+        r = _cli("replay", str(target))
+        assert r.returncode == 2 and expected in r.stderr and "Traceback" not in r.stderr
+
+
+def test_republish_reaches_a_plain_rclpy_subscriber(bags, tmp_path):
+    from preflow_ros.bag_reader import read_raw
+    from preflow_ros.processes import DomainLease, localhost_env
+
+    raw = read_raw(bags[0])
+    topics = sorted({m.topic for m in raw.messages})
+    types = [next(m.type_name for m in raw.messages if m.topic == t) for t in topics]
+    with DomainLease() as lease:
+        env = localhost_env(lease.domain_id)
+        listener = subprocess.Popen([sys.executable, str(HELPERS), "listen", "--topics", *topics, "--types", *types,
+                                     "--count", str(len(raw.messages)), "--out", str(tmp_path / "got.json"),
+                                     "--timeout", "90"], stdout=subprocess.PIPE, text=True, env=env, cwd=ROOT)
+        try:
+            assert listener.stdout.readline().strip() == "READY"
+            play = _cli("replay", str(bags[0]), "--no-check", "--publish", "--rate", "4",
+                        "--wait-for-subscribers", "20", "--json", str(tmp_path / "play.json"), env=env)
+            assert play.returncode == 0, play.stderr
+            listener.wait(timeout=120)
+        finally:
+            listener.kill()
+    got = json.loads((tmp_path / "got.json").read_text())
+    for topic in topics:
+        sent = [m.data for m in raw.messages if m.topic == topic]
+        received = [base64.b64decode(g["data"]) for g in got if g["topic"] == topic]
+        assert received == sent, topic
+    report = json.loads((tmp_path / "play.json").read_text())["episodes"][0]["publish"]
+    recorded_s = (raw.messages[-1].log_time_ns - raw.messages[0].log_time_ns) / 1e9
+    assert report["wall_s"] == pytest.approx(recorded_s / 4, abs=0.5)  # recorded timing, at --rate 4
