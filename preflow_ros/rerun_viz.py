@@ -104,6 +104,7 @@ class RerunLogger:
         from trainer.envs import make_env, parse_env_name
         from preflow_ros.mujoco_scene import action_position_scale
 
+        os.environ.setdefault("MUJOCO_GL", "disable")  # geometry only: no GL context, no display needed
         env = make_env(task)
         self.set_scene(env.unwrapped.model, action_position_scale(env),
                        CUBE_DOMAINS.get(parse_env_name(task).domain, 0))

@@ -174,3 +174,60 @@ def test_republish_reaches_a_plain_rclpy_subscriber(bags, tmp_path):
     report = json.loads((tmp_path / "play.json").read_text())["episodes"][0]["publish"]
     recorded_s = (raw.messages[-1].log_time_ns - raw.messages[0].log_time_ns) / 1e9
     assert report["wall_s"] == pytest.approx(recorded_s / 4, abs=0.5)  # recorded timing, at --rate 4
+
+
+def _node_style_logging(viz, bag: Path) -> None:
+    """What policy_node does with a RerunLogger: events and one log_step per decision."""
+    from preflow_ros.bag_reader import read_episode
+    from trainer.policy import Policy
+
+    ep = read_episode(bag)
+    policy = Policy.load(None)
+    policy.reset(ep.policy_seed)
+    viz.log_event({"event": "start", "task": ep.env, "episode": 0, "seed": ep.policy_seed,
+                   "stamp_ns": int(ep.episode["stamp_ns"]), "dt_ns": 50_000_000})
+    viz._scene_thread.join(timeout=60)  # the scene is built in the background; wait so poses get drawn
+    for stamp, obs in zip(ep.chunk_stamp_ns, ep.decision_obs()):
+        viz.log_step(stamp_ns=int(stamp), obs=obs, decision=policy.decide(obs), latency_ms=2.5)
+    viz.log_event({"event": "end", "success": False, "return": -60.0})
+    viz.close()
+
+
+def test_node_logger_file_mode(bags, tmp_path):
+    from preflow_ros.rerun_viz import RerunLogger
+
+    out = tmp_path / "node.rrd"
+    _node_style_logging(RerunLogger("file", out), bags[0])
+    verify = subprocess.run(["rerun", "rrd", "verify", str(out)], capture_output=True, text=True, timeout=120)
+    assert verify.returncode == 0, verify.stderr
+    printed = subprocess.run(["rerun", "rrd", "print", "-v", str(out)], capture_output=True, text=True, timeout=120)
+    text = printed.stdout + printed.stderr
+    for entity in ("world/plan/proposals", "world/plan/refined", "policy/q_values", "metrics/latency", "world/scene"):
+        assert entity in text, entity
+    RerunLogger("off").log_step(stamp_ns=0, obs=None, decision=None)  # off: every call is a no-op
+
+
+def test_node_logger_live_mode_streams_to_a_localhost_viewer(bags, tmp_path):
+    import socket
+
+    from preflow_ros.rerun_viz import RerunLogger
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    out = tmp_path / "live.rrd"
+    server = subprocess.Popen(["rerun", "--bind", "127.0.0.1", "--port", str(port), "--save", str(out)],
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        time.sleep(2.0)
+        _node_style_logging(RerunLogger("live", url=f"rerun+http://127.0.0.1:{port}/proxy"), bags[0])
+        time.sleep(1.0)
+    finally:
+        server.send_signal(signal.SIGINT)
+        server.wait(timeout=30)
+    # The server was interrupted, so the stream has no footer; everything before it must load.
+    verify = subprocess.run(["rerun", "rrd", "verify", "--check-footers", "false", str(out)], capture_output=True,
+                            text=True, timeout=120)
+    assert verify.returncode == 0, verify.stderr
+    printed = subprocess.run(["rerun", "rrd", "print", "-v", str(out)], capture_output=True, text=True, timeout=120)
+    assert "world/plan/selected" in printed.stdout + printed.stderr
