@@ -14,7 +14,7 @@ import time
 
 import torch
 
-from trainer.agents.preflow import PReFlowAgent
+from trainer.agents import make_agent
 from trainer.config import AgentConfig
 from trainer.update import make_optimizer, update_step
 
@@ -27,7 +27,7 @@ def synthetic_batch(obs_dim: int, chunk_dim: int, batch: int) -> dict[str, torch
 
 def time_update(obs_dim: int, action_dim: int, cfg: AgentConfig, batch: int, warmup: int = 5,
                 calls: int = 30) -> dict:
-    agent = PReFlowAgent(obs_dim, action_dim, cfg)
+    agent = make_agent(obs_dim, action_dim, cfg)
     opt = make_optimizer(agent)
     data = synthetic_batch(obs_dim, action_dim * cfg.horizon, batch)
     for _ in range(warmup):

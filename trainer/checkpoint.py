@@ -21,7 +21,8 @@ import torch
 from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
-from trainer.agents.preflow import PReFlowAgent
+from trainer.agents import make_agent
+from trainer.agents.base import ActorCritic
 from trainer.config import agent_config_from_dict, to_dict
 
 SCHEMA_VERSION = 1
@@ -65,20 +66,19 @@ def _atomic_dir_write(target: Path, files: dict[str, Any]) -> None:
         shutil.rmtree(tmp, ignore_errors=True)
 
 
-def policy_config(agent: PReFlowAgent, env: str, step: int, dataset_id: str | None) -> dict[str, Any]:
+def policy_config(agent: ActorCritic, env: str, step: int, dataset_id: str | None) -> dict[str, Any]:
     cfg = agent.cfg
     return {
-        "format": FORMAT, "schema_version": SCHEMA_VERSION,
+        "format": FORMAT, "schema_version": SCHEMA_VERSION, "method": agent.method,
         "env": env, "obs_dim": agent.obs_dim, "action_dim": agent.action_dim, "horizon": cfg.horizon,
         "action_low": agent.action_low, "action_high": agent.action_high,
-        "num_proposals": cfg.num_proposals, "delta": float(agent.delta), "tau": float(agent.tau),
-        "auto_tau": cfg.auto_tau, "flow_steps": cfg.flow_steps, "hidden": list(cfg.hidden),
-        "refinement": cfg.refinement, "step": step, "dataset_id": dataset_id,
-        "agent": to_dict(cfg),
+        "num_proposals": cfg.num_proposals, "auto_tau": cfg.auto_tau, "flow_steps": cfg.flow_steps,
+        "hidden": list(cfg.hidden), "num_critics": cfg.num_critics, "step": step, "dataset_id": dataset_id,
+        **agent.summary(), "agent": to_dict(cfg),
     }
 
 
-def save_checkpoint(path: str | Path, agent: PReFlowAgent, env: str, step: int, dataset_id: str | None = None,
+def save_checkpoint(path: str | Path, agent: ActorCritic, env: str, step: int, dataset_id: str | None = None,
                     train_state: dict[str, Any] | None = None) -> Path:
     """Write a checkpoint directory atomically. `train_state` = {'tensors': {...}, 'meta': {...}}."""
     files: dict[str, Any] = {"model.safetensors": dict(agent.state_dict()),
@@ -116,13 +116,13 @@ def _load_tensors(file: Path) -> dict[str, torch.Tensor]:
         raise CheckpointError(f"{file} is corrupt or truncated ({e})") from e
 
 
-def load_checkpoint(path: str | Path, device: str = "cpu") -> tuple[PReFlowAgent, dict[str, Any]]:
+def load_checkpoint(path: str | Path, device: str = "cpu") -> tuple[ActorCritic, dict[str, Any]]:
     """Rebuild the agent from config.json and load weights, validating every tensor's shape."""
     path = Path(path)
     cfg = read_config(path)
     try:
         agent_cfg = agent_config_from_dict(cfg["agent"])
-        agent = PReFlowAgent(cfg["obs_dim"], cfg["action_dim"], agent_cfg, cfg["action_low"], cfg["action_high"])
+        agent = make_agent(cfg["obs_dim"], cfg["action_dim"], agent_cfg, cfg["action_low"], cfg["action_high"])
     except (KeyError, TypeError, ValueError) as e:
         raise CheckpointError(f"{path}/config.json does not describe a valid agent: {e}") from e
     tensors = _load_tensors(path / "model.safetensors")
@@ -134,7 +134,6 @@ def load_checkpoint(path: str | Path, device: str = "cpu") -> tuple[PReFlowAgent
         raise CheckpointError(f"{path}: weights do not match config.json: missing={missing[:5]} "
                               f"unexpected={unexpected[:5]} shape mismatches={wrong[:5]}")
     agent.load_state_dict(tensors)
-    agent.set_delta(cfg["delta"])
     return agent.to(device).eval(), cfg
 
 

@@ -13,6 +13,7 @@ import yaml
 
 CONFIG_DIR = Path(__file__).parent / "configs"
 REFINEMENTS = ("flow", "gaussian", "none")
+METHOD_NAMES = ("preflow", "qam", "editor")
 SELECTIONS = ("argmax", "softmax", "uniform")
 
 
@@ -20,6 +21,7 @@ SELECTIONS = ("argmax", "softmax", "uniform")
 class AgentConfig:
     """PReFlow hyperparameters (paper App. hparams, Table tab:app-domain; QAM notes §8)."""
 
+    method: str = "preflow"        # preflow | qam (edit_scale > 0: QAM-E) | editor (FEdit/EXPO); see agents/
     hidden: tuple[int, ...] = (512, 512, 512, 512)  # every MLP's hidden layers (critic, both flows)
     num_critics: int = 10          # critic ensemble size M
     flow_steps: int = 10           # Euler steps of both the behavior and the refinement flow
@@ -34,6 +36,8 @@ class AgentConfig:
     dispersion_target: float = 2.0  # c
     num_proposals: int = 1         # K behavior proposals at action time
     selection: str = "argmax"      # argmax | softmax (w ~ exp(tau Q)) | uniform
+    qam_inv_temp: float = 1.0      # QAM's inverse temperature (notes §8: 1 on cube-double and scene)
+    edit_scale: float = 0.0        # Gaussian editor scale (QAM-E, FEdit); 0 = no editor
     lr: float = 3e-4
     target_ema: float = 0.005      # Polyak rate of the target critic
     grad_clip: float = 1.0         # global grad-norm clip over all modules (QAM); 0 disables
@@ -41,6 +45,10 @@ class AgentConfig:
 
     def __post_init__(self):
         self.hidden = tuple(int(h) for h in self.hidden)
+        if self.method not in METHOD_NAMES:
+            raise ValueError(f"method must be one of {METHOD_NAMES}, got {self.method!r}")
+        if self.method == "editor" and self.edit_scale <= 0:
+            raise ValueError(f"the editor method needs edit_scale > 0, got {self.edit_scale}")
         if self.refinement not in REFINEMENTS:
             raise ValueError(f"refinement must be one of {REFINEMENTS}, got {self.refinement!r}")
         if self.selection not in SELECTIONS:
@@ -64,7 +72,10 @@ class TrainConfig:
     out: str = "runs/preflow"         # run directory: metrics.csv, tensorboard/, checkpoints/
     seed: int = 0
     steps: int = 1_000_000            # offline gradient steps
-    online_steps: int = 0             # online env steps after the offline phase
+    online_steps: int = 0             # online env steps after the offline phase (QAM: 500K)
+    online_warmup: int = 5_000        # env steps before online updates start (QAM's start_training)
+    utd: int = 1                      # gradient updates per online env step
+    online_delta: float | None = None  # refinement scale for the online phase (paper's delta_online)
     batch_size: int = 256
     eval_interval: int = 50_000
     eval_episodes: int = 50
@@ -101,6 +112,8 @@ def apply_overrides(cfg: TrainConfig, overrides: dict[str, Any]) -> TrainConfig:
             agent_updates[name] = _cast(value, like) if isinstance(value, str) else value
         elif section == "" and name in top and name != "agent":
             like = getattr(cfg, name)
+            if name == "online_delta" and isinstance(value, str):
+                like = 0.0
             top_updates[name] = _cast(value, like) if isinstance(value, str) and like is not None else value
         else:
             raise ValueError(f"unknown config key {key!r}; valid: {sorted(top - {'agent'})} and "

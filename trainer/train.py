@@ -1,17 +1,19 @@
-"""Offline training with periodic evaluation, checkpoints and `--resume`.
+"""Offline training, then optional online fine-tuning, with periodic evaluation, checkpoints, `--resume`.
 
     preflow train --env cube-single-play-singletask-task1-v0 --dataset-path data/cube-single-play-v0.npz \
-        --steps 20000 --out runs/cs1
+        --steps 20000 --out runs/cs1                      # offline
+    preflow train ... --steps 20000 --online-steps 10000   # offline, then online (QAM protocol, notes §6)
 
-Writes into the run directory: `config.yaml` (resolved), `metrics.csv` (training losses), `eval.csv`
-(success rate with 95% CI), `tensorboard/`, `checkpoint/` (the latest, atomic, with optimizer and
-RNG state so a killed run continues with `--resume`), and `summary.json`.
+The run directory holds `config.yaml` (resolved), `metrics.csv` (losses), `eval.csv` (success with
+95% CI), `tensorboard/`, `checkpoint/` (the latest, atomic, with optimizer, RNG state and the
+online part of the replay buffer, so a killed run continues with `--resume`) and `summary.json`.
 """
 from __future__ import annotations
 
 import csv
 import json
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -19,11 +21,13 @@ import torch
 import yaml
 from tqdm import tqdm
 
-from trainer.agents.preflow import PReFlowAgent
+from trainer.agents import make_agent
+from trainer.agents.base import ActorCritic
 from trainer.checkpoint import (load_checkpoint, load_train_state, optimizer_from_tensors, optimizer_to_tensors,
                                 save_checkpoint)
 from trainer.config import TrainConfig, to_dict
 from trainer.data.dataset import ChunkSampler, load_task_datasets
+from trainer.envs import make_env, parse_env_name
 from trainer.evaluation import evaluate
 from trainer.policy import Policy
 from trainer.update import make_optimizer, update_step
@@ -38,16 +42,13 @@ class CsvLog:
             with open(path) as f:
                 rows = [r for r in csv.DictReader(f) if int(float(r["step"])) <= keep_until]
             self.columns = list(rows[0].keys()) if rows else None
-            self._rewrite(rows)
+            with open(path, "w", newline="") as f:
+                if self.columns:
+                    w = csv.DictWriter(f, self.columns)
+                    w.writeheader()
+                    w.writerows(rows)
         elif path.exists():
             path.unlink()
-
-    def _rewrite(self, rows):
-        with open(self.path, "w", newline="") as f:
-            if self.columns:
-                w = csv.DictWriter(f, self.columns)
-                w.writeheader()
-                w.writerows(rows)
 
     def write(self, row: dict) -> None:
         new = self.columns is None
@@ -60,6 +61,63 @@ class CsvLog:
             w.writerow(row)
 
 
+@dataclass
+class Run:
+    """Everything one training run carries between steps (the loop itself holds no hidden state)."""
+
+    cfg: TrainConfig
+    agent: ActorCritic
+    optimizer: torch.optim.Optimizer
+    replay: ChunkSampler          # offline data, then offline + online transitions
+    val: ChunkSampler
+    offline_size: int
+    dataset_id: str
+    run_dir: Path
+    sample_gen: torch.Generator
+    step: int = 0                 # gradient steps taken
+    env_steps: int = 0            # online env steps taken
+    last_eval: dict = field(default_factory=dict)
+    metrics: CsvLog | None = None
+    evals: CsvLog | None = None
+    tb: object = None
+    eval_env: object = None
+
+    def log(self, info: dict, phase: str, extra: dict | None = None) -> dict:
+        row = {"step": self.step, "phase": phase, "env_steps": self.env_steps,
+               **{k: float(v) for k, v in info.items()},
+               "val/critic_loss": _val_critic_loss(self.agent, self.val, self.cfg.batch_size), **(extra or {})}
+        self.metrics.write(row)
+        if self.tb:
+            for k, v in row.items():
+                if isinstance(v, (int, float)):
+                    self.tb.add_scalar(k, v, self.step)
+        return row
+
+    def evaluate(self, phase: str) -> dict:
+        self.agent.eval()
+        result = evaluate(Policy(self.agent, {"env": self.cfg.env}), self.cfg.env, self.cfg.eval_episodes,
+                          seed=self.cfg.seed * 100_000 + 10_000, env=self.eval_env, progress=False)
+        self.agent.train()
+        lo, hi = result.success_ci95
+        self.last_eval = {"step": self.step, "phase": phase, "env_steps": self.env_steps,
+                          "success": result.success_rate, "ci_low": lo, "ci_high": hi,
+                          "mean_length": result.mean_episode_length, "mean_return": result.mean_return}
+        self.evals.write(self.last_eval)
+        if self.tb:
+            self.tb.add_scalar("eval/success", result.success_rate, self.step)
+        return self.last_eval
+
+    def save(self, phase: str) -> None:
+        tensors, meta = optimizer_to_tensors(self.optimizer)
+        tensors["rng.torch"] = torch.get_rng_state()
+        tensors["rng.sampler"] = self.sample_gen.get_state()
+        for k, v in self.replay.rows(self.offline_size).items():  # the online part of the replay buffer
+            tensors[f"replay.{k}"] = v
+        meta.update(step=self.step, env_steps=self.env_steps, phase=phase)
+        save_checkpoint(self.run_dir / "checkpoint", self.agent, self.cfg.env, self.step, self.dataset_id,
+                        {"tensors": tensors, "meta": meta})
+
+
 def _tensorboard(run_dir: Path):
     try:
         from torch.utils.tensorboard import SummaryWriter
@@ -68,40 +126,23 @@ def _tensorboard(run_dir: Path):
     return SummaryWriter(str(run_dir / "tensorboard"))
 
 
-def _train_state(optimizer, step: int, sample_gen: torch.Generator) -> dict:
-    tensors, meta = optimizer_to_tensors(optimizer)
-    tensors["rng.torch"] = torch.get_rng_state()
-    tensors["rng.sampler"] = sample_gen.get_state()
-    return {"tensors": tensors, "meta": {**meta, "step": step}}
-
-
-def _restore(run_dir: Path, agent, optimizer, sample_gen) -> int:
-    ckpt = run_dir / "checkpoint"
+def _restore(run: Run) -> None:
+    ckpt = run.run_dir / "checkpoint"
     state = load_train_state(ckpt)
     if state is None:
         raise FileNotFoundError(f"--resume: no resumable checkpoint in {ckpt}")
     loaded, _ = load_checkpoint(ckpt)
-    agent.load_state_dict(loaded.state_dict())
-    optimizer_from_tensors(optimizer, state["tensors"], state["meta"])
+    run.agent.load_state_dict(loaded.state_dict())
+    optimizer_from_tensors(run.optimizer, state["tensors"], state["meta"])
     torch.set_rng_state(state["tensors"]["rng.torch"])
-    sample_gen.set_state(state["tensors"]["rng.sampler"])
-    return int(state["meta"]["step"])
+    run.sample_gen.set_state(state["tensors"]["rng.sampler"])
+    online = {k.removeprefix("replay."): v for k, v in state["tensors"].items() if k.startswith("replay.")}
+    if online and len(online["observations"]):
+        run.replay.extend(online)
+    run.step, run.env_steps = int(state["meta"]["step"]), int(state["meta"].get("env_steps", 0))
 
 
-def run_evaluation(agent, cfg: TrainConfig, step: int, eval_env) -> dict:
-    agent.eval()
-    policy = Policy(agent, {"env": cfg.env})
-    result = evaluate(policy, cfg.env, cfg.eval_episodes, seed=cfg.seed * 100_000 + 10_000, env=eval_env,
-                      progress=False)
-    agent.train()
-    lo, hi = result.success_ci95
-    return {"step": step, "success": result.success_rate, "ci_low": lo, "ci_high": hi,
-            "mean_length": result.mean_episode_length, "mean_return": result.mean_return}
-
-
-def train(cfg: TrainConfig, resume: bool = False, progress: bool = True) -> dict:
-    from trainer.envs import make_env
-
+def _setup(cfg: TrainConfig, resume: bool) -> Run:
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     run_dir = Path(cfg.out)
@@ -110,54 +151,100 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True) -> dict
     np.random.seed(cfg.seed)
     train_data, val_data = load_task_datasets(cfg.env, cfg.dataset_path, cfg.dataset_dir)
     a = cfg.agent
-    sampler = ChunkSampler.from_arrays(train_data, a.horizon, a.discount)
-    val_sampler = ChunkSampler.from_arrays(val_data, a.horizon, a.discount)
-    obs_dim, action_dim = train_data["observations"].shape[1], train_data["actions"].shape[1]
-    agent = PReFlowAgent(obs_dim, action_dim, a)
-    optimizer = make_optimizer(agent)
-    sample_gen = torch.Generator().manual_seed(cfg.seed)
-    start = _restore(run_dir, agent, optimizer, sample_gen) if resume else 0
+    replay = ChunkSampler.from_arrays(train_data, a.horizon, a.discount, extra_capacity=cfg.online_steps)
+    agent = make_agent(train_data["observations"].shape[1], train_data["actions"].shape[1], a)
+    dataset_id = f"{Path(cfg.dataset_path).name if cfg.dataset_path else 'ogbench'}:{replay.size}"
+    run = Run(cfg, agent, make_optimizer(agent), replay, ChunkSampler.from_arrays(val_data, a.horizon, a.discount),
+              replay.size, dataset_id, run_dir, torch.Generator().manual_seed(cfg.seed))
+    if resume:
+        _restore(run)
     (run_dir / "config.yaml").write_text(yaml.safe_dump(to_dict(cfg), sort_keys=False))
-    dataset_id = f"{Path(cfg.dataset_path).name if cfg.dataset_path else 'ogbench'}:{sampler.size}"
+    keep = run.step if resume else None
+    run.metrics, run.evals = CsvLog(run_dir / "metrics.csv", keep), CsvLog(run_dir / "eval.csv", keep)
+    run.tb = _tensorboard(run_dir)
+    run.eval_env = make_env(cfg.env) if cfg.eval_episodes > 0 else None
+    return run
 
-    metrics_log = CsvLog(run_dir / "metrics.csv", keep_until=start if resume else None)
-    eval_log = CsvLog(run_dir / "eval.csv", keep_until=start if resume else None)
-    tb = _tensorboard(run_dir)
-    eval_env = make_env(cfg.env) if cfg.eval_episodes > 0 else None
-    last_eval: dict = {}
-    t0, step = time.time(), start
-    bar = tqdm(range(start + 1, cfg.steps + 1), initial=start, total=cfg.steps, desc="train",
+
+def offline_phase(run: Run, progress: bool) -> None:
+    cfg = run.cfg
+    t0, start = time.time(), run.step
+    bar = tqdm(range(run.step + 1, cfg.steps + 1), initial=run.step, total=cfg.steps, desc="offline",
                disable=not progress, dynamic_ncols=True)
     for step in bar:
-        info = update_step(agent, optimizer, sampler.sample(cfg.batch_size, sample_gen))
+        run.step = step
+        info = update_step(run.agent, run.optimizer, run.replay.sample(cfg.batch_size, run.sample_gen))
         if step % cfg.log_interval == 0 or step == cfg.steps:
-            row = {"step": step, **{k: float(v) for k, v in info.items()},
-                   "val/critic_loss": _val_critic_loss(agent, val_sampler, cfg.batch_size),
-                   "time/steps_per_s": (step - start) / max(time.time() - t0, 1e-9)}
-            metrics_log.write(row)
-            if tb:
-                for k, v in row.items():
-                    tb.add_scalar(k, v, step)
+            row = run.log(info, "offline", {"time/steps_per_s": (step - start) / max(time.time() - t0, 1e-9)})
             bar.set_postfix(critic=f"{row['critic/loss']:.3f}", q=f"{row['critic/q_mean']:.1f}",
-                            succ=last_eval.get("success", float("nan")))
+                            succ=run.last_eval.get("success", float("nan")))
         if cfg.eval_episodes > 0 and (step % cfg.eval_interval == 0 or step == cfg.steps):
-            last_eval = run_evaluation(agent, cfg, step, eval_env)
-            eval_log.write(last_eval)
-            if tb:
-                tb.add_scalar("eval/success", last_eval["success"], step)
+            run.evaluate("offline")
         if step % cfg.save_interval == 0 or step == cfg.steps:
-            save_checkpoint(run_dir / "checkpoint", agent, cfg.env, step, dataset_id,
-                            _train_state(optimizer, step, sample_gen))
-    if tb:
-        tb.close()
-    summary = {"env": cfg.env, "steps": step, "run_dir": str(run_dir), "checkpoint": str(run_dir / "checkpoint"),
-               "wall_time_s": time.time() - t0, "final_eval": last_eval}
-    (run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
+            run.save("offline")
+
+
+def online_phase(run: Run, progress: bool) -> None:
+    """QAM's online loop: one env step per iteration, chunks open-loop, UTD updates after the warm-up,
+    online transitions appended to the offline data and sampled uniformly from the union."""
+    cfg = run.cfg
+    if cfg.online_delta is not None:
+        run.agent.set_delta(cfg.online_delta)  # the paper's delta_online (App. hparams, `ag`)
+    env, sparse = make_env(cfg.env), parse_env_name(cfg.env).sparse
+    policy = Policy(run.agent, {"env": cfg.env})
+    obs, _ = env.reset(seed=cfg.seed * 100_000 + run.env_steps)  # a resumed run starts a fresh episode
+    policy.reset(cfg.seed * 100_000 + run.env_steps)
+    queue: list[np.ndarray] = []
+    t0, start = time.time(), run.env_steps
+    bar = tqdm(range(run.env_steps + 1, cfg.online_steps + 1), initial=run.env_steps, total=cfg.online_steps,
+               desc="online", unit="env step", disable=not progress, dynamic_ncols=True)
+    info: dict = {}
+    for env_step in bar:
+        run.env_steps = env_step
+        if not queue:
+            queue = list(policy.decide(obs).chunk)
+        action = queue.pop(0)
+        next_obs, reward, terminated, truncated, _ = env.step(action)
+        reward = -float(reward != 0) if sparse else float(reward)
+        run.replay.add({"observations": obs, "actions": action, "rewards": reward, "masks": 1.0 - terminated,
+                        "terminals": float(terminated or truncated), "next_observations": next_obs})
+        obs = next_obs
+        if terminated or truncated:
+            obs, _ = env.reset()
+            queue = []
+        if env_step > cfg.online_warmup:
+            for _ in range(cfg.utd):
+                run.step += 1
+                info = update_step(run.agent, run.optimizer, run.replay.sample(cfg.batch_size, run.sample_gen))
+        if info and (env_step % cfg.log_interval == 0 or env_step == cfg.online_steps):
+            rate = (env_step - start) / max(time.time() - t0, 1e-9)
+            run.log(info, "online", {"time/env_steps_per_s": rate})
+            bar.set_postfix(env_steps_s=f"{rate:.0f}", succ=run.last_eval.get("success", float("nan")))
+        if cfg.eval_episodes > 0 and (env_step % cfg.eval_interval == 0 or env_step == cfg.online_steps):
+            run.evaluate("online")
+        if env_step % cfg.save_interval == 0 or env_step == cfg.online_steps:
+            run.save("online")
+
+
+def train(cfg: TrainConfig, resume: bool = False, progress: bool = True) -> dict:
+    run = _setup(cfg, resume)
+    t0 = time.time()
+    if run.env_steps == 0 and run.step < cfg.steps:
+        offline_phase(run, progress)
+    offline_eval = dict(run.last_eval)
+    if cfg.online_steps > run.env_steps:
+        online_phase(run, progress)
+    if run.tb:
+        run.tb.close()
+    summary = {"env": cfg.env, "method": cfg.agent.method, "steps": run.step, "env_steps": run.env_steps,
+               "run_dir": str(run.run_dir), "checkpoint": str(run.run_dir / "checkpoint"),
+               "wall_time_s": time.time() - t0, "offline_eval": offline_eval, "final_eval": run.last_eval}
+    (run.run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
     return summary
 
 
 @torch.no_grad()
-def _val_critic_loss(agent: PReFlowAgent, val_sampler: ChunkSampler, batch_size: int) -> float:
+def _val_critic_loss(agent: ActorCritic, val_sampler: ChunkSampler, batch_size: int) -> float:
     """The training critic loss on a held-out batch (FQL's trick: same loss function, val data)."""
     loss, _ = agent.critic_loss(val_sampler.sample(batch_size))
     return float(loss)

@@ -3,14 +3,14 @@ from __future__ import annotations
 
 import torch
 
-from trainer.agents.preflow import PReFlowAgent
+from trainer.agents.base import ActorCritic
 
 
 class NonFiniteBatchError(ValueError):
     """A training batch held NaN or inf: the dataset or replay buffer is corrupt."""
 
 
-def make_optimizer(agent: PReFlowAgent) -> torch.optim.Optimizer:
+def make_optimizer(agent: ActorCritic) -> torch.optim.Optimizer:
     """One Adam over every module, as QAM (notes §1)."""
     params = [p for group in agent.module_groups().values() for p in group]
     return torch.optim.Adam(params, lr=agent.cfg.lr)
@@ -24,7 +24,7 @@ def check_finite(batch: dict[str, torch.Tensor]) -> None:
                                       "check the dataset file or the replay buffer")
 
 
-def _clip(agent: PReFlowAgent) -> dict[str, torch.Tensor]:
+def _clip(agent: ActorCritic) -> dict[str, torch.Tensor]:
     cfg = agent.cfg
     groups = agent.module_groups()
     if cfg.clip_per_module:
@@ -34,7 +34,7 @@ def _clip(agent: PReFlowAgent) -> dict[str, torch.Tensor]:
     return {"grad/norm": torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip or float("inf"))}
 
 
-def update_step(agent: PReFlowAgent, optimizer: torch.optim.Optimizer,
+def update_step(agent: ActorCritic, optimizer: torch.optim.Optimizer,
                 batch: dict[str, torch.Tensor], validate: bool = True) -> dict[str, torch.Tensor]:
     """One gradient step. Returns detached metric tensors (convert with float() only when logging)."""
     if validate:

@@ -10,7 +10,7 @@ eval_interval: 5000
 eval_episodes: 20
 log_interval: 500
 save_interval: 2500
-threads: 2
+threads: 1  # one thread: with other work on the 2 cores, 2 OpenMP threads stall at every barrier
 seed: 0
 agent:
   hidden: [256, 256, 256]

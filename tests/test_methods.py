@@ -1,0 +1,71 @@
+"""Baselines and online fine-tuning: QAM's lean adjoint vs brute force, every --method end to end,
+the online loop with a resume."""
+import json
+
+import pytest
+import torch
+
+from conftest import tiny_config
+from trainer.agents import METHODS
+from trainer.agents.qam import qam_adjoint_targets
+from trainer.checkpoint import load_checkpoint, load_train_state
+from trainer.networks import MLP
+from trainer.train import train
+
+F64 = torch.float64
+
+
+def test_lean_adjoint_matches_brute_force_jacobian_products():
+    """lambda_i from QAM's VJP recursion == (prod_{j>=i} (I + h J_j))^T lambda_T with full autograd
+    Jacobians of the reference drift 2 f(x, t+h) - x/(t+h) at the stored SDE states."""
+    torch.manual_seed(0)
+    D, T, B, tau = 3, 6, 2, 0.7
+    net = MLP(D + 1, (16,), D).double()
+    base = lambda x, t: net(torch.cat([x, t.expand(x.shape[0], 1).to(x)], -1))  # noqa: E731
+    fast = lambda x, t: 0.5 * base(x, t)  # noqa: E731
+    w = torch.randn(D, dtype=F64)
+    grad_fn = lambda x: torch.stack([w * torch.cos(xi @ w) for xi in x])  # grad of Q(x) = sin(w . x)  # noqa: E731
+    xs, ts, adjs = qam_adjoint_targets(fast, base, torch.randn(B, D, dtype=F64), T, grad_fn, tau)
+    h = 1.0 / T
+    # reconstruct x_T from the last deterministic step, as the rollout does
+    x_T = xs[-1] + h * base(xs[-1], torch.full((1, 1), (T - 1) * h, dtype=F64))
+    for b in range(B):
+        lam = -tau * grad_fn(x_T[b:b + 1])[0]
+        for i in reversed(range(T)):
+            t = torch.tensor([[i * h + h]], dtype=F64)
+            drift = lambda x: 2 * base(x[None], t)[0] - x / t[0, 0]  # noqa: E731
+            J = torch.autograd.functional.jacobian(drift, xs[i, b])
+            lam = lam + h * J.T @ lam
+            assert torch.allclose(adjs[i, b], lam, atol=1e-10), (i, b)
+
+
+@pytest.mark.parametrize("method", sorted(METHODS))
+def test_every_method_trains_checkpoints_and_evaluates(tiny_dataset, tmp_path, method):
+    overrides = {k: v for k, v in METHODS[method].items()}
+    summary = train(tiny_config(tiny_dataset, tmp_path, steps=6, eval_interval=6, log_interval=3,
+                                save_interval=6, **overrides), progress=False)
+    assert summary["final_eval"]["step"] == 6
+    agent, cfg = load_checkpoint(tmp_path / "checkpoint")
+    assert cfg["method"] == overrides["agent.method"]
+    d = agent.act(torch.zeros(3, 28), num_proposals=2)
+    assert d.action.shape == (3, 25) and d.action.abs().max() <= 1
+
+
+def test_online_finetuning_with_resume(tiny_dataset, tmp_path):
+    """Offline 10 steps, online 120 env steps with updates after 40, killed at 60 and resumed."""
+    common = dict(steps=10, eval_interval=60, log_interval=20, save_interval=60, online_warmup=40,
+                  eval_episodes=1)
+    train(tiny_config(tiny_dataset, tmp_path, online_steps=60, **common), progress=False)
+    state = load_train_state(tmp_path / "checkpoint")
+    assert state["meta"]["env_steps"] == 60 and state["meta"]["phase"] == "online"
+    assert state["meta"]["step"] == 10 + 20                           # UTD 1 after the warm-up
+    assert state["tensors"]["replay.observations"].shape == (60, 28)  # the online part is saved
+    summary = train(tiny_config(tiny_dataset, tmp_path, online_steps=120, **common), resume=True, progress=False)
+    assert summary["env_steps"] == 120 and summary["steps"] == 10 + 80
+    state = load_train_state(tmp_path / "checkpoint")
+    assert state["tensors"]["replay.observations"].shape == (120, 28)
+    masks, terminals = state["tensors"]["replay.masks"], state["tensors"]["replay.terminals"]
+    assert set(masks.unique().tolist()) <= {0.0, 1.0} and terminals.sum() >= 0
+    evals = (tmp_path / "eval.csv").read_text()
+    assert "online" in evals and "offline" in evals
+    assert json.loads((tmp_path / "summary.json").read_text())["method"] == "preflow"
