@@ -1,0 +1,138 @@
+"""Regenerate OGBench manipulation "play" datasets with the ogbench package's scripted oracles.
+
+    preflow data generate --domain cube-single --episodes 200 --out data/
+
+Follows the semantics of OGBench's official `generate_manipspace.py` (see notes/ogbench-data.md):
+PlanOracles with noise 0.1 and smoothing 0.5, no random actions, subtask chaining via
+`set_new_target(p_stack)`, the scene health check, 1001-step episodes, and a `-val` file with
+episodes//10 more episodes. Unlike the official script, runs are seeded and reproducible.
+Files are written in OGBench's npz format, atomically (temp file, fsync, rename).
+"""
+from __future__ import annotations
+
+import os
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from trainer.envs import GENERATABLE, UnknownEnvError
+
+EPISODE_STEPS = 1001
+
+
+def _p_stack(domain: str, rng: np.random.RandomState) -> float:
+    if domain == "cube-single":
+        return 0.0
+    if domain == "cube-double":
+        return rng.uniform(0.0, 0.25)
+    if domain == "cube-triple":
+        return rng.uniform(0.05, 0.35)
+    if domain == "cube-quadruple":
+        return rng.uniform(0.1, 0.5)
+    return 0.5
+
+
+def _make_oracles(domain: str, env, noise: float, smoothing: float) -> dict:
+    from ogbench.manipspace.oracles.plan.button_plan import ButtonPlanOracle
+    from ogbench.manipspace.oracles.plan.cube_plan import CubePlanOracle
+    from ogbench.manipspace.oracles.plan.drawer_plan import DrawerPlanOracle
+    from ogbench.manipspace.oracles.plan.window_plan import WindowPlanOracle
+
+    kw = dict(env=env, noise=noise, noise_smoothing=smoothing)
+    if domain.startswith("cube"):
+        return {"cube": CubePlanOracle(**kw)}
+    if domain == "scene":
+        return {"cube": CubePlanOracle(**kw), "button": ButtonPlanOracle(**kw),
+                "drawer": DrawerPlanOracle(**kw), "window": WindowPlanOracle(**kw)}
+    return {"button": ButtonPlanOracle(gripper_always_closed=True, **kw)}  # puzzle
+
+
+def _scene_is_healthy(qpos: np.ndarray) -> bool:
+    """The official health check: the block must stay visible unless it is in the drawer."""
+    block = qpos[:, 14:17]
+    too_right = (block[:, 1] >= 0.29).any()
+    too_left = ((block[:, 1] <= -0.3) & ((block[:, 2] < 0.06) | (block[:, 2] > 0.08))).any()
+    return not (too_right or too_left)
+
+
+def _collect_episode(env, oracles, domain, rng, episode_steps) -> dict[str, list]:
+    ob, info = env.reset()
+    p_stack = _p_stack(domain, rng)
+    agent = oracles[info["privileged/target_task"]]
+    agent.reset(ob, info)
+    has_buttons = hasattr(env.unwrapped, "_cur_button_states")
+    ep = defaultdict(list)
+    for _ in range(episode_steps):
+        action = np.clip(np.asarray(agent.select_action(ob, info)), -1, 1)
+        next_ob, _, terminated, truncated, info = env.step(action)
+        if agent.done:  # chain the next subtask within the same episode
+            agent_ob, agent_info = env.unwrapped.set_new_target(p_stack=p_stack)
+            agent = oracles[agent_info["privileged/target_task"]]
+            agent.reset(agent_ob, agent_info)
+        ep["observations"].append(ob)
+        ep["actions"].append(action)
+        ep["terminals"].append(terminated or truncated)
+        ep["qpos"].append(info["prev_qpos"])
+        ep["qvel"].append(info["prev_qvel"])
+        if has_buttons:
+            ep["button_states"].append(info["prev_button_states"])
+        ob = next_ob
+        if terminated or truncated:
+            break
+    return ep
+
+
+def _to_arrays(rows: dict[str, list]) -> dict[str, np.ndarray]:
+    dtypes = {"terminals": bool, "button_states": np.int64}
+    return {k: np.asarray(v, dtype=dtypes.get(k, np.float32)) for k, v in rows.items()}
+
+
+def save_npz_atomic(path: Path, arrays: dict[str, np.ndarray]) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "wb") as f:
+        np.savez_compressed(f, **arrays)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def generate_play_dataset(domain: str, num_episodes: int, out_dir: str | Path, seed: int = 0,
+                          noise: float = 0.1, noise_smoothing: float = 0.5,
+                          episode_steps: int = EPISODE_STEPS, progress: bool = True) -> tuple[Path, Path]:
+    """Generate ``<out_dir>/<domain>-play-v0.npz`` (num_episodes) and its ``-val.npz`` (num_episodes//10).
+
+    Returns the two paths. The output loads with ``ogbench.make_env_and_datasets(..., dataset_path=)``.
+    """
+    if domain not in GENERATABLE:
+        raise UnknownEnvError(f"cannot generate data for {domain!r}; generatable domains: {list(GENERATABLE)}")
+    if num_episodes < 1:
+        raise ValueError(f"num_episodes must be >= 1, got {num_episodes}")
+    import gymnasium
+    import ogbench.manipspace  # noqa: F401  (registers the envs)
+
+    # The oracles draw from numpy's global RNG; the env from its own seeded generator.
+    np.random.seed(seed)
+    rng = np.random.RandomState(seed + 1)
+    env = gymnasium.make(f"{domain}-v0", terminate_at_goal=False, mode="data_collection",
+                         max_episode_steps=episode_steps)
+    env.reset(seed=seed)
+    oracles = _make_oracles(domain, env, noise, noise_smoothing)
+    num_val = max(1, num_episodes // 10)
+    splits: list[dict[str, list]] = [defaultdict(list), defaultdict(list)]
+    for ep_idx in tqdm(range(num_episodes + num_val), desc=f"generate {domain}", disable=not progress):
+        while True:
+            ep = _collect_episode(env, oracles, domain, rng, episode_steps)
+            if domain != "scene" or _scene_is_healthy(np.asarray(ep["qpos"])):
+                break
+        split = splits[0] if ep_idx < num_episodes else splits[1]
+        for k, v in ep.items():
+            split[k].extend(v)
+    env.close()
+    train_path = Path(out_dir) / f"{domain}-play-v0.npz"
+    val_path = Path(out_dir) / f"{domain}-play-v0-val.npz"
+    save_npz_atomic(val_path, _to_arrays(splits[1]))
+    save_npz_atomic(train_path, _to_arrays(splits[0]))
+    return train_path, val_path
