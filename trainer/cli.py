@@ -61,8 +61,10 @@ def cmd_train(args, extra: list[str]) -> dict:
     from trainer.config import build_config
     from trainer.train import train
 
-    overrides = _parse_overrides(extra)
-    for key in ("dataset_path", "dataset_dir", "out", "steps", "seed"):
+    from trainer.agents import METHODS
+
+    overrides = {**METHODS[args.method], **_parse_overrides(extra)} if args.method else _parse_overrides(extra)
+    for key in ("dataset_path", "dataset_dir", "out", "steps", "seed", "online_steps"):
         if getattr(args, key) is not None:
             overrides[key] = str(getattr(args, key))
     cfg = build_config(args.env, args.config, overrides)
@@ -101,11 +103,15 @@ def build_parser() -> argparse.ArgumentParser:
                        epilog="Any config field can be overridden: --agent.delta 0.2 --eval_interval 5000.")
     t.add_argument("--env", default=None, help="OGBench single-task env (default cube-single task1)")
     t.add_argument("--config", default=None, help="YAML config file (domain YAML is applied first)")
+    t.add_argument("--method", default=None, choices=["preflow", "preflow-gaussian", "preflow-none", "qam", "qam-e",
+                                                        "editor"], help="method or ablation (default preflow)")
     t.add_argument("--dataset-path", default=None, help="train .npz (its -val.npz must sit beside it)")
     t.add_argument("--dataset-dir", default=None, help="directory with <dataset>.npz files")
     t.add_argument("--out", default=None, help="run directory (default runs/preflow)")
     t.add_argument("--steps", type=int, default=None, help="offline gradient steps")
     t.add_argument("--seed", type=int, default=None)
+    t.add_argument("--online-steps", type=int, default=None,
+                   help="online env steps after the offline phase (with --resume: fine-tune a finished run)")
     t.add_argument("--resume", action="store_true", help="continue from <out>/checkpoint")
     t.add_argument("--no-progress", action="store_true")
     t.add_argument("--json", help="write the run summary here")
