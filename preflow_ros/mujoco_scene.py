@@ -134,10 +134,11 @@ class MujocoScene:
         import mujoco
 
         m, qpos = self.model, self.qpos0.copy()
-        hinges = [j for j in range(m.njnt) if m.jnt_type[j] == mujoco.mjtJoint.mjJNT_HINGE][:6]
+        # int(): mujoco 4's enums do not compare equal to the numpy ints in jnt_type.
+        hinges = [j for j in range(m.njnt) if int(m.jnt_type[j]) == int(mujoco.mjtJoint.mjJNT_HINGE)][:6]
         for k, j in enumerate(hinges):
             qpos[m.jnt_qposadr[j]] = obs[k]
-        frees = [j for j in range(m.njnt) if m.jnt_type[j] == mujoco.mjtJoint.mjJNT_FREE][:num_cubes]
+        frees = [j for j in range(m.njnt) if int(m.jnt_type[j]) == int(mujoco.mjtJoint.mjJNT_FREE)][:num_cubes]
         for i, j in enumerate(frees):
             base = CUBE_BLOCK_OFFSET + CUBE_BLOCK_STRIDE * i
             if base + 7 > len(obs):

@@ -231,3 +231,35 @@ def test_node_logger_live_mode_streams_to_a_localhost_viewer(bags, tmp_path):
     assert verify.returncode == 0, verify.stderr
     printed = subprocess.run(["rerun", "rrd", "print", "-v", str(out)], capture_output=True, text=True, timeout=120)
     assert "world/plan/selected" in printed.stdout + printed.stderr
+
+
+def test_recorder_node_records_a_republished_episode(bags, tmp_path):
+    """preflow replay --publish -> recorder_node (a real node process) -> the same messages in a new bag."""
+    from preflow_ros.bag_reader import read_episode, read_raw
+    from preflow_ros.processes import DomainLease, localhost_env
+
+    source = read_raw(bags[0])
+    topics = sorted({m.topic for m in source.messages} - {"/episode/meta"})
+    out = tmp_path / "recorded"
+    with DomainLease() as lease:
+        env = localhost_env(lease.domain_id)
+        node = subprocess.Popen([sys.executable, "-m", "preflow_ros.recorder_node", "--ros-args", "-p",
+                                 f"out_dir:={out}", "-p", "checkpoint:=embedded"], env=env, cwd=ROOT,
+                                stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        try:
+            play = _cli("replay", str(bags[0]), "--no-check", "--publish", "--rate", "4", "--topics", *topics,
+                        "--wait-for-subscribers", "30", env=env)
+            assert play.returncode == 0, play.stderr
+            deadline = time.monotonic() + 30
+            while not (out / "episode_0000.mcap").exists() and time.monotonic() < deadline:
+                time.sleep(0.2)
+        finally:
+            node.send_signal(signal.SIGINT)
+            log = node.communicate(timeout=60)[0]
+    assert (out / "episode_0000.mcap").exists(), log
+    recorded = read_raw(out / "episode_0000.mcap")
+    for topic in topics:
+        assert [m.data for m in recorded.messages if m.topic == topic] == \
+               [m.data for m in source.messages if m.topic == topic], topic
+    ep = read_episode(out / "episode_0000.mcap")
+    assert ep.complete and ep.run["checkpoint"]["embedded"] and ep.policy_seed == 3
