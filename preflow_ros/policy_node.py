@@ -48,10 +48,10 @@ class PolicyNode(Node):
         self.chunk_pub = self.create_publisher(JointTrajectory, tp.ACTION_CHUNK, qos[tp.ACTION_CHUNK])
         self.trace_pubs = {t: self.create_publisher(Float32MultiArray, t, qos[t])
                            for t in (tp.PROPOSALS, tp.Q_VALUES, tp.REFINEMENT)}
+        self.latency_pub = self.create_publisher(Float32, tp.LATENCY, qos[tp.LATENCY])
         self.diag_pub = self.create_publisher(DiagnosticArray, tp.DIAGNOSTICS, qos[tp.DIAGNOSTICS])
-        # The executor serves ready subscriptions in creation order; the bridge delivers (acked) an
-        # episode's steps before its end event and a start event before the first observation, so
-        # this order applies a start's seed before answering, and files each step in its episode.
+        # The executor serves ready subscriptions in creation order and the bridge delivers (acked)
+        # a start event before the episode's first observation: the seed is applied before answering.
         if self.recording is not None:
             for topic, kind in ((tp.JOINT_STATES, JointState), (tp.REWARD, Float32)):
                 self.create_subscription(kind, topic, lambda m, t=topic: self.record(t, m), qos[f"{topic}:record"])
@@ -128,12 +128,11 @@ class PolicyNode(Node):
             return
         latency_ns = time.perf_counter_ns() - received  # observation in -> chunk out, as the bridge sees it
         self.runtime.latency.add(latency_ns)
-        for topic, trace in answer.trace.items():
-            self.trace_pubs[topic].publish(trace)
-        self.record(tp.OBSERVATION, msg)
-        self.record(tp.ACTION_CHUNK, answer.chunk)
-        for topic, trace in answer.trace.items():
-            self.record(topic, trace)
+        trace = {**answer.trace, tp.LATENCY: Float32(data=latency_ns / 1e6)}
+        for topic, m in trace.items():
+            (self.latency_pub if topic == tp.LATENCY else self.trace_pubs[topic]).publish(m)
+        for topic, m in ((tp.OBSERVATION, msg), (tp.ACTION_CHUNK, answer.chunk), *trace.items()):
+            self.record(topic, m)
         if self.viz is not None:
             self.guard("rerun", lambda: self.viz.log_step(stamp_ns=answer.stamp_ns, obs=answer.obs,
                                                          decision=answer.decision, latency_ms=latency_ns / 1e6))

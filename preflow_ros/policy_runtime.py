@@ -71,6 +71,7 @@ class PolicyRuntime:
         self.last: Answer | None = None
         self.max_answered_ns = -1
         self.labels_warned = False
+        policy.decide(np.zeros(policy.obs_dim, dtype=np.float32))  # warm-up: the first torch call is slow
         policy.reset(seed)  # without episode events (a real robot) the node's seed parameter rules
 
     # ---- episodes ----

@@ -9,11 +9,12 @@ the executor. So the boundary between two episodes is decided by content, not ar
   the ending episode (the sim clock never repeats across episodes);
 - `reward` is unstamped but ordered: the ending episode takes rewards until it holds `length`.
 
-While an ended episode still waits for such stragglers, messages of the next episode are kept in
-memory; the old bag is finalised once complete (or `grace_ns` after its end), then the next one
-opens and receives them. Without any episode events (a real robot speaking only
-observation/action_chunk) one episode opens at the first observation and closes at shutdown.
-Log times are the node's receive clock, like `ros2 bag record`; messages keep their header stamps.
+While an ended episode still waits for such stragglers, whatever belongs to later episodes is
+held in memory; the old bag is finalised once complete (or `grace_ns` after its end), then the
+held messages are replayed in order into the next one. Without any episode events (a real robot
+speaking only observation/action_chunk) one episode opens at the first observation and closes at
+shutdown. Log times are the node's receive clock, like `ros2 bag record`; messages keep their
+header stamps.
 """
 from __future__ import annotations
 
@@ -22,8 +23,6 @@ from pathlib import Path
 
 from preflow_ros.conversions import stamp_to_ns
 
-STEP_TOPICS = ("joint_states", "reward")
-
 
 @dataclass
 class _Ending:
@@ -31,16 +30,19 @@ class _Ending:
     length: int
     outcome: dict
     deadline_ns: int
-    last_joint_ns: int = -1
+
+
+def _meta(event: dict) -> dict:
+    return {k: event.get(k) for k in ("episode", "seed", "task", "stamp_ns")}
 
 
 class EpisodeRecording:
     def __init__(self, recorder, task: str, grace_ns: int = 1_000_000_000):
         self.recorder, self.task, self.grace_ns = recorder, task, grace_ns
         self.ending: _Ending | None = None
-        self.next_meta: dict | None = None   # the start that arrived while the last episode was ending
-        self.pending: list = []               # (topic, msg, log_ns) past the ending episode, for the next
-        self.rewards = 0              # rewards written to the open episode
+        self.held: list = []          # (topic, msg, log_ns, event or None) for after the ending episode
+        self.rewards = 0              # rewards in the open episode
+        self.last_joint_ns = -1       # newest joint_states stamp in the open episode
         self.events_seen = False
         self.paths: list[Path] = []
         self.dropped = 0              # messages that arrived with no episode to put them in
@@ -49,83 +51,92 @@ class EpisodeRecording:
     def open(self) -> bool:
         return self.recorder.episode_open
 
-    # ---- events ----
+    # ---- input ----
     def on_event(self, event: dict, msg, now_ns: int) -> None:
         self.events_seen = True
-        kind = event["event"]
-        if kind == "start":
-            meta = {k: event.get(k) for k in ("episode", "seed", "task", "stamp_ns")}
-            if self.ending is not None:
-                self.next_meta = meta
-                self.pending.append(("episode/event", msg, now_ns))
-                self._finish_if_complete(now_ns)
-                return
+        if self.ending is not None and (event["event"] == "start" or self._holding):
+            self.held.append(("episode/event", msg, now_ns, event))
+            self._finish_if_complete(now_ns)
+            return
+        if event["event"] == "start":
             if self.open:  # its end event never came: keep what there is, marked incomplete
                 self.paths.append(self.recorder.close())
-            self._start(meta)
-        self.write("episode/event", msg, now_ns)
-        if kind == "end" and self.open and self.ending is None:
+            self._start(_meta(event))
+        self._put("episode/event", msg, now_ns)
+        if event["event"] == "end" and self.open:
             outcome = {k: event.get(k) for k in ("success", "return", "length", "reason")}
             self.ending = _Ending(int(event.get("stamp_ns", 0)), int(event.get("length", 0)), outcome,
                                   now_ns + self.grace_ns)
             self._finish_if_complete(now_ns)
 
-    # ---- messages ----
     def write(self, topic: str, msg, now_ns: int) -> None:
         if not self.open and not self.events_seen and topic == "observation":
             self._start({"episode": None, "seed": None, "task": self.task,
                          "source": "observations without episode events"})
         if self.ending is not None and not self._belongs_to_ending(topic, msg):
-            self.pending.append((topic, msg, now_ns))
+            self.held.append((topic, msg, now_ns, None))
             return
+        self._put(topic, msg, now_ns)
+        if self.ending is not None:
+            self._finish_if_complete(now_ns)
+
+    def poll(self, now_ns: int) -> None:
+        if self.ending is not None and now_ns >= self.ending.deadline_ns:
+            self._finalise()
+
+    def close(self) -> Path | None:
+        """Finish the ended episode; one still running is kept as `.incomplete.mcap` by the recorder."""
+        while self.ending is not None:
+            self._finalise()
+        return self.recorder.close()
+
+    # ---- routing ----
+    @property
+    def _holding(self) -> bool:
+        return any(event is not None and event["event"] == "start" for *_, event in self.held)
+
+    def _belongs_to_ending(self, topic: str, msg) -> bool:
+        if topic == "joint_states":
+            return stamp_to_ns(msg.header.stamp) <= self.ending.end_stamp_ns
+        if topic == "reward":
+            return self.rewards < self.ending.length
+        return not self._holding  # e.g. the `finished` event after the last episode
+
+    def _put(self, topic: str, msg, now_ns: int) -> None:
         if not self.open:
             self.dropped += 1
             return
         self.recorder.write(topic, msg, now_ns)
         if topic == "reward":
             self.rewards += 1
-        if self.ending is not None:
-            self._finish_if_complete(now_ns)
-
-    def _belongs_to_ending(self, topic: str, msg) -> bool:
-        if topic == "joint_states":
-            stamp = stamp_to_ns(msg.header.stamp)
-            if stamp <= self.ending.end_stamp_ns:
-                self.ending.last_joint_ns = max(self.ending.last_joint_ns, stamp)
-                return True
-            return False
-        if topic == "reward":
-            return self.rewards < self.ending.length
-        return self.next_meta is None  # e.g. the `finished` event after the last episode
+        elif topic == "joint_states":
+            self.last_joint_ns = max(self.last_joint_ns, stamp_to_ns(msg.header.stamp))
 
     # ---- lifecycle ----
-    def poll(self, now_ns: int) -> None:
-        if self.ending is not None and now_ns >= self.ending.deadline_ns:
-            self._finalise(now_ns)
-
     def _finish_if_complete(self, now_ns: int) -> None:
         e = self.ending
-        if self.rewards >= e.length and e.last_joint_ns >= e.end_stamp_ns and self.next_meta is not None:
-            self._finalise(now_ns)
+        if self._holding and self.rewards >= e.length and self.last_joint_ns >= e.end_stamp_ns:
+            self._finalise()
 
     def _start(self, meta: dict) -> None:
         self.recorder.start_episode(meta)
-        self.rewards = 0
+        self.rewards, self.last_joint_ns = 0, -1
 
-    def _finalise(self, now_ns: int) -> None:
+    def _finalise(self) -> None:
+        """Close the ending episode, then replay what was held, in arrival order."""
         ending, self.ending = self.ending, None
-        if ending is not None and self.open:
+        if self.open:
             self.paths.append(self.recorder.end_episode(ending.outcome))
-        meta, pending, self.next_meta, self.pending = self.next_meta, self.pending, None, []
-        if meta is None:
-            self.dropped += len(pending)  # after the last episode: nothing to file them under
+        held, self.held = self.held, []
+        first_start = next((i for i, (*_, ev) in enumerate(held) if ev is not None and ev["event"] == "start"), None)
+        if first_start is None:
+            self.dropped += len(held)  # after the last episode: nothing to file them under
             return
-        self._start(meta)
-        for topic, msg, log_ns in pending:
-            self.write(topic, msg, log_ns)
-
-    def close(self, now_ns: int = 0) -> Path | None:
-        """Finish the ended episode; one still running is kept as `.incomplete.mcap` by the recorder."""
-        if self.ending is not None:
-            self._finalise(now_ns)
-        return self.recorder.close()
+        self._start(_meta(held[first_start][3]))
+        for i, (topic, msg, log_ns, event) in enumerate(held):
+            if i == first_start:
+                self._put(topic, msg, log_ns)
+            elif event is not None:
+                self.on_event(event, msg, log_ns)
+            else:
+                self.write(topic, msg, log_ns)

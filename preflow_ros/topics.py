@@ -13,13 +13,16 @@ EPISODE_EVENT = "episode/event"
 PROPOSALS = "policy/proposals"
 Q_VALUES = "policy/q_values"
 REFINEMENT = "policy/refinement"
+# std_msgs/Float32, ms from observation received to chunk published (beyond DESIGN's table: the
+# node's own timing, recorded so replay and Rerun can show latency over time).
+LATENCY = "policy/latency"
 # Standard ROS health topic; both nodes publish their counters and latency here.
 DIAGNOSTICS = "diagnostics"
 RESET_SERVICE = "~/reset"
 
 # depth per topic; all RELIABLE. Observation depth 1: only the newest state matters.
 DEPTH = {OBSERVATION: 1, ACTION_CHUNK: 10, JOINT_STATES: 10, REWARD: 50, EPISODE_EVENT: 10,
-         PROPOSALS: 10, Q_VALUES: 10, REFINEMENT: 10, DIAGNOSTICS: 10}
+         PROPOSALS: 10, Q_VALUES: 10, REFINEMENT: 10, LATENCY: 10, DIAGNOSTICS: 10}
 # The event publisher keeps only the latest event for late joiners: a node that starts mid-run
 # must learn the current episode, not replay old starts (which would reseed it wrongly).
 EVENT_PUBLISHER_DEPTH = 1

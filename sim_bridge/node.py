@@ -71,6 +71,9 @@ class SimBridge(Node):
             stamp, actions = cv.chunk_from_msg(msg, self.runner.action_dim, self.p.max_chunk_points)
             self.gate.accept(stamp)
         except cv.MessageRejected as e:
+            if e.reason == "duplicate":  # the policy's answer to a re-sent observation: harmless
+                self.counts["duplicate_chunks"] += 1
+                return
             self.counts[f"rejected_{e.reason}"] += 1
             self.get_logger().warn(f"rejected action chunk: {e}", throttle_duration_sec=1.0)
             return
@@ -143,8 +146,6 @@ class SimBridge(Node):
     def end_episode(self, outcome, auto_continue: bool = True) -> None:
         self.gate.clear()
         self.counts["episodes"] += 1
-        for pub in (self.joints_pub, self.reward_pub):  # the episode's last steps reach a recorder before its end
-            pub.wait_for_all_acked(ACK_TIMEOUT)
         self.publish_event(outcome.as_event(self.runner.task, self.runner.stamp_ns))
         self.get_logger().info(f"episode {outcome.episode} ended: success={outcome.success} "
                                f"return={outcome.ret:.1f} length={outcome.length}")

@@ -263,3 +263,27 @@ def test_recorder_node_records_a_republished_episode(bags, tmp_path):
                [m.data for m in source.messages if m.topic == topic], topic
     ep = read_episode(out / "episode_0000.mcap")
     assert ep.complete and ep.run["checkpoint"]["embedded"] and ep.policy_seed == 3
+
+
+def test_committed_sample_bag():
+    """bags/sample reads with both readers, holds every documented topic, and replays exactly while
+    it was recorded with today's embedded policy."""
+    from rosbags.highlevel import AnyReader
+
+    from preflow_ros.bag_reader import read_episode
+    from preflow_ros.bag_writer import sha256_file
+    from preflow_ros.replay import reproduce
+    from trainer.policy import EMBEDDED_POLICY
+
+    sample = sorted((ROOT / "bags" / "sample").glob("episode_*.mcap"))
+    assert sample and sum(p.stat().st_size for p in sample) < 400_000
+    for path in sample:
+        ep = read_episode(path)
+        assert ep.complete and ep.obs.shape == (40, 28) and ep.proposals.shape == (40, 8, 5, 5)
+        assert {"/observation", "/action_chunk", "/reward", "/joint_states", "/episode/event"} | \
+            {f"/policy/{t}" for t in ("proposals", "q_values", "refinement")} <= set(ep.topics)
+        with AnyReader([path]) as r:
+            assert sum(1 for _ in r.messages()) == sum(i.count for i in ep.topics.values())
+    if ep.run["checkpoint"]["sha256"] != sha256_file(EMBEDDED_POLICY / "model.safetensors"):
+        pytest.skip("the embedded policy changed since the sample was recorded; regenerate bags/sample")
+    assert reproduce(read_episode(sample[0]))["exact"]

@@ -1,0 +1,174 @@
+"""Run the whole system: sim_bridge and policy_node as separate processes over real ROS 2 topics.
+
+    preflow demo                                  # 5 lockstep episodes of cube-single, embedded policy
+    preflow demo --episodes 20 --seed 100 --out /tmp/demo --checkpoint runs/preflow/checkpoint
+
+Both nodes run on a private ROS graph (a leased ROS_DOMAIN_ID, localhost-only DDS). Writes
+<out>/bags/episode_NNNN.mcap (one per episode), <out>/preflow.rrd (Rerun) and <out>/logs/;
+prints the success rate and the policy node's obs-in -> chunk-out latency p50/p99.
+"""
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+HELP = "run sim_bridge + policy_node over ROS 2 (lockstep episodes, bags + .rrd written)"
+STARTUP_TIMEOUT_S = 120.0
+
+
+class DemoError(ValueError):
+    """The demo could not complete (a node died or stalled); the message points at its log."""
+
+
+def add_arguments(p) -> None:
+    p.add_argument("--episodes", type=int, default=5, help="episodes to run (default 5)")
+    p.add_argument("--out", default="preflow_demo", help="output directory (default ./preflow_demo)")
+    p.add_argument("--seed", type=int, default=0, help="base seed: episode i uses seed + i (default 0)")
+    p.add_argument("--checkpoint", default=None, help="checkpoint directory (default: the embedded policy)")
+    p.add_argument("--env", default=None, help="env (default: the checkpoint's own task)")
+    p.add_argument("--no-rerun", action="store_true", help="do not write the .rrd")
+    p.add_argument("--timeout", type=float, default=600.0, help="give up after this many seconds")
+    p.add_argument("--json", help="write the summary here")
+
+
+def _policy_env(checkpoint: str | None) -> str:
+    from trainer.checkpoint import read_config
+    from trainer.policy import EMBEDDED_POLICY
+
+    return read_config(checkpoint or EMBEDDED_POLICY)["env"]
+
+
+def _log_tail(path: Path, lines: int = 15) -> str:
+    return "\n".join(path.read_text(errors="replace").splitlines()[-lines:]) if path.exists() else "(no log)"
+
+
+class _Monitor:
+    """An in-process rclpy node that follows episode events and the nodes' diagnostics."""
+
+    def __init__(self, context):
+        import rclpy
+        from diagnostic_msgs.msg import DiagnosticArray
+        from std_msgs.msg import String
+
+        from preflow_ros import conversions as cv
+        from preflow_ros import topics as tp
+
+        self.node = rclpy.create_node("preflow_demo_monitor", context=context)
+        self.events: list[dict] = []
+        self.diagnostics: dict[str, dict] = {}
+        qos = tp.qos_profiles()
+        self.node.create_subscription(String, tp.EPISODE_EVENT, lambda m: self.events.append(json.loads(m.data)),
+                                      qos[tp.EPISODE_EVENT])
+        self.node.create_subscription(DiagnosticArray, tp.DIAGNOSTICS,
+                                      lambda m: self.diagnostics.update(cv.diagnostics_values(m)), qos[tp.DIAGNOSTICS])
+        from rclpy.executors import SingleThreadedExecutor
+
+        self.executor = SingleThreadedExecutor(context=context)
+        self.executor.add_node(self.node)
+
+    def spin(self, seconds: float) -> None:
+        self.executor.spin_once(timeout_sec=seconds)
+
+    def ends(self) -> list[dict]:
+        return [e for e in self.events if e["event"] == "end"]
+
+
+def _wait(monitor, procs, logs, until, timeout: float, what: str) -> None:
+    deadline = time.monotonic() + timeout
+    while not until():
+        for name, proc in procs.items():
+            if proc.poll() is not None:
+                raise DemoError(f"{name} exited with code {proc.returncode} while {what}; "
+                                f"log {logs[name]}:\n{_log_tail(logs[name])}")
+        if time.monotonic() > deadline:
+            raise DemoError(f"timed out after {timeout:.0f} s while {what}; logs in {logs['policy_node'].parent}")
+        monitor.spin(0.1)
+
+
+def _run_episodes(monitor, procs, logs, episodes: int, timeout: float) -> list[dict]:
+    from tqdm import tqdm
+
+    bar = tqdm(total=episodes, desc="demo episodes", unit="ep")
+    try:
+        _wait(monitor, procs, logs, lambda: monitor.events, STARTUP_TIMEOUT_S, "starting the nodes")
+        shown = 0
+        def progress() -> bool:
+            nonlocal shown
+            for e in monitor.ends()[shown:]:
+                bar.write(f"  episode {e['episode']} seed {e['seed']}: {'success' if e['success'] else 'failure'}, "
+                          f"return {e['return']:.1f}, length {e['length']}")
+                bar.update(1)
+                shown += 1
+            return any(e["event"] == "finished" for e in monitor.events)
+        _wait(monitor, procs, logs, progress, timeout, "running episodes")
+    finally:
+        bar.close()
+    return monitor.ends()
+
+
+def run(args) -> dict:
+    import rclpy
+
+    from preflow_ros.processes import DomainLease, localhost_env, start_node, stop_node
+
+    if args.episodes < 1:
+        raise ValueError("--episodes must be >= 1")
+    out = Path(args.out).resolve()
+    (out / "logs").mkdir(parents=True, exist_ok=True)
+    env_name = args.env or _policy_env(args.checkpoint)
+    rrd = None if args.no_rerun else out / "preflow.rrd"
+    policy_params = {"checkpoint": str(Path(args.checkpoint).resolve()) if args.checkpoint else "",
+                     "record_dir": str(out / "bags"), "rerun_mode": "off" if rrd is None else "file",
+                     "rerun_path": str(rrd or ""), "seed": args.seed, "stats_period": 5.0}
+    bridge_params = {"env": env_name, "mode": "lockstep", "seed": args.seed, "episodes": args.episodes}
+    logs = {name: out / "logs" / f"{name}.log" for name in ("policy_node", "sim_bridge")}
+    with DomainLease() as lease:
+        procs = {"policy_node": start_node("policy_node", policy_params, lease.domain_id, out / "logs", logs["policy_node"]),
+                 "sim_bridge": start_node("sim_bridge", bridge_params, lease.domain_id, out / "logs", logs["sim_bridge"])}
+        _use_private_graph(localhost_env(lease.domain_id))  # read when the context creates its participant
+        context = rclpy.Context()
+        rclpy.init(context=context, domain_id=lease.domain_id)
+        try:
+            monitor = _Monitor(context)
+            print(f"preflow demo: {args.episodes} lockstep episodes of {env_name}, seed {args.seed}, "
+                  f"ROS_DOMAIN_ID {lease.domain_id} (localhost only)")
+            ends = _run_episodes(monitor, procs, logs, args.episodes, args.timeout)
+            monitor.spin(0.5)  # the policy node publishes its diagnostics on the last end event
+            latency = monitor.diagnostics.get("policy_node", {})
+        finally:
+            codes = {name: stop_node(proc) for name, proc in procs.items()}  # SIGINT: bags and .rrd finalised
+            rclpy.try_shutdown(context=context)
+    return _summary(args, env_name, ends, latency, out, rrd, codes)
+
+
+def _use_private_graph(env: dict) -> None:
+    """The monitor's own participant must join the nodes' private localhost graph."""
+    import os
+
+    for key in ("ROS_AUTOMATIC_DISCOVERY_RANGE", "FASTRTPS_DEFAULT_PROFILES_FILE", "RMW_IMPLEMENTATION"):
+        os.environ[key] = env[key]
+    os.environ.pop("ROS_LOCALHOST_ONLY", None)
+
+
+def _summary(args, env_name, ends, latency, out: Path, rrd, codes) -> dict:
+    bags = sorted(str(p) for p in (out / "bags").glob("episode_*.mcap"))
+    successes = [bool(e["success"]) for e in ends]
+    result = {"env": env_name, "episodes": len(ends), "seed": args.seed,
+              "success_rate": sum(successes) / max(1, len(ends)), "successes": [int(s) for s in successes],
+              "returns": [e["return"] for e in ends], "lengths": [e["length"] for e in ends],
+              "latency_p50_ms": _float(latency.get("latency_p50_ms")),
+              "latency_p99_ms": _float(latency.get("latency_p99_ms")),
+              "chunks": int(latency.get("chunks", 0)), "bags": bags,
+              "rrd": str(rrd) if rrd is not None and rrd.exists() else None, "exit_codes": codes}
+    print(f"success rate {result['success_rate']:.2f} ({sum(successes)}/{len(ends)})  "
+          f"latency p50 {result['latency_p50_ms']} ms  p99 {result['latency_p99_ms']} ms over {result['chunks']} chunks")
+    print(f"bags ({len(bags)}): {out / 'bags'}")
+    for b in bags:
+        print(f"  {b}")
+    print(f"rerun: {result['rrd'] or 'not written'}")
+    return result
+
+
+def _float(v):
+    return float(v) if v is not None else None
