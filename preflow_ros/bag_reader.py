@@ -312,7 +312,7 @@ def episode_files(path: str | Path) -> list[Path]:
     """A bag file, or every episode bag in a directory, sorted."""
     path = Path(path)
     if path.is_dir():
-        files = sorted(p for p in path.iterdir() if p.name.endswith(".mcap") or p.name.endswith(".mcap" + PARTIAL_SUFFIX))
+        files = sorted(p for p in path.iterdir() if p.name.endswith((".mcap", ".mcap" + PARTIAL_SUFFIX)))
         if not files:
             raise BagError(f"no episode bags (*.mcap) in {path}")
         return files

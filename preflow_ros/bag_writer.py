@@ -31,7 +31,6 @@ import os
 import threading
 import time
 from pathlib import Path
-from typing import Any
 
 from preflow_ros import ros2msg
 
@@ -298,7 +297,8 @@ def recover_partial(partial: str | Path) -> Path:
     partial = Path(partial)
     raw = read_raw(partial)
     stem = partial.name[: -len(PARTIAL_SUFFIX)] if partial.name.endswith(PARTIAL_SUFFIX) else partial.name
-    final = partial.with_name(stem[: -len(".mcap")] + INCOMPLETE_SUFFIX if stem.endswith(".mcap") else stem + INCOMPLETE_SUFFIX)
+    base = stem[: -len(".mcap")] if stem.endswith(".mcap") else stem
+    final = partial.with_name(base + INCOMPLETE_SUFFIX)
     tmp = final.with_name(final.name + PARTIAL_SUFFIX)
     f = _McapEpisodeFile(tmp, "zstd", 256 * 1024)
     run = raw.metadata.get("preflow/run", {})

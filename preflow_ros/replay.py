@@ -52,18 +52,23 @@ def _replay_policy(ep, checkpoint: str | None):
     else:
         raise BagError(f"the recorded checkpoint {recorded['path']} is not on this machine; pass --checkpoint DIR")
     params = ep.run.get("params", {})
-    k = int(ep.proposals.shape[1]) if ep.proposals.ndim == 4 and len(ep.proposals) else (params.get("num_proposals") or None)
+    # The recorded proposals say which K the node ran with; the parameter is the fallback.
+    recorded_k = int(ep.proposals.shape[1]) if ep.proposals.ndim == 4 and len(ep.proposals) else None
+    k = recorded_k or params.get("num_proposals") or None
     delta = params.get("delta")
     policy = Policy.load(path, num_proposals=k, selection=params.get("selection") or None,
                          delta=delta if isinstance(delta, (int, float)) and delta >= 0 else None)
     sha = sha256_file(Path(path) / "model.safetensors") if (Path(path) / "model.safetensors").exists() else ""
     return policy, {"path": str(path), "sha256": sha, "recorded_sha256": recorded.get("sha256"),
-                    "matches_recording": bool(sha) and sha == recorded.get("sha256"), "num_proposals": policy.num_proposals}
+                    "matches_recording": bool(sha) and sha == recorded.get("sha256"),
+                    "num_proposals": policy.num_proposals}
 
 
 def _max_diff(a: np.ndarray, b: np.ndarray) -> float:
     a, b = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
-    return float(np.abs(a - b).max()) if a.shape == b.shape and a.size else (0.0 if a.shape == b.shape else float("inf"))
+    if a.shape != b.shape:
+        return float("inf")  # e.g. another K or horizon: nothing to compare element-wise
+    return float(np.abs(a - b).max()) if a.size else 0.0
 
 
 def reproduce(ep, checkpoint: str | None = None, seed: int | None = None) -> dict:

@@ -262,33 +262,45 @@ def _step_times(decision_steps: np.ndarray, decision_ns: np.ndarray, n_states: i
 def export_episode(ep, out: str | Path, env=None) -> dict:
     """Write one recorded episode (a `bag_reader.Episode`) to an .rrd. The scene's motion comes from
     re-simulating the episode's seed with its recorded chunks; the report says how closely the
-    re-simulated observations match the recorded ones (0.0 for a lockstep episode)."""
+    re-simulated observations match the recorded ones (0.0 for a lockstep episode). Without a
+    recorded seed, cube scenes are posed from the observations at each decision instead."""
     from trainer.envs import make_env, parse_env_name
     from preflow_ros.mujoco_scene import action_position_scale, resimulate
 
     if not ep.env:
         raise ValueError(f"{ep.path}: the bag names no env/task, cannot rebuild the scene")
     env = env or make_env(ep.env)
-    rs = resimulate(env, ep.episode.get("seed", ep.policy_seed or 0), ep.chunks)
-    dt_ns = int(round((ep.chunk_dt or 0.05) * 1e9))
-    obs_dev = float(np.abs(rs.obs[rs.decision_steps] - ep.decision_obs()[: len(rs.decision_steps)]).max()) \
-        if len(rs.decision_steps) else 0.0
+    seed = ep.episode.get("seed", ep.policy_seed)
     viz = RerunLogger("file", out, recording_id=f"{Path(ep.path).name}")
     viz.set_scene(env.unwrapped.model, action_position_scale(env), CUBE_DOMAINS.get(parse_env_name(ep.env).domain, 0))
+    dt_ns = int(round((ep.chunk_dt or 0.05) * 1e9))
     start_sim = int(ep.episode.get("stamp_ns") or (ep.obs_stamp_ns[0] if len(ep.obs_stamp_ns) else 0))
-    times = _step_times(rs.decision_steps, ep.chunk_log_ns[: len(rs.decision_steps)], len(rs.qpos), dt_ns)
-    _log_episode(viz, ep, rs, times, start_sim, dt_ns)
-    path = viz.close()
-    return {"rrd": str(path), "states": int(len(rs.qpos)), "decisions": int(len(rs.decision_steps)),
-            "resim_obs_max_abs_diff": obs_dev, "notes": rs.notes}
+    report = {"states": 0, "decisions": 0, "resim_obs_max_abs_diff": None, "notes": []}
+    if seed is None:
+        report.update(_log_from_observations(viz, ep, start_sim, dt_ns))
+    else:
+        rs = resimulate(env, int(seed), ep.chunks)
+        steps = rs.decision_steps
+        obs_dev = float(np.abs(rs.obs[steps] - ep.decision_obs()[: len(steps)]).max()) if len(steps) else 0.0
+        times = _step_times(steps, ep.chunk_log_ns[: len(steps)], len(rs.qpos), dt_ns)
+        _log_episode(viz, ep, rs, times, start_sim, dt_ns)
+        report.update(states=int(len(rs.qpos)), decisions=int(len(steps)), resim_obs_max_abs_diff=obs_dev,
+                      notes=rs.notes)
+    return {"rrd": str(viz.close()), **report}
+
+
+def _log_events(viz: RerunLogger, ep, times: np.ndarray, start_sim: int, dt_ns: int) -> None:
+    """Each episode event at the step whose recorder time it falls on."""
+    for event in ep.events:
+        t = int(min(np.searchsorted(times, event["log_ns"]), len(times) - 1))
+        viz.set_time(t, int(event["log_ns"]), start_sim + t * dt_ns)
+        viz.log_event({k: v for k, v in event.items() if k != "log_ns"})
 
 
 def _log_episode(viz: RerunLogger, ep, rs, times: np.ndarray, start_sim: int, dt_ns: int) -> None:
     latency = ep.decision_latency_ms()
     decision_at = {int(s): i for i, s in enumerate(rs.decision_steps)}
-    viz.set_time(0, int(times[0]), start_sim)
-    for event in ep.events:
-        viz.log_event({k: v for k, v in event.items() if k != "log_ns"})
+    _log_events(viz, ep, times, start_sim, dt_ns)
     ret = 0.0
     for t, qpos in enumerate(rs.qpos):
         viz.set_time(t, int(times[t]), start_sim + t * dt_ns)
@@ -300,3 +312,18 @@ def _log_episode(viz: RerunLogger, ep, rs, times: np.ndarray, start_sim: int, dt
         if i is not None:
             viz.log_decision(ep.proposals[i], ep.q_values[i], int(ep.selected[i]), ep.refinement[i], ep.chunks[i],
                              effector, float(latency[i]) if i < len(latency) else None)
+
+
+def _log_from_observations(viz: RerunLogger, ep, start_sim: int, dt_ns: int) -> dict:
+    """No seed to re-simulate from: one approximate state per decision, from its observation."""
+    latency = ep.decision_latency_ms()
+    steps = np.maximum(0, np.round((ep.chunk_stamp_ns - start_sim) / dt_ns)).astype(np.int64)
+    _log_events(viz, ep, ep.chunk_log_ns if len(ep.chunk_log_ns) else np.zeros(1, np.int64), start_sim, dt_ns)
+    for i, (step, obs) in enumerate(zip(steps, ep.decision_obs())):
+        viz.set_time(int(step), int(ep.chunk_log_ns[i]), int(ep.chunk_stamp_ns[i]))
+        qpos = viz.scene.qpos_from_cube_obs(obs, viz.num_cubes) if viz.num_cubes else None
+        effector = viz.log_state(qpos) if qpos is not None else None
+        viz.log_decision(ep.proposals[i], ep.q_values[i], int(ep.selected[i]), ep.refinement[i], ep.chunks[i],
+                         effector, float(latency[i]) if i < len(latency) else None)
+    note = "no seed recorded: scene posed from observations (arm joints, cubes), not re-simulated"
+    return {"states": len(steps), "decisions": len(steps), "notes": [note]}

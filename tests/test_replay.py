@@ -99,6 +99,16 @@ def test_rrd_export_passes_rerun_verify(bags, tmp_path):
     printed = subprocess.run(["rerun", "rrd", "print", str(out)], capture_output=True, text=True, timeout=120)
     assert "Blueprint" in printed.stdout + printed.stderr  # the layout travels inside the file
 
+    from preflow_ros.bag_reader import read_episode
+    from preflow_ros.rerun_viz import export_episode
+
+    unseeded = read_episode(bags[0])  # as from a robot without episode events: nothing to re-simulate from
+    unseeded.episode = {"task": unseeded.env}
+    report = export_episode(unseeded, tmp_path / "unseeded.rrd")
+    assert report["decisions"] == 12 and "not re-simulated" in report["notes"][0]
+    verify = subprocess.run(["rerun", "rrd", "verify", report["rrd"]], capture_output=True, text=True, timeout=120)
+    assert verify.returncode == 0, verify.stderr
+
 
 def test_sigkill_mid_episode_keeps_finished_bags_and_marks_open_one(tmp_path):
     from mcap.reader import make_reader
@@ -287,3 +297,23 @@ def test_committed_sample_bag():
     if ep.run["checkpoint"]["sha256"] != sha256_file(EMBEDDED_POLICY / "model.safetensors"):
         pytest.skip("the embedded policy changed since the sample was recorded; regenerate bags/sample")
     assert reproduce(read_episode(sample[0]))["exact"]
+
+
+def test_rerun_mcap_importer_decodes_every_message(bags, tmp_path):
+    """A third reader: Rerun's own MCAP importer decodes each ros2msg/cdr channel by reflection."""
+    import re
+
+    from preflow_ros.bag_reader import read_episode
+
+    out = tmp_path / "imported.rrd"
+    check = subprocess.run(["rerun", "mcap", "check", str(bags[0])], capture_output=True, text=True, timeout=120)
+    assert check.returncode == 0, check.stdout + check.stderr
+    conv = subprocess.run(["rerun", "mcap", "convert", "-d", "ros2_reflection", "--disable-raw-fallback", "-o",
+                           str(out), str(bags[0])], capture_output=True, text=True, timeout=120)
+    assert conv.returncode == 0, conv.stderr
+    printed = subprocess.run(["rerun", "rrd", "print", "-v", str(out)], capture_output=True, text=True, timeout=120)
+    rows: dict[str, int] = {}
+    for n, entity in re.findall(r"with (\d+) rows \([^)]*\) - (/\S+)", printed.stdout + printed.stderr):
+        rows[entity] = rows.get(entity, 0) + int(n)
+    assert {t: rows.get(t) for t in read_episode(bags[0]).topics} == \
+           {t: i.count for t, i in read_episode(bags[0]).topics.items()}
