@@ -9,29 +9,16 @@ import importlib
 import importlib.util
 import sys
 
-from trainer.cli import main as trainer_main
+from trainer.cli import LazyCommand, main as trainer_main
 
 ROS_COMMANDS = {"demo": "preflow_ros.demo", "replay": "preflow_ros.replay"}
-
-
-class _Lazy:
-    """Stands in for a command module; imports it only when its parser or run is needed."""
-
-    def __init__(self, module: str):
-        self._name = module
-        self._module = None
-
-    def __getattr__(self, attr):
-        if self._module is None:
-            self._module = importlib.import_module(self._name)
-        return getattr(self._module, attr)
 
 
 def main(argv: list[str] | None = None) -> int:
     available = {}
     for name, module in ROS_COMMANDS.items():
         if importlib.util.find_spec(module) is not None:
-            available[name] = _Lazy(module)
+            available[name] = LazyCommand(module)
     return trainer_main(argv, extra_commands=available)
 
 

@@ -5,6 +5,7 @@
     preflow train ... --agent.delta 0.2 --agent.num_proposals 8 --steps 50000   # any config field
     preflow eval                     # the embedded default policy on its own task, 50 episodes
     preflow eval --checkpoint runs/preflow/checkpoint --episodes 50 --seed 0 --json out.json
+    preflow toy --method flow|gaussian|qam --steps 2000 --seed 0 --out runs/toy/flow   # App. toy-edit-family
 
 Errors the user can fix (unknown env, missing/corrupt dataset, bad checkpoint) print one clear
 line and exit 2, never a traceback from inside torch.
@@ -12,6 +13,7 @@ line and exit 2, never a traceback from inside torch.
 from __future__ import annotations
 
 import argparse
+import importlib
 import json
 import sys
 from pathlib import Path
@@ -86,6 +88,17 @@ def cmd_eval(args) -> dict:
     return result.as_dict()
 
 
+def cmd_toy(args) -> dict:
+    from trainer.toy import run_toy, toy_config
+
+    cfg = toy_config(args.method, paper=args.paper, seed=args.seed, steps=args.steps, batch_size=args.batch_size,
+                     eval_samples=args.eval_samples)
+    result = run_toy(cfg, args.out or f"runs/toy/{args.method}")
+    print(f"toy {result['method']}: KL(q||q*) {result['final_kl']:.3f} after {result['steps']} steps; near modes "
+          f"{', '.join(f'{f:.2f}' for f in result['mode_fractions'])}; {result['wall_s']:.0f} s -> {result['out']}")
+    return result
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="preflow", description="PReFlow trainer and ROS 2 tools.")
     sub = p.add_subparsers(dest="command", required=True)
@@ -126,17 +139,46 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--selection", default=None, choices=["argmax", "softmax", "uniform"])
     e.add_argument("--no-progress", action="store_true")
     e.add_argument("--json", help="write the result here")
+
+    y = sub.add_parser("toy", help="the three-peak bandit of App. toy-edit-family (flow / Gaussian / QAM)")
+    y.add_argument("--method", default="flow", choices=["flow", "gaussian", "qam"])
+    y.add_argument("--steps", type=int, default=None, help="gradient steps (default 2000; --paper: 100000)")
+    y.add_argument("--seed", type=int, default=0)
+    y.add_argument("--out", default=None, help="output directory (default runs/toy/<method>)")
+    y.add_argument("--batch-size", type=int, default=None, help="default per method; --paper: 4096 / 32768 / 4096")
+    y.add_argument("--eval-samples", type=int, default=None, help="final KL samples, saved (default 10000)")
+    y.add_argument("--paper", action="store_true", help="the paper's budget: 100K steps, its batch sizes, "
+                                                        "100K KL samples (hours on a CPU)")
+    y.add_argument("--json", help="write the summary here")
     return p
+
+
+class LazyCommand:
+    """Stands in for a command module (HELP, add_arguments, run); imported only when used."""
+
+    def __init__(self, module: str):
+        self._name, self._module = module, None
+
+    def load(self):
+        if self._module is None:
+            self._module = importlib.import_module(self._name)
+        return self._module
+
+    def __getattr__(self, attr):
+        return getattr(self.load(), attr)
+
+
+TRAINER_COMMANDS = {"report": LazyCommand("trainer.report"), "sweep": LazyCommand("trainer.sweep")}
 
 
 def main(argv: list[str] | None = None, extra_commands: dict | None = None) -> int:
     """Run `preflow`. `extra_commands` maps name -> module with `HELP`, `add_arguments(p)`, `run(args) -> dict`
     (how preflow_ros adds demo/replay without the trainer importing ROS)."""
-    extra_commands = extra_commands or {}
+    extra_commands = {**TRAINER_COMMANDS, **(extra_commands or {})}
     parser = build_parser()
     sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
     for name, module in extra_commands.items():
-        module.add_arguments(sub.add_parser(name, help=module.HELP, description=module.__doc__,
+        module.add_arguments(sub.add_parser(name, help=module.HELP.replace("%", "%%"), description=module.load().__doc__,
                                             formatter_class=argparse.RawDescriptionHelpFormatter))
     args, extra = parser.parse_known_args(argv)
     if extra and args.command != "train":
@@ -148,6 +190,8 @@ def main(argv: list[str] | None = None, extra_commands: dict | None = None) -> i
             result = cmd_train(args, extra)
         elif args.command == "eval":
             result = cmd_eval(args)
+        elif args.command == "toy":
+            result = cmd_toy(args)
         else:
             result = extra_commands[args.command].run(args)
         _write_json(getattr(args, "json", None), result or {})

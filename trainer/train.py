@@ -1,4 +1,4 @@
-"""Offline training, then optional online fine-tuning, with periodic evaluation, checkpoints, `--resume`.
+r"""Offline training, then optional online fine-tuning, with periodic evaluation, checkpoints, `--resume`.
 
     preflow train --env cube-single-play-singletask-task1-v0 --dataset-path data/cube-single-play-v0.npz \
         --steps 20000 --out runs/cs1                      # offline

@@ -1,0 +1,189 @@
+"""Aggregate training runs into the paper's table shapes, with 95% confidence intervals over seeds.
+
+    preflow report runs/sweep1 runs/other_run --out docs/report --json report.json
+
+Reads every run directory below the given paths (a run = `config.yaml` + `eval.csv`). A run's
+offline score is its last offline evaluation, its online score its last online evaluation. Per task:
+mean over seeds with a t-interval; per domain: the per-seed mean over tasks, then the interval.
+Writes `report.md` (tables) and one learning-curve PNG per domain (mean and 95% band over seeds).
+"""
+from __future__ import annotations
+
+import csv
+import json
+import math
+from collections import defaultdict
+from dataclasses import dataclass
+from pathlib import Path
+
+import yaml
+
+from trainer.envs import parse_env_name
+
+HELP = "aggregate runs into success tables with 95% CIs and learning curves"
+
+# two-sided 97.5% Student-t quantiles for n - 1 degrees of freedom (n seeds); normal beyond 30
+_T975 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306, 9: 2.262, 10: 2.228,
+         11: 2.201, 12: 2.179, 15: 2.131, 20: 2.086, 25: 2.060, 30: 2.042}
+
+
+def mean_ci95(values: list[float]) -> tuple[float, float]:
+    """(mean, half-width of the 95% t-interval); half-width is NaN for a single value."""
+    n = len(values)
+    mean = sum(values) / n
+    if n < 2:
+        return mean, float("nan")
+    sd = math.sqrt(sum((v - mean) ** 2 for v in values) / (n - 1))
+    dof = n - 1
+    t = _T975.get(dof) or (1.96 if dof > 30 else _T975[max(k for k in _T975 if k <= dof)])
+    return mean, t * sd / math.sqrt(n)
+
+
+@dataclass
+class RunResult:
+    path: Path
+    domain: str
+    task: int
+    label: str
+    seed: int
+    offline: float | None
+    online: float | None
+    curve: list[tuple[int, float]]  # (gradient step, success)
+
+
+def _label(cfg: dict) -> str:
+    agent = cfg.get("agent", {})
+    method = agent.get("method", "preflow")
+    if method == "preflow":
+        name = {"flow": "PReFlow", "gaussian": "Gaussian refinement", "none": "no refinement"}[agent["refinement"]]
+        return f"{name} (K={agent.get('num_proposals', 1)})"
+    if method == "qam":
+        return "QAM-E" if agent.get("edit_scale", 0) > 0 else "QAM"
+    return "FEdit"
+
+
+def load_run(run_dir: Path) -> RunResult | None:
+    cfg_path, eval_path = run_dir / "config.yaml", run_dir / "eval.csv"
+    if not (cfg_path.exists() and eval_path.exists()):
+        return None
+    cfg = yaml.safe_load(cfg_path.read_text())
+    with open(eval_path) as f:
+        rows = list(csv.DictReader(f))
+    if not rows:
+        return None
+    spec = parse_env_name(cfg["env"])
+
+    def last(phase):
+        vals = [float(r["success"]) for r in rows if r.get("phase", "offline") == phase]
+        return vals[-1] if vals else None
+
+    curve = [(int(float(r["step"])), float(r["success"])) for r in rows]
+    return RunResult(run_dir, spec.domain, spec.task, _label(cfg), int(cfg.get("seed", 0)), last("offline"),
+                     last("online"), curve)
+
+
+def find_runs(paths: list[str]) -> list[RunResult]:
+    runs = []
+    for p in paths:
+        root = Path(p)
+        if not root.exists():
+            raise FileNotFoundError(f"no such run directory: {root}")
+        for cfg in sorted([root / "config.yaml", *root.rglob("config.yaml")]):
+            if cfg.exists() and (r := load_run(cfg.parent)) is not None and r.path not in {x.path for x in runs}:
+                runs.append(r)
+    return runs
+
+
+def _cell(values: list[float]) -> str:
+    if not values:
+        return "–"
+    m, hw = mean_ci95(values)
+    return f"{100 * m:.1f} ± {100 * hw:.1f} (n={len(values)})" if not math.isnan(hw) else f"{100 * m:.1f} (n=1)"
+
+
+def tables(runs: list[RunResult]) -> tuple[str, dict]:
+    by_task: dict = defaultdict(lambda: {"offline": [], "online": []})
+    per_seed_domain: dict = defaultdict(lambda: defaultdict(lambda: {"offline": [], "online": []}))
+    for r in runs:
+        for phase in ("offline", "online"):
+            v = getattr(r, phase)
+            if v is not None:
+                by_task[(r.domain, r.task, r.label)][phase].append(v)
+                per_seed_domain[(r.domain, r.label)][r.seed][phase].append(v)
+    lines = ["## Per task (success %, mean ± 95% CI over seeds)", "",
+             "| domain | task | method | offline | online |", "|---|---|---|---|---|"]
+    data = {"tasks": [], "domains": []}
+    for (domain, task, label), v in sorted(by_task.items()):
+        lines.append(f"| {domain} | task{task} | {label} | {_cell(v['offline'])} | {_cell(v['online'])} |")
+        data["tasks"].append({"domain": domain, "task": task, "method": label, **v})
+    lines += ["", "## Per domain (per-seed mean over tasks, then 95% CI over seeds)", "",
+              "| domain | method | offline | online |", "|---|---|---|---|"]
+    for (domain, label), seeds in sorted(per_seed_domain.items()):
+        agg = {ph: [sum(s[ph]) / len(s[ph]) for s in seeds.values() if s[ph]] for ph in ("offline", "online")}
+        lines.append(f"| {domain} | {label} | {_cell(agg['offline'])} | {_cell(agg['online'])} |")
+        data["domains"].append({"domain": domain, "method": label, **agg})
+    return "\n".join(lines) + "\n", data
+
+
+def learning_curves(runs: list[RunResult], out: Path) -> list[Path]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    paths = []
+    for domain in sorted({r.domain for r in runs}):
+        fig, ax = plt.subplots(figsize=(6, 4))
+        for label in sorted({r.label for r in runs if r.domain == domain}):
+            curves = defaultdict(list)
+            for r in runs:
+                if r.domain == domain and r.label == label:
+                    seed_curve = defaultdict(list)
+                    for step, s in r.curve:
+                        seed_curve[step].append(s)
+                    for step, vals in seed_curve.items():
+                        curves[step].append(sum(vals) / len(vals))
+            steps = sorted(curves)
+            stats = [mean_ci95(curves[s]) for s in steps]
+            means = [100 * m for m, _ in stats]
+            hws = [0.0 if math.isnan(hw) else 100 * hw for _, hw in stats]
+            ax.plot(steps, means, label=label)
+            ax.fill_between(steps, [m - h for m, h in zip(means, hws)], [m + h for m, h in zip(means, hws)],
+                            alpha=0.2)
+        ax.set(title=f"{domain}: success over training", xlabel="gradient step", ylabel="success (%)",
+               ylim=(-2, 102))
+        ax.legend(fontsize=8)
+        fig.tight_layout()
+        path = out / f"curve_{domain}.png"
+        fig.savefig(path, dpi=120)
+        plt.close(fig)
+        paths.append(path)
+    return paths
+
+
+def add_arguments(p) -> None:
+    p.add_argument("paths", nargs="+", help="run directories or folders containing them (e.g. a sweep)")
+    p.add_argument("--out", default="report", help="where report.md and the curve PNGs go")
+    p.add_argument("--json", help="write the aggregated numbers here")
+
+
+def run(args) -> dict:
+    runs = find_runs(args.paths)
+    if not runs:
+        raise FileNotFoundError(f"no runs (config.yaml + eval.csv) under {args.paths}")
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    text, data = tables(runs)
+    curves = learning_curves(runs, out)
+    (out / "report.md").write_text("# Results\n\n" + text + "\n" +
+                                   "\n".join(f"![{p.stem}]({p.name})" for p in curves) + "\n")
+    print(text)
+    print(f"wrote {out / 'report.md'} and {len(curves)} learning-curve PNGs")
+    return {**data, "report": str(out / "report.md"), "curves": [str(p) for p in curves], "runs": len(runs)}
+
+
+if __name__ == "__main__":  # pragma: no cover
+    import argparse
+    parser = argparse.ArgumentParser(description=__doc__)
+    add_arguments(parser)
+    print(json.dumps(run(parser.parse_args()), indent=2, default=str))

@@ -1,0 +1,154 @@
+r"""Grids of training runs as Ray tasks: a local Ray instance by default, or an existing cluster.
+
+    preflow sweep --out runs/sweep1 --workers 2 \
+        --grid env=cube-single-play-singletask-task1-v0,cube-single-play-singletask-task2-v0 \
+        --grid seed=0,1,2 --grid agent.refinement=flow,gaussian,none \
+        --set steps=20000 --set dataset_dir=data/cube-single
+    preflow sweep --grid-file grid.yaml --out runs/sweep1 --address ray://head:10001   # a cluster
+    preflow report runs/sweep1
+
+Each trial is one `preflow train` in a fresh subprocess writing `<out>/<trial>/`. A trial is finished
+when its `summary.json` exists; running the same command again skips finished trials and retries the
+failed or killed ones (with `--resume` where a checkpoint exists). `<out>/sweep.json` records the
+status, return code, wall time and log file of every trial.
+
+Ray binds its servers to this machine's IP address even for a local instance (it resolves 127.0.0.1
+to the node IP). To keep a local sweep private, run it in a loopback-only network namespace, as the
+tests do: `unshare --net sh -c 'ip link set lo up && exec preflow sweep ...'`.
+"""
+from __future__ import annotations
+
+import itertools
+import json
+import re
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import yaml
+
+HELP = "run a grid of training runs as Ray tasks (local Ray or a cluster)"
+
+
+def parse_assignments(items: list[str] | None) -> dict[str, list[str]]:
+    out = {}
+    for item in items or []:
+        key, eq, values = item.partition("=")
+        if not eq or not values:
+            raise ValueError(f"expected key=v1,v2,..., got {item!r}")
+        out[key.strip()] = [v.strip() for v in values.split(",")]
+    return out
+
+
+def expand_grid(grid: dict[str, list], base: dict[str, object]) -> list[dict[str, str]]:
+    keys = list(grid)
+    trials = []
+    for combo in itertools.product(*(grid[k] for k in keys)):
+        trials.append({**{k: str(v) for k, v in base.items()}, **{k: str(v) for k, v in zip(keys, combo)}})
+    return trials
+
+
+def trial_name(trial: dict[str, str], grid_keys: list[str]) -> str:
+    parts = []
+    for k in grid_keys:
+        v = trial[k]
+        v = re.sub(r"-v0$", "", v.replace("-play-singletask-", "-")) if k == "env" else v
+        parts.append(f"{k.split('.')[-1]}={v}")
+    return re.sub(r"[^A-Za-z0-9_.=,-]", "_", "__".join(parts)) or "trial"
+
+
+def train_command(trial: dict[str, str], run_dir: Path) -> list[str]:
+    cmd = [sys.executable, "-m", "preflow_ros.cli", "train", "--out", str(run_dir), "--no-progress"]
+    for k, v in trial.items():
+        cmd.append(f"--{k}={v}")
+    if (run_dir / "checkpoint" / "train_state.json").exists():
+        cmd.append("--resume")  # a killed or failed trial continues from its last checkpoint
+    return cmd
+
+
+def run_trial(name: str, cmd: list[str], run_dir: str) -> dict:
+    """Executed inside a Ray worker: one training subprocess, its output to <run_dir>/train.log."""
+    run_dir = Path(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    t0 = time.time()
+    with open(run_dir / "train.log", "ab") as log:
+        rc = subprocess.run(cmd, stdout=log, stderr=subprocess.STDOUT).returncode
+    return {"name": name, "returncode": rc, "wall_time_s": time.time() - t0, "log": str(run_dir / "train.log"),
+            "status": "done" if rc == 0 and (run_dir / "summary.json").exists() else "failed"}
+
+
+def _init_ray(address: str | None, workers: int):
+    import ray
+
+    if address:
+        ray.init(address=address, log_to_driver=False)
+    else:  # a private local instance: no dashboard, workers = CPUs granted
+        ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False, configure_logging=False)
+    return ray
+
+
+def sweep(trials: list[dict[str, str]], grid_keys: list[str], out: Path, workers: int = 2,
+          address: str | None = None) -> list[dict]:
+    out.mkdir(parents=True, exist_ok=True)
+    status_path = out / "sweep.json"
+    previous = {t["name"]: t for t in json.loads(status_path.read_text())} if status_path.exists() else {}
+    todo, results = [], []
+    for trial in trials:
+        name = trial_name(trial, grid_keys)
+        if (out / name / "summary.json").exists():
+            results.append({**previous.get(name, {}), "name": name, "status": "done", "skipped": True})
+        else:
+            todo.append((name, train_command(trial, out / name), str(out / name)))
+    if todo:
+        ray = _init_ray(address, workers)
+        try:
+            remote = ray.remote(num_cpus=1)(run_trial)
+            pending = {remote.remote(*t): t[0] for t in todo}
+            while pending:
+                done, _ = ray.wait(list(pending), num_returns=1)
+                for ref in done:
+                    name = pending.pop(ref)
+                    try:
+                        res = ray.get(ref)
+                    except Exception as e:  # a worker that died: the trial is reported, not the sweep
+                        res = {"name": name, "status": "failed", "error": repr(e)}
+                    results.append(res)
+                    print(f"[sweep] {res['name']}: {res['status']} ({res.get('wall_time_s', 0):.0f} s)", flush=True)
+                    _write_status(status_path, results, previous)
+        finally:
+            ray.shutdown()
+    _write_status(status_path, results, previous)
+    return results
+
+
+def _write_status(path: Path, results: list[dict], previous: dict) -> None:
+    merged = {**previous, **{r["name"]: r for r in results}}
+    path.write_text(json.dumps(list(merged.values()), indent=2))
+
+
+def add_arguments(p) -> None:
+    p.add_argument("--out", required=True, help="sweep directory: one run directory per trial")
+    p.add_argument("--grid", action="append", help="key=v1,v2,... (repeatable); keys as for `preflow train`")
+    p.add_argument("--set", action="append", help="key=value applied to every trial (repeatable)")
+    p.add_argument("--grid-file", help="YAML with `grid: {key: [values]}` and `base: {key: value}`")
+    p.add_argument("--workers", type=int, default=2, help="parallel trials on a local Ray instance")
+    p.add_argument("--address", default=None, help="an existing Ray cluster (e.g. ray://head:10001)")
+    p.add_argument("--json", help="write the trial results here")
+
+
+def run(args) -> dict:
+    grid, base = {}, {}
+    if args.grid_file:
+        spec = yaml.safe_load(Path(args.grid_file).read_text()) or {}
+        grid.update({k: list(v) for k, v in (spec.get("grid") or {}).items()})
+        base.update(spec.get("base") or {})
+    grid.update(parse_assignments(args.grid))
+    base.update({k: v[0] for k, v in parse_assignments(args.set).items()})
+    if not grid:
+        raise ValueError("nothing to sweep: give --grid key=v1,v2 or --grid-file")
+    results = sweep(expand_grid(grid, base), list(grid), Path(args.out), args.workers, args.address)
+    failed = [r["name"] for r in results if r["status"] != "done"]
+    print(f"[sweep] {len(results) - len(failed)}/{len(results)} trials done" +
+          (f"; failed (rerun the same command to retry): {failed}" if failed else ""))
+    return {"out": args.out, "trials": results, "failed": failed}
