@@ -57,6 +57,8 @@ def record_inprocess(rec, runtime, runner, max_steps: int | None = None) -> Path
     runtime.on_event(event)
     rec.start_episode({k: start.get(k) for k in ("episode", "seed", "task", "stamp_ns")})
     rec.write("episode/event", event, time.time_ns())
+    rec.write("joint_states", cv.joint_state_msg(runner.joint_names, *runner.joint_state(), runner.stamp_ns),
+              time.time_ns())  # the bridge publishes the initial state too
     while runner.active and (max_steps is None or runner.length < max_steps):
         obs = cv.observation_msg(runner.obs, runner.labels, runner.stamp_ns)
         rec.write("observation", obs, time.time_ns())

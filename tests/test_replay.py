@@ -48,7 +48,7 @@ def test_inprocess_bags_read_by_mcap_and_rosbags(bags):
     assert stats.message_count == sum(len(v) for v in by_topic.values())
     m = len(by_topic["/observation"])
     assert m == 12 and all(len(by_topic[t]) == m for t in DECISION_TOPICS)
-    assert len(by_topic["/reward"]) == len(by_topic["/joint_states"]) == 60
+    assert len(by_topic["/reward"]) == 60 and len(by_topic["/joint_states"]) == 61  # + the initial state
     obs_stamps = [o.header.stamp.sec * 10**9 + o.header.stamp.nanosec for _, o in by_topic["/observation"]]
     chunk_stamps = [c.header.stamp.sec * 10**9 + c.header.stamp.nanosec for _, c in by_topic["/action_chunk"]]
     assert chunk_stamps == obs_stamps and np.all(np.diff(obs_stamps) == 5 * 50_000_000)
@@ -317,3 +317,15 @@ def test_rerun_mcap_importer_decodes_every_message(bags, tmp_path):
         rows[entity] = rows.get(entity, 0) + int(n)
     assert {t: rows.get(t) for t in read_episode(bags[0]).topics} == \
            {t: i.count for t, i in read_episode(bags[0]).topics.items()}
+
+
+@pytest.mark.xfail(strict=True, reason="sim_bridge/episode.py `_robot_joints` tests `model.jnt_type[j] in kinds`; "
+                                       "mujoco 4 enums never equal numpy ints, so joint_states come out empty. "
+                                       "Drop this marker when fixed (and regenerate bags/sample).")
+def test_joint_states_name_the_robot_joints(bags):
+    from preflow_ros.bag_reader import read_episode
+
+    ep = read_episode(bags[0])
+    assert ep.joint_names[:6] == [f"ur5e/{j}_joint" for j in ("shoulder_pan", "shoulder_lift", "elbow", "wrist_1",
+                                                               "wrist_2", "wrist_3")]
+    assert ep.joint_positions.shape == (61, len(ep.joint_names))
