@@ -171,33 +171,18 @@ class PolicyNode(Node):
 
     def close(self) -> None:
         if self.recording is not None:
-            self.guard("recording", lambda: self.recording.close(self.now_ns()))
+            self.guard("recording", self.recording.close)
         if self.viz is not None and hasattr(self.viz, "close"):
             self.guard("rerun", self.viz.close)
 
 
 def main(args=None) -> int:
-    import rclpy
-    from rclpy.executors import ExternalShutdownException
-
     from preflow_ros.ros_params import ParameterError
+    from preflow_ros.spin import run_node
     from trainer.checkpoint import CheckpointError
 
-    rclpy.init(args=args)
-    node = None
-    try:
-        node = PolicyNode(tp.qos_profiles())
-        rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except (ParameterError, CheckpointError, FileNotFoundError) as e:
-        print(f"policy_node: error: {e}", file=sys.stderr)
-        return 2
-    finally:
-        if node is not None:
-            node.close()  # finalises the open bag even on Ctrl-C / SIGTERM
-        rclpy.try_shutdown()
-    return 0
+    return run_node(lambda: PolicyNode(tp.qos_profiles()), "policy_node",
+                    (ParameterError, CheckpointError, FileNotFoundError), args)
 
 
 if __name__ == "__main__":

@@ -170,7 +170,9 @@ class SimBridge(Node):
     def publish_event(self, event: dict) -> None:
         self.event_pub.publish(cv.event_msg(event))
         # Delivered before the next observation goes out: the policy must reseed before it answers.
-        self.event_pub.wait_for_all_acked(ACK_TIMEOUT)
+        # (The publisher keeps only the latest event, so this also keeps the next from replacing it.)
+        if not self.event_pub.wait_for_all_acked(ACK_TIMEOUT):
+            self.counts["event_ack_timeouts"] += 1
 
     def publish_diagnostics(self) -> None:
         values = {"mode": self.p.mode, "episode": self.runner.episode, **dict(sorted(self.counts.items()))}
@@ -180,23 +182,11 @@ class SimBridge(Node):
 
 
 def main(args=None) -> int:
-    import rclpy
-    from rclpy.executors import ExternalShutdownException
-
     from preflow_ros.ros_params import ParameterError
+    from preflow_ros.spin import run_node
     from trainer.envs import UnknownEnvError
 
-    rclpy.init(args=args)
-    try:
-        rclpy.spin(SimBridge(tp.qos_profiles()))
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except (ParameterError, UnknownEnvError) as e:
-        print(f"sim_bridge: error: {e}", file=sys.stderr)
-        return 2
-    finally:
-        rclpy.try_shutdown()
-    return 0
+    return run_node(lambda: SimBridge(tp.qos_profiles()), "sim_bridge", (ParameterError, UnknownEnvError), args)
 
 
 if __name__ == "__main__":
