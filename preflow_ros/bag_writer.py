@@ -297,6 +297,11 @@ def recover_partial(partial: str | Path) -> Path:
     partial = Path(partial)
     raw = read_raw(partial)
     stem = partial.name[: -len(PARTIAL_SUFFIX)] if partial.name.endswith(PARTIAL_SUFFIX) else partial.name
+    if raw.complete and raw.metadata.get("preflow/outcome", {}).get("complete"):
+        # Killed between writing the footer and the rename: the episode is whole, just publish it.
+        final = partial.with_name(stem)
+        os.replace(partial, final)
+        return final
     base = stem[: -len(".mcap")] if stem.endswith(".mcap") else stem
     final = partial.with_name(base + INCOMPLETE_SUFFIX)
     tmp = final.with_name(final.name + PARTIAL_SUFFIX)
