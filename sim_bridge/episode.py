@@ -56,9 +56,9 @@ def _robot_joints(model) -> list[tuple[str, int, int]]:
     Free joints are the objects (cubes), not the robot."""
     import mujoco
 
-    kinds = (mujoco.mjtJoint.mjJNT_HINGE, mujoco.mjtJoint.mjJNT_SLIDE)
+    kinds = {int(mujoco.mjtJoint.mjJNT_HINGE), int(mujoco.mjtJoint.mjJNT_SLIDE)}  # mujoco enums != numpy ints
     return [(model.joint(j).name, int(model.jnt_qposadr[j]), int(model.jnt_dofadr[j]))
-            for j in range(model.njnt) if model.jnt_type[j] in kinds]
+            for j in range(model.njnt) if int(model.jnt_type[j]) in kinds]
 
 
 class EpisodeRunner:

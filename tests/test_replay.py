@@ -319,9 +319,6 @@ def test_rerun_mcap_importer_decodes_every_message(bags, tmp_path):
            {t: i.count for t, i in read_episode(bags[0]).topics.items()}
 
 
-@pytest.mark.xfail(strict=True, reason="sim_bridge/episode.py `_robot_joints` tests `model.jnt_type[j] in kinds`; "
-                                       "mujoco 4 enums never equal numpy ints, so joint_states come out empty. "
-                                       "Drop this marker when fixed (and regenerate bags/sample).")
 def test_joint_states_name_the_robot_joints(bags):
     from preflow_ros.bag_reader import read_episode
 
