@@ -168,7 +168,8 @@ class LazyCommand:
         return getattr(self.load(), attr)
 
 
-TRAINER_COMMANDS = {"report": LazyCommand("trainer.report"), "sweep": LazyCommand("trainer.sweep")}
+TRAINER_COMMANDS = {"report": LazyCommand("trainer.report"), "sweep": LazyCommand("trainer.sweep"),
+                    "bench": LazyCommand("trainer.bench")}
 
 
 def main(argv: list[str] | None = None, extra_commands: dict | None = None) -> int:

@@ -1,0 +1,20 @@
+"""Smoke test of the benchmark harness at a tiny size: it runs and reports; timings are not asserted."""
+import json
+import subprocess
+import sys
+
+
+def test_bench_tiny_smoke(tmp_path):
+    out = tmp_path / "bench.json"
+    r = subprocess.run([sys.executable, "-m", "preflow_ros.cli", "bench", "--size", "tiny", "--calls", "2",
+                        "--latency-calls", "20", "--flow-steps", "3", "--threads", "1", "--json", str(out)],
+                       capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-2000:]
+    result = json.loads(out.read_text())
+    assert [u["method"] for u in result["updates"]] == ["preflow", "qam", "editor"]
+    for u in result["updates"]:
+        assert u["full_update_gflop"] > 0 and u["full_update_ms"] > 0
+    qam, preflow = result["updates"][1], result["updates"][0]
+    assert qam["actor_grad_gflop"] > preflow["actor_grad_gflop"]  # counted work: QAM's backward solve costs more
+    assert [row["K"] for row in result["latency"]] == [1, 4, 8]
+    assert "| preflow | 3 |" in r.stdout
