@@ -94,9 +94,15 @@ def reproduce(ep, checkpoint: str | None = None, seed: int | None = None) -> dic
         steps.append(row)
     diffs = [r["chunk_max_abs_diff"] for r in steps]
     first = next((r["decision"] for r in steps if r["chunk_max_abs_diff"] > 0), None)
+    notes = []
+    device = str(ep.run.get("params", {}).get("device", "cpu"))
+    if not device.startswith("cpu"):  # GPU kernels round differently: low-bit differences are expected
+        notes.append(f"recorded on {device}, re-run on cpu: bit-exact agreement is not expected")
+    if not used["matches_recording"]:
+        notes.append("the checkpoint re-run is not the recorded one (sha256 differs)")
     return {"checkpoint": used, "seed": int(seed), "decisions": len(steps),
             "max_abs_diff": max(diffs, default=0.0), "exact": all(d == 0.0 for d in diffs),
-            "first_divergence": first, "steps": steps}
+            "first_divergence": first, "notes": notes, "steps": steps}
 
 
 def _rrd_path(out: str, bag: Path, many: bool) -> Path:

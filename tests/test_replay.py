@@ -291,7 +291,7 @@ def test_committed_sample_bag():
         ep = read_episode(path)
         assert ep.complete and ep.obs.shape == (40, 28) and ep.proposals.shape == (40, 8, 5, 5)
         assert {"/observation", "/action_chunk", "/reward", "/joint_states", "/episode/event"} | \
-            {f"/policy/{t}" for t in ("proposals", "q_values", "refinement")} <= set(ep.topics)
+            {f"/policy/{t}" for t in ("proposals", "q_values", "refinement", "latency")} <= set(ep.topics)
         with AnyReader([path]) as r:
             assert sum(1 for _ in r.messages()) == sum(i.count for i in ep.topics.values())
     if ep.run["checkpoint"]["sha256"] != sha256_file(EMBEDDED_POLICY / "model.safetensors"):
