@@ -18,6 +18,8 @@
     torch_threads: 0
     # directory for one MCAP bag per episode; '' = no recording
     record_dir: ""
+    # seconds between bag flushes: the most of an open episode a crash loses
+    record_flush_period: 1.0
     # Rerun view of proposals/refinements (off, live, file)
     rerun_mode: "off"
     # rerun_mode file: the .rrd path ('' = <record_dir or .>/preflow.rrd)

@@ -31,6 +31,7 @@ PARAMS = (
     Param("device", "cpu", "torch device (cpu, cuda, cuda:1, ...)"),
     Param("torch_threads", 0, "torch intra-op threads; 0 = torch's default", min=0),
     Param("record_dir", "", "directory for one MCAP bag per episode; '' = no recording"),
+    Param("record_flush_period", 1.0, "seconds between bag flushes: the most of an open episode a crash loses", min=0.01),
     Param("rerun_mode", "off", "Rerun view of proposals/refinements", choices=("off", "live", "file")),
     Param("rerun_path", "", "rerun_mode file: the .rrd path ('' = <record_dir or .>/preflow.rrd)"),
     Param("strict_labels", False, "reject observations whose labels differ from the policy's (else warn once)"),
@@ -88,7 +89,8 @@ class PolicyNode(Node):
         from preflow_ros.recording import EpisodeRecording
 
         params = {spec.name: getattr(self.p, spec.name) for spec in PARAMS}
-        recorder = EpisodeRecorder(Path(self.p.record_dir), make_run_meta(self.p.checkpoint or None, params))
+        recorder = EpisodeRecorder(Path(self.p.record_dir), make_run_meta(self.p.checkpoint or None, params),
+                                   flush_interval_s=self.p.record_flush_period)
         return EpisodeRecording(recorder, self.runtime.policy.env)
 
     def make_viz(self):

@@ -11,7 +11,6 @@ one thread, as the machine has two cores). Each graph leases its own ROS_DOMAIN_
 """
 from __future__ import annotations
 
-import json
 import os
 import time
 from pathlib import Path
@@ -55,10 +54,15 @@ class Probe:
         from diagnostic_msgs.msg import DiagnosticArray
         from std_msgs.msg import String
 
-        self.node.create_subscription(String, tp.EPISODE_EVENT, lambda m: self.events.append(json.loads(m.data)),
-                                      self.qos[tp.EPISODE_EVENT])
+        self.node.create_subscription(String, tp.EPISODE_EVENT, self._on_event, self.qos[tp.EPISODE_EVENT])
         self.node.create_subscription(DiagnosticArray, tp.DIAGNOSTICS,
                                       lambda m: self.diagnostics.update(cv.diagnostics_values(m)), 10)
+
+    def _on_event(self, msg) -> None:
+        try:
+            self.events.append(cv.event_from_msg(msg))
+        except cv.MessageRejected:
+            pass  # the robustness tests publish bad events on purpose
 
     def collect(self, topic: str, msg_type, depth: int = 1000) -> list:
         from rclpy.qos import QoSProfile
@@ -88,6 +92,16 @@ class Probe:
 
     def spin_for(self, seconds: float) -> None:
         self.spin_until(lambda: False, seconds)
+
+    def call_reset(self, timeout: float = 30.0):
+        """Call the bridge's ~/reset (std_srvs/Trigger); returns the response."""
+        from std_srvs.srv import Trigger
+
+        client = self.node.create_client(Trigger, "/sim_bridge/reset")
+        assert client.wait_for_service(timeout_sec=timeout), "sim_bridge ~/reset not available"
+        future = client.call_async(Trigger.Request())
+        assert self.spin_until(future.done, timeout), "~/reset did not answer"
+        return future.result()
 
     def finished(self) -> bool:
         return any(e["event"] == "finished" for e in self.events)
