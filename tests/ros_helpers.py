@@ -135,6 +135,20 @@ class RosGraph:
                                       self.log_path(name), torch_threads=1)
         return self.procs[name]
 
+    def start_executable(self, name: str, executable: Path, params: dict, extra_env: dict | None = None,
+                         ros_args: tuple = ()):
+        """Run an installed executable (as `ros2 run` would) with a params file, on this graph."""
+        import subprocess
+
+        from preflow_ros.processes import write_params
+
+        param_file = write_params(self.workdir / f"{name}.params.yaml", params)
+        env = localhost_env(self.lease.domain_id, OMP_NUM_THREADS="1", **(extra_env or {}))
+        cmd = [str(executable), "--ros-args", *ros_args, "--params-file", str(param_file)]
+        self.procs[name] = subprocess.Popen(cmd, env=env, stdout=open(self.log_path(name), "w"),
+                                            stderr=subprocess.STDOUT, start_new_session=True)
+        return self.procs[name]
+
     def log_path(self, name: str) -> Path:
         return self.workdir / f"{name}.log"
 

@@ -1,0 +1,102 @@
+"""The installed layout: what `ros2 run preflow_ros policy_node` resolves after `colcon build`, and
+the console scripts after `pip install`. ros2cli is not on PyPI, so the test does what
+`ros2 run` does: ament index -> <prefix>/lib/preflow_ros/<executable>, then runs it."""
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from ros_helpers import RosGraph, tiny_checkpoint
+
+REPO = Path(__file__).resolve().parents[1]
+SOURCES = ("setup.py", "setup.cfg", "package.xml", "resource", "config", "preflow_ros", "trainer", "sim_bridge")
+PYVER = f"python{sys.version_info.major}.{sys.version_info.minor}"
+
+
+def copy_sources(dst: Path) -> Path:
+    """The package sources alone (no egg-info, build dirs or caches), so installs never touch the repo."""
+    ignore = shutil.ignore_patterns("__pycache__", "*.egg-info")
+    dst.mkdir(parents=True, exist_ok=True)
+    for name in SOURCES:
+        src = REPO / name
+        (shutil.copytree(src, dst / name, ignore=ignore) if src.is_dir() else shutil.copy2(src, dst / name))
+    return dst
+
+
+def ros2_run_executables(package: str, prefix: Path) -> dict[str, Path]:
+    """ros2run's lookup: the package prefix from the ament index, executables in lib/<package>."""
+    from ament_index_python.packages import get_package_prefix
+
+    old = os.environ.get("AMENT_PREFIX_PATH")
+    os.environ["AMENT_PREFIX_PATH"] = str(prefix)
+    try:
+        found = Path(get_package_prefix(package))
+    finally:
+        os.environ.pop("AMENT_PREFIX_PATH") if old is None else os.environ.__setitem__("AMENT_PREFIX_PATH", old)
+    assert found == prefix
+    lib = found / "lib" / package
+    return {p.name: p for p in lib.iterdir() if p.is_file() and os.access(p, os.X_OK)}
+
+
+@pytest.fixture(scope="module")
+def colcon_prefix(tmp_path_factory):
+    """Install the way colcon's ament_python build does (setup.py install, honouring setup.cfg)."""
+    root = tmp_path_factory.mktemp("colcon")
+    src = copy_sources(root / "src")
+    prefix = root / "install" / "preflow_ros"
+    (root / "build").mkdir()
+    subprocess.run([sys.executable, "setup.py", "-q", "egg_info", "--egg-base", str(root / "build"),
+                    "build", "--build-base", str(root / "build"), "install", "--prefix", str(prefix),
+                    "--record", str(root / "install_manifest.txt"), "--single-version-externally-managed"],
+                   cwd=src, check=True, capture_output=True)
+    return prefix
+
+
+def test_ros2_run_finds_the_executables_after_a_colcon_style_install(colcon_prefix):
+    exes = ros2_run_executables("preflow_ros", colcon_prefix)
+    assert {"policy_node", "sim_bridge"} <= set(exes)
+    share = colcon_prefix / "share"
+    assert (share / "ament_index" / "resource_index" / "packages" / "preflow_ros").is_file()
+    assert (share / "preflow_ros" / "package.xml").is_file()
+    assert {"policy_node.yaml", "sim_bridge.yaml"} <= {p.name for p in (share / "preflow_ros" / "config").iterdir()}
+
+
+def test_installed_executables_serve_an_episode(colcon_prefix, tmp_path):
+    """Both installed executables, the policy node with the installed YAML, run a lockstep episode."""
+    exes = ros2_run_executables("preflow_ros", colcon_prefix)
+    site = colcon_prefix / "lib" / PYVER / "site-packages"
+    env = {"PYTHONPATH": str(site), "AMENT_PREFIX_PATH": str(colcon_prefix)}
+    where = subprocess.run([sys.executable, "-c", "import preflow_ros, sim_bridge; print(preflow_ros.__file__, "
+                            "sim_bridge.__file__)"], env={**os.environ, **env}, capture_output=True, text=True,
+                           cwd=tmp_path)  # not the repo: python -c puts the working directory first
+    assert where.stdout.split() and all(p.startswith(str(site)) for p in where.stdout.split())
+    ckpt = tiny_checkpoint(tmp_path / "ckpt")
+    installed_yaml = colcon_prefix / "share" / "preflow_ros" / "config" / "policy_node.yaml"
+    with RosGraph(tmp_path) as g:
+        g.start_executable("policy_node", exes["policy_node"], {"checkpoint": str(ckpt), "torch_threads": 1},
+                           env, ros_args=("--params-file", str(installed_yaml)))
+        g.start_executable("sim_bridge", exes["sim_bridge"], {"episodes": 1}, env)
+        assert g.probe.spin_until(g.probe.finished, timeout=120), g.log("policy_node")[-2000:]
+        assert g.probe.ends()[0]["length"] == 200
+        assert g.stop("policy_node") == 0 and g.stop("sim_bridge") == 0
+
+
+def test_pip_install_puts_console_scripts_on_path_and_the_ament_marker_in_share(tmp_path):
+    src = copy_sources(tmp_path / "src")
+    prefix = tmp_path / "pip"
+    subprocess.run([sys.executable, "-m", "pip", "install", "-q", "--no-deps", "--no-build-isolation",
+                    "--no-index", "--prefix", str(prefix), str(src)], check=True, capture_output=True)
+    for exe in ("policy_node", "sim_bridge", "preflow"):
+        assert os.access(prefix / "bin" / exe, os.X_OK), exe
+    assert (prefix / "share" / "ament_index" / "resource_index" / "packages" / "preflow_ros").is_file()
+    assert (prefix / "share" / "preflow_ros" / "config" / "policy_node.yaml").is_file()
+    # The script runs the installed code: a bad checkpoint is one clear line and exit code 2.
+    env = {**os.environ, "PYTHONPATH": str(prefix / "lib" / PYVER / "site-packages")}
+    run = subprocess.run([str(prefix / "bin" / "policy_node"), "--ros-args", "-p", "checkpoint:=/nonexistent/ckpt"],
+                         env=env, capture_output=True, text=True, timeout=120)
+    assert run.returncode == 2 and "policy_node: error:" in run.stderr and "Traceback" not in run.stderr
