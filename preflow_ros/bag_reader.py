@@ -216,8 +216,13 @@ def _find(topics: dict[str, list[RawMessage]], rel: str) -> list[RawMessage]:
     return []
 
 
-def _stack(arrays: list[np.ndarray], tail: tuple[int, ...]) -> np.ndarray:
-    return np.stack(arrays) if arrays else np.zeros((0, *tail), dtype=np.float32)
+def _stack(arrays: list[np.ndarray], tail: tuple[int, ...], topic: str) -> np.ndarray:
+    if not arrays:
+        return np.zeros((0, *tail), dtype=np.float32)
+    shapes = {a.shape for a in arrays}
+    if len(shapes) > 1:
+        raise BagError(f"{topic}: messages of different shapes {sorted(shapes)[:3]} cannot form one array")
+    return np.stack(arrays)
 
 
 def _selected_from_labels(q_msgs) -> np.ndarray | None:
@@ -240,6 +245,84 @@ def _infer_selected(proposals: np.ndarray, refinement: np.ndarray, chunks: np.nd
     return np.abs(recon - chunks[:, None]).reshape(len(chunks), proposals.shape[1], -1).max(-1).argmin(1)
 
 
+def _ns(values) -> np.ndarray:
+    return np.asarray(list(values), dtype=np.int64)
+
+
+def _observation_fields(decode, msgs) -> dict:
+    pairs = [(decode(m), m.log_time_ns) for m in msgs]
+    return {"obs": _stack([np.asarray(o.position, dtype=np.float64) for o, _ in pairs], (0,), "observation"),
+            "obs_names": list(pairs[0][0].name) if pairs else [],
+            "obs_stamp_ns": _ns(_stamp_ns(o.header.stamp) for o, _ in pairs), "obs_log_ns": _ns(t for _, t in pairs)}
+
+
+def _chunk_fields(decode, msgs) -> dict:
+    pairs = [(decode(m), m.log_time_ns) for m in msgs]
+    dt = 0.0
+    if pairs and len(pairs[0][0].points) > 1:
+        t1 = pairs[0][0].points[1].time_from_start
+        dt = t1.sec + t1.nanosec * 1e-9
+    return {"chunks": _stack([np.asarray([p.positions for p in c.points], dtype=np.float64) for c, _ in pairs],
+                             (0, 0), "action_chunk"),
+            "action_names": list(pairs[0][0].joint_names) if pairs else [], "chunk_dt": dt,
+            "chunk_stamp_ns": _ns(_stamp_ns(c.header.stamp) for c, _ in pairs),
+            "chunk_log_ns": _ns(t for _, t in pairs)}
+
+
+def _trace_fields(decode, by_topic, chunks: np.ndarray, config: dict) -> dict:
+    """proposals, q_values, refinement, and which proposal each chunk came from."""
+    q_msgs = [decode(m) for m in _find(by_topic, "policy/q_values")]
+    out = {"proposals": _stack([_multiarray(decode(m), m.topic) for m in _find(by_topic, "policy/proposals")],
+                               (0, 0, 0), "policy/proposals"),
+           "q_values": _stack([_multiarray(q, "policy/q_values") for q in q_msgs], (0,), "policy/q_values"),
+           "refinement": _stack([_multiarray(decode(m), m.topic) for m in _find(by_topic, "policy/refinement")],
+                                (0, 0), "policy/refinement")}
+    explicit = _find(by_topic, "policy/selected")
+    selected = np.asarray([decode(m).data for m in explicit], dtype=np.int64) if explicit else \
+        (_selected_from_labels(q_msgs) if q_msgs else None)
+    if selected is None:
+        selected = _infer_selected(out["proposals"], out["refinement"], chunks, config.get("action_low", -1.0),
+                                   config.get("action_high", 1.0))
+    latency = _find(by_topic, "policy/latency")
+    return {**out, "selected": selected, "latency": np.asarray([float(decode(m).data) for m in latency]),
+            "latency_log_ns": _ns(m.log_time_ns for m in latency)}
+
+
+def _step_fields(decode, by_topic) -> dict:
+    rewards = _find(by_topic, "reward")
+    joints = [(decode(m), m.log_time_ns) for m in _find(by_topic, "joint_states")]
+    return {"rewards": np.asarray([float(decode(m).data) for m in rewards], dtype=np.float64),
+            "reward_log_ns": _ns(m.log_time_ns for m in rewards),
+            "joint_names": list(joints[0][0].name) if joints else [],
+            "joint_positions": _stack([np.asarray(j.position, dtype=np.float64) for j, _ in joints], (0,),
+                                      "joint_states"),
+            "joint_log_ns": _ns(t for _, t in joints)}
+
+
+def _events(decode, msgs) -> list[dict]:
+    events = []
+    for m in msgs:
+        text = decode(m).data
+        try:
+            event = json.loads(text)
+        except json.JSONDecodeError:
+            event = None
+        events.append({**(event if isinstance(event, dict) else {"text": text}), "log_ns": m.log_time_ns})
+    return events
+
+
+def _metadata_fields(raw: RawBag) -> dict:
+    rosbag2 = {}
+    if "serialized_metadata" in raw.metadata.get("rosbag2", {}):
+        import yaml
+
+        rosbag2 = yaml.safe_load(raw.metadata["rosbag2"]["serialized_metadata"]) or {}
+    outcome = raw.metadata.get("preflow/outcome", {"complete": False, "reason": raw.problem or "no outcome record"})
+    return {"complete": raw.complete and bool(outcome.get("complete", False)), "outcome": outcome,
+            "run": raw.metadata.get("preflow/run", {}), "episode": raw.metadata.get("preflow/episode", {}),
+            "rosbag2": rosbag2}
+
+
 def read_episode(path: str | Path) -> Episode:
     """Decode one episode bag (`.mcap`, `.incomplete.mcap` or a crashed `.mcap.partial`)."""
     raw = read_raw(path)
@@ -247,65 +330,14 @@ def read_episode(path: str | Path) -> Episode:
     by_topic: dict[str, list[RawMessage]] = {}
     for m in raw.messages:
         by_topic.setdefault(m.topic, []).append(m)
+    meta = _metadata_fields(raw)
+    chunks = _chunk_fields(decode, _find(by_topic, "action_chunk"))
+    config = meta["run"].get("checkpoint", {}).get("config", {})
     topics = {t: TopicInfo(ms[0].type_name, len(ms), ms[0].qos) for t, ms in by_topic.items()}
-
-    obs_msgs = [(decode(m), m.log_time_ns) for m in _find(by_topic, "observation")]
-    chunk_msgs = [(decode(m), m.log_time_ns) for m in _find(by_topic, "action_chunk")]
-    obs = _stack([np.asarray(o.position, dtype=np.float64) for o, _ in obs_msgs], (0,))
-    chunks = _stack([np.asarray([p.positions for p in c.points], dtype=np.float64) for c, _ in chunk_msgs], (0, 0))
-    proposals = _stack([_multiarray(decode(m), m.topic) for m in _find(by_topic, "policy/proposals")], (0, 0, 0))
-    q_msgs = [decode(m) for m in _find(by_topic, "policy/q_values")]
-    q_values = _stack([_multiarray(q, "policy/q_values") for q in q_msgs], (0,))
-    refinement = _stack([_multiarray(decode(m), m.topic) for m in _find(by_topic, "policy/refinement")], (0, 0))
-    selected_msgs = _find(by_topic, "policy/selected")
-    cfg = raw.metadata.get("preflow/run", {}).get("checkpoint", {}).get("config", {})
-    selected = _selected_from_labels(q_msgs) if q_msgs else None
-    if selected_msgs:
-        selected = np.asarray([decode(m).data for m in selected_msgs], dtype=np.int64)
-    if selected is None:
-        selected = _infer_selected(proposals, refinement, chunks, cfg.get("action_low", -1.0),
-                                   cfg.get("action_high", 1.0))
-    latency_msgs = _find(by_topic, "policy/latency")
-    reward_msgs = _find(by_topic, "reward")
-    joint_msgs = [(decode(m), m.log_time_ns) for m in _find(by_topic, "joint_states")]
-    events = []
-    for m in _find(by_topic, "episode/event"):
-        text = decode(m).data
-        try:
-            events.append({**json.loads(text), "log_ns": m.log_time_ns})
-        except json.JSONDecodeError:
-            events.append({"text": text, "log_ns": m.log_time_ns})
-
-    dt = 0.0
-    if chunk_msgs and len(chunk_msgs[0][0].points) > 1:
-        t1 = chunk_msgs[0][0].points[1].time_from_start
-        dt = t1.sec + t1.nanosec * 1e-9
-    rosbag2 = {}
-    if "serialized_metadata" in raw.metadata.get("rosbag2", {}):
-        import yaml
-
-        rosbag2 = yaml.safe_load(raw.metadata["rosbag2"]["serialized_metadata"]) or {}
-    outcome = raw.metadata.get("preflow/outcome", {"complete": False, "reason": raw.problem or "no outcome record"})
-    return Episode(
-        path=raw.path, complete=raw.complete and bool(outcome.get("complete", False)),
-        run=raw.metadata.get("preflow/run", {}), episode=raw.metadata.get("preflow/episode", {}),
-        outcome=outcome, rosbag2=rosbag2, topics=topics,
-        obs=obs, obs_names=list(obs_msgs[0][0].name) if obs_msgs else [],
-        obs_stamp_ns=np.asarray([_stamp_ns(o.header.stamp) for o, _ in obs_msgs], dtype=np.int64),
-        obs_log_ns=np.asarray([t for _, t in obs_msgs], dtype=np.int64),
-        chunks=chunks, action_names=list(chunk_msgs[0][0].joint_names) if chunk_msgs else [],
-        chunk_stamp_ns=np.asarray([_stamp_ns(c.header.stamp) for c, _ in chunk_msgs], dtype=np.int64),
-        chunk_log_ns=np.asarray([t for _, t in chunk_msgs], dtype=np.int64), chunk_dt=dt,
-        proposals=proposals, q_values=q_values, refinement=refinement, selected=selected,
-        latency=np.asarray([float(decode(m).data) for m in latency_msgs], dtype=np.float64),
-        latency_log_ns=np.asarray([m.log_time_ns for m in latency_msgs], dtype=np.int64),
-        rewards=np.asarray([float(decode(m).data) for m in reward_msgs], dtype=np.float64),
-        reward_log_ns=np.asarray([m.log_time_ns for m in reward_msgs], dtype=np.int64),
-        joint_names=list(joint_msgs[0][0].name) if joint_msgs else [],
-        joint_positions=_stack([np.asarray(j.position, dtype=np.float64) for j, _ in joint_msgs], (0,)),
-        joint_log_ns=np.asarray([t for _, t in joint_msgs], dtype=np.int64),
-        events=events,
-    )
+    events = _events(decode, _find(by_topic, "episode/event"))
+    return Episode(path=raw.path, topics=topics, events=events, **meta, **chunks,
+                   **_observation_fields(decode, _find(by_topic, "observation")),
+                   **_trace_fields(decode, by_topic, chunks["chunks"], config), **_step_fields(decode, by_topic))
 
 
 def episode_files(path: str | Path) -> list[Path]:

@@ -1,7 +1,8 @@
 """Rerun view of PReFlow decisions: the MuJoCo scene, K proposal paths, the refined chunk, Q-values.
 
     viz = RerunLogger("file", "episode.rrd")          # or "live" (a viewer at RERUN_URL), or "off"
-    viz.log_event({"event": "start", "task": "cube-single-play-singletask-task1-v0", "stamp_ns": 0, "dt_ns": 50_000_000})
+    viz.log_event({"event": "start", "task": "cube-single-play-singletask-task1-v0", "stamp_ns": 0,
+                   "dt_ns": 50_000_000})
     viz.log_step(stamp_ns=..., obs=obs, decision=decision, latency_ms=3.1)   # what policy_node calls
     viz.close()
 
