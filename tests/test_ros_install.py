@@ -89,8 +89,11 @@ def test_installed_executables_serve_an_episode(colcon_prefix, tmp_path):
 def test_pip_install_puts_console_scripts_on_path_and_the_ament_marker_in_share(tmp_path):
     src = copy_sources(tmp_path / "src")
     prefix = tmp_path / "pip"
-    subprocess.run([sys.executable, "-m", "pip", "install", "-q", "--no-deps", "--no-build-isolation",
-                    "--no-index", "--prefix", str(prefix), str(src)], check=True, capture_output=True)
+    own_script = Path(sys.executable).with_name("policy_node")
+    had_own_script = own_script.exists()
+    # --ignore-installed: without it pip first uninstalls the venv's own (editable) preflow_ros.
+    subprocess.run([sys.executable, "-m", "pip", "install", "-q", "--no-deps", "--no-build-isolation", "--no-index",
+                    "--ignore-installed", "--prefix", str(prefix), str(src)], check=True, capture_output=True)
     for exe in ("policy_node", "sim_bridge", "preflow"):
         assert os.access(prefix / "bin" / exe, os.X_OK), exe
     assert (prefix / "share" / "ament_index" / "resource_index" / "packages" / "preflow_ros").is_file()
@@ -100,3 +103,4 @@ def test_pip_install_puts_console_scripts_on_path_and_the_ament_marker_in_share(
     run = subprocess.run([str(prefix / "bin" / "policy_node"), "--ros-args", "-p", "checkpoint:=/nonexistent/ckpt"],
                          env=env, capture_output=True, text=True, timeout=120)
     assert run.returncode == 2 and "policy_node: error:" in run.stderr and "Traceback" not in run.stderr
+    assert own_script.exists() == had_own_script  # the venv's own install is intact
