@@ -72,6 +72,7 @@ class RerunLogger:
         self.num_cubes = 0
         self.action_scale = np.full(3, 0.05)
         self.episode_start_ns, self.dt_ns, self.step = 0, 50_000_000, 0
+        self.step_offset, self.episodes_started = 0, 0   # `step` keeps counting across a run's episodes
         self.trail: list[np.ndarray] = []
         self._scene_thread: threading.Thread | None = None
         self.rec = None
@@ -153,6 +154,10 @@ class RerunLogger:
             return
         if event.get("event") == "start":
             self.episode_start_ns = int(event.get("stamp_ns") or 0)
+            # One .rrd per node run holds every episode: continue the step timeline after the last
+            # one instead of restarting at 0, where the new episode would overwrite the old.
+            self.step_offset = self.step + 1 if self.episodes_started else 0
+            self.episodes_started += 1
             self.dt_ns = int(event.get("dt_ns") or self.dt_ns)
             self.trail = []
             task = event.get("task")
@@ -175,7 +180,7 @@ class RerunLogger:
             return
         import time
 
-        step = max(0, round((int(stamp_ns) - self.episode_start_ns) / self.dt_ns))
+        step = self.step_offset + max(0, round((int(stamp_ns) - self.episode_start_ns) / self.dt_ns))
         self.set_time(step, time_ns if time_ns is not None else time.time_ns(), int(stamp_ns))
         if qpos is None and self.scene is not None and self.num_cubes:
             qpos = self.scene.qpos_from_cube_obs(np.asarray(obs, dtype=np.float64), self.num_cubes)
