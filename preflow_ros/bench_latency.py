@@ -1,0 +1,212 @@
+"""Benchmark of the ROS runtime (a measurement, not a test): README "ROS runtime" reports its output.
+
+    python -m preflow_ros.bench_latency --chunks 1000 --episodes 3 --threads 1 --json bench.json
+
+1. Latency: a random-init checkpoint at paper size (4x512 MLPs, 10 critics, 10 flow steps, obs 28,
+   chunk 5x5) served by a real policy_node process with K=1 and K=8. A driver node sends
+   observations one at a time and waits for each chunk; reported are the node's own
+   obs-received -> chunk-published time (its `policy/latency` topic) and the driver's round trip
+   (publish -> chunk received, i.e. plus DDS transport), p50/p99 over `--chunks` chunks after
+   `--warmup` discarded ones.
+2. Throughput: env steps per second of lockstep episodes through sim_bridge + policy_node, against
+   the same episodes in one process (trainer.evaluation.evaluate) and the bare env (zero actions).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from preflow_ros import conversions as cv
+
+ENV = "cube-single-play-singletask-task1-v0"
+
+
+def paper_checkpoint(path: Path, seed: int = 0) -> Path:
+    import torch
+
+    from trainer.agents.preflow import PReFlowAgent
+    from trainer.checkpoint import save_checkpoint
+    from trainer.config import AgentConfig
+
+    torch.manual_seed(seed)
+    cfg = AgentConfig(hidden=(512, 512, 512, 512), num_critics=10, flow_steps=10, horizon=5, num_proposals=8)
+    return save_checkpoint(path, PReFlowAgent(28, 5, cfg), env=ENV, step=0)
+
+
+def observation_pool(n: int = 64, seed: int = 0) -> list[np.ndarray]:
+    """Real cube-single observations along random-action trajectories."""
+    from trainer.envs import make_env
+
+    env, rng = make_env(ENV), np.random.default_rng(seed)
+    obs, pool = env.reset(seed=seed)[0], []
+    while len(pool) < n:
+        pool.append(obs)
+        obs, _, term, trunc, _ = env.step(rng.uniform(-1, 1, 5).astype(np.float32))
+        if term or trunc:
+            obs = env.reset(seed=seed + len(pool))[0]
+    return pool
+
+
+def _percentiles(ms) -> dict:
+    ms = np.asarray(ms, dtype=np.float64)
+    return {"p50_ms": round(float(np.percentile(ms, 50)), 2), "p99_ms": round(float(np.percentile(ms, 99)), 2),
+            "mean_ms": round(float(ms.mean()), 2), "n": int(ms.size)}
+
+
+class _Graph:
+    """A leased localhost domain, the nodes as processes, and an in-process driver node."""
+
+    def __init__(self, workdir: Path):
+        import rclpy
+        from rclpy.executors import SingleThreadedExecutor
+
+        from preflow_ros.processes import DomainLease, localhost_env, use_localhost_graph
+
+        self.workdir, self.lease, self.procs = workdir, DomainLease(), []
+        use_localhost_graph(self.lease.domain_id)
+        self.env = localhost_env(self.lease.domain_id)
+        self.context = rclpy.Context()
+        rclpy.init(context=self.context, domain_id=self.lease.domain_id)
+        self.node = rclpy.create_node("bench_driver", context=self.context)
+        self.executor = SingleThreadedExecutor(context=self.context)
+        self.executor.add_node(self.node)
+
+    def start(self, name: str, params: dict, threads: int):
+        from preflow_ros.processes import start_node
+
+        proc = start_node(name, params, self.lease.domain_id, self.workdir, self.workdir / f"{name}.log", threads)
+        self.procs.append(proc)
+        return proc
+
+    def spin_until(self, predicate, timeout: float) -> bool:
+        deadline = time.monotonic() + timeout
+        while not predicate():
+            if time.monotonic() > deadline:
+                return False
+            self.executor.spin_once(timeout_sec=0.01)
+        return True
+
+    def close(self) -> None:
+        import rclpy
+
+        from preflow_ros.processes import stop_node
+
+        for proc in self.procs:
+            stop_node(proc)
+        rclpy.try_shutdown(context=self.context)
+        self.lease.close()
+
+
+def measure_latency(ckpt: Path, k: int, chunks: int, warmup: int, threads: int, workdir: Path) -> dict:
+    from sensor_msgs.msg import JointState
+    from std_msgs.msg import Float32
+    from trajectory_msgs.msg import JointTrajectory
+
+    from preflow_ros import topics as tp
+    from preflow_ros.labels import observation_labels
+
+    g = _Graph(workdir)
+    try:
+        g.start("policy_node", {"checkpoint": str(ckpt), "num_proposals": k, "torch_threads": threads,
+                                "stats_period": 600.0}, threads)
+        qos = tp.qos_profiles()
+        pub = g.node.create_publisher(JointState, tp.OBSERVATION, qos[tp.OBSERVATION])
+        got, node_ms = {}, []
+        g.node.create_subscription(JointTrajectory, tp.ACTION_CHUNK,
+                                   lambda m: got.setdefault(cv.stamp_to_ns(m.header.stamp), time.perf_counter()), 100)
+        g.node.create_subscription(Float32, tp.LATENCY, lambda m: node_ms.append(m.data), 10_000)
+        assert g.spin_until(lambda: pub.get_subscription_count() > 0 and g.node.count_publishers(tp.ACTION_CHUNK),
+                            120), "policy_node did not come up"
+        g.spin_until(lambda: False, 1.0)  # let both directions of discovery settle
+        pool, labels, rtt = observation_pool(), observation_labels(ENV, 28), []
+        for i in range(warmup + chunks):
+            stamp = (i + 1) * 50_000_000
+            sent = time.perf_counter()
+            pub.publish(cv.observation_msg(pool[i % len(pool)], labels, stamp))
+            if not g.spin_until(lambda: stamp in got, 10.0):
+                raise RuntimeError(f"no chunk for observation {i} (see {workdir}/policy_node.log)")
+            if i >= warmup:
+                rtt.append((got[stamp] - sent) * 1e3)
+        g.spin_until(lambda: len(node_ms) >= warmup + chunks, 5.0)
+    finally:
+        g.close()
+    return {"K": k, "node": _percentiles(node_ms[warmup:]), "round_trip": _percentiles(rtt)}
+
+
+def measure_throughput(ckpt: Path, k: int, episodes: int, threads: int, workdir: Path) -> dict:
+    import torch
+    from std_msgs.msg import String
+
+    from preflow_ros import topics as tp
+    from trainer.envs import make_env
+    from trainer.evaluation import evaluate
+    from trainer.policy import Policy
+
+    g = _Graph(workdir)
+    try:
+        events = []
+        g.node.create_subscription(String, tp.EPISODE_EVENT, lambda m: events.append((time.perf_counter(),
+                                   json.loads(m.data))), tp.qos_profiles()[tp.EPISODE_EVENT])
+        g.start("policy_node", {"checkpoint": str(ckpt), "num_proposals": k, "torch_threads": threads}, threads)
+        g.start("sim_bridge", {"episodes": episodes}, threads)
+        assert g.spin_until(lambda: any(e["event"] == "finished" for _, e in events), 600), "episodes did not finish"
+    finally:
+        g.close()
+    starts = [t for t, e in events if e["event"] == "start"]
+    ends = [(t, e) for t, e in events if e["event"] == "end"]
+    ros_steps = sum(e["length"] for _, e in ends)
+    ros_rate = ros_steps / (ends[-1][0] - starts[0])
+
+    torch.set_num_threads(threads)
+    policy = Policy.load(ckpt, num_proposals=k)
+    env = make_env(ENV)
+    t0 = time.perf_counter()
+    result = evaluate(policy, ENV, episodes=episodes, seed=0, progress=False, env=env)
+    inproc_rate = result.mean_episode_length * episodes / (time.perf_counter() - t0)
+    env.reset(seed=0)
+    t0, n = time.perf_counter(), 0
+    for _ in range(episodes * 200):
+        _, _, term, trunc, _ = env.step(np.zeros(5, dtype=np.float32))
+        n += 1
+        if term or trunc:
+            env.reset(seed=n)
+    env_rate = n / (time.perf_counter() - t0)
+    return {"K": k, "episodes": episodes, "ros_lockstep_steps_per_s": round(ros_rate, 1),
+            "in_process_steps_per_s": round(inproc_rate, 1), "env_only_steps_per_s": round(env_rate, 1),
+            "ros_vs_in_process": round(ros_rate / inproc_rate, 3)}
+
+
+def main(argv=None) -> dict:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--chunks", type=int, default=1000)
+    p.add_argument("--warmup", type=int, default=50)
+    p.add_argument("--episodes", type=int, default=3)
+    p.add_argument("--threads", type=int, default=1, help="torch threads in every process")
+    p.add_argument("--ks", default="1,8")
+    p.add_argument("--json", default=None)
+    args = p.parse_args(argv)
+    os.environ.setdefault("MUJOCO_GL", "disable")
+    work = Path(tempfile.mkdtemp(prefix="preflow_bench_"))
+    ckpt = paper_checkpoint(work / "paper_ckpt")
+    out = {"machine": {"cpus": os.cpu_count(), "load_avg_start": os.getloadavg(), "python": platform.python_version()},
+           "threads": args.threads, "latency": [], "throughput": []}
+    for k in map(int, args.ks.split(",")):
+        out["latency"].append(measure_latency(ckpt, k, args.chunks, args.warmup, args.threads, work))
+        print(json.dumps(out["latency"][-1]), flush=True)
+        out["throughput"].append(measure_throughput(ckpt, k, args.episodes, args.threads, work))
+        print(json.dumps(out["throughput"][-1]), flush=True)
+    out["machine"]["load_avg_end"] = os.getloadavg()
+    if args.json:
+        Path(args.json).write_text(json.dumps(out, indent=2))
+    return out
+
+
+if __name__ == "__main__":
+    main()
