@@ -124,8 +124,8 @@ def run(args) -> dict:
     bridge_params = {"env": env_name, "mode": "lockstep", "seed": args.seed, "episodes": args.episodes}
     logs = {name: out / "logs" / f"{name}.log" for name in ("policy_node", "sim_bridge")}
     with DomainLease() as lease:
-        procs = {"policy_node": start_node("policy_node", policy_params, lease.domain_id, out / "logs", logs["policy_node"]),
-                 "sim_bridge": start_node("sim_bridge", bridge_params, lease.domain_id, out / "logs", logs["sim_bridge"])}
+        procs = {name: start_node(name, params, lease.domain_id, out / "logs", logs[name])
+                 for name, params in (("policy_node", policy_params), ("sim_bridge", bridge_params))}
         _use_private_graph(localhost_env(lease.domain_id))  # read when the context creates its participant
         context = rclpy.Context()
         rclpy.init(context=context, domain_id=lease.domain_id)
@@ -162,7 +162,8 @@ def _summary(args, env_name, ends, latency, out: Path, rrd, codes) -> dict:
               "chunks": int(latency.get("chunks", 0)), "bags": bags,
               "rrd": str(rrd) if rrd is not None and rrd.exists() else None, "exit_codes": codes}
     print(f"success rate {result['success_rate']:.2f} ({sum(successes)}/{len(ends)})  "
-          f"latency p50 {result['latency_p50_ms']} ms  p99 {result['latency_p99_ms']} ms over {result['chunks']} chunks")
+          f"latency p50 {result['latency_p50_ms']} ms  p99 {result['latency_p99_ms']} ms "
+          f"over {result['chunks']} chunks")
     print(f"bags ({len(bags)}): {out / 'bags'}")
     for b in bags:
         print(f"  {b}")

@@ -31,7 +31,8 @@ PARAMS = (
     Param("device", "cpu", "torch device (cpu, cuda, cuda:1, ...)"),
     Param("torch_threads", 0, "torch intra-op threads; 0 = torch's default", min=0),
     Param("record_dir", "", "directory for one MCAP bag per episode; '' = no recording"),
-    Param("record_flush_period", 1.0, "seconds between bag flushes: the most of an open episode a crash loses", min=0.01),
+    Param("record_flush_period", 1.0, "seconds between bag flushes: the most of an open episode a crash loses",
+          min=0.01),
     Param("rerun_mode", "off", "Rerun view of proposals/refinements", choices=("off", "live", "file")),
     Param("rerun_path", "", "rerun_mode file: the .rrd path ('' = <record_dir or .>/preflow.rrd)"),
     Param("strict_labels", False, "reject observations whose labels differ from the policy's (else warn once)"),
@@ -61,7 +62,8 @@ class PolicyNode(Node):
         self.create_subscription(JointState, tp.OBSERVATION, self.on_observation, qos[tp.OBSERVATION])
         self.create_timer(self.p.stats_period, self.report)
         pol = self.runtime.policy
-        self.get_logger().info(f"serving {self.p.checkpoint or 'the embedded policy'} ({pol.env}): K={pol.num_proposals} "
+        self.get_logger().info(f"serving {self.p.checkpoint or 'the embedded policy'} ({pol.env}): "
+                               f"K={pol.num_proposals} "
                                f"selection={pol.selection} delta={float(pol.agent.delta):.3g}")
 
     # ---- construction ----
@@ -97,12 +99,15 @@ class PolicyNode(Node):
         if self.p.rerun_mode == "off":
             return None
         try:
+            from preflow_ros.policy_runtime import rerun_scene_args
             from preflow_ros.rerun_viz import RerunLogger
         except ImportError as e:
             self.get_logger().error(f"rerun_mode={self.p.rerun_mode} but rerun_viz is unavailable ({e})")
             return None
-        path = self.p.rerun_path or str(Path(self.p.record_dir or ".") / "preflow.rrd")
-        return RerunLogger(self.p.rerun_mode, path)
+        viz = RerunLogger(self.p.rerun_mode, self.p.rerun_path or str(Path(self.p.record_dir or ".") / "preflow.rrd"))
+        # Build the scene now: built lazily it competes with the first episode's decisions for the GIL.
+        self.guard("rerun", lambda: viz.set_scene(*rerun_scene_args(self.runtime.policy.env)))
+        return viz
 
     # ---- callbacks ----
     def on_event(self, msg: String) -> None:

@@ -27,13 +27,15 @@ from sim_bridge.episode import EpisodeRunner, StepResult
 from sim_bridge.schedule import ChunkGate, RealtimeSchedule, TimedChunk
 
 PARAMS = (
-    Param("env", "cube-single-play-singletask-task1-v0", "OGBench single-task env id (short forms like cube-single-task2 work)"),
+    Param("env", "cube-single-play-singletask-task1-v0",
+          "OGBench single-task env id (short forms like cube-single-task2 work)"),
     Param("mode", "lockstep", "lockstep waits for each chunk (deterministic); realtime steps at the control rate",
           choices=("lockstep", "realtime")),
     Param("seed", 0, "base seed: episode i resets the env with seed + i, as trainer.evaluation does", min=0),
     Param("episodes", 0, "episodes to run by auto-reset (0 = no limit); ~/reset always starts one", min=0),
     Param("auto_reset", True, "start the next episode when one ends, else wait for ~/reset"),
-    Param("wait_for_policy", True, "start episode 0 only once a policy subscribes to observation and publishes action_chunk"),
+    Param("wait_for_policy", True,
+          "start episode 0 only once a policy subscribes to observation and publishes action_chunk"),
     Param("resend_timeout", 1.0, "seconds without an answer before the observation is published again", min=0.05),
     Param("request_lead", 0, "realtime: publish the next observation when this many points are left to run", min=0),
     Param("max_chunk_points", 64, "longest chunk accepted; longer ones are rejected", min=1),

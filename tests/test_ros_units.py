@@ -184,7 +184,8 @@ def test_runtime_reseeds_per_episode_and_answers_a_resent_observation_without_ne
 
     warnings = []
     rt = PolicyRuntime(runtime_policy, warn=warnings.append)
-    obs = lambda stamp, labels=None: cv.observation_msg(np.full(28, 0.1), labels or rt.expected_labels, stamp)  # noqa: E731
+    def obs(stamp, labels=None):
+        return cv.observation_msg(np.full(28, 0.1), labels or rt.expected_labels, stamp)
     rt.on_event(cv.event_msg({"event": "start", "seed": 5, "stamp_ns": 10}))
     a = rt.answer(obs(10))
     again = rt.answer(obs(10))
