@@ -64,6 +64,8 @@ def test_ros2_run_finds_the_executables_after_a_colcon_style_install(colcon_pref
     assert (share / "ament_index" / "resource_index" / "packages" / "preflow_ros").is_file()
     assert (share / "preflow_ros" / "package.xml").is_file()
     assert {"policy_node.yaml", "sim_bridge.yaml"} <= {p.name for p in (share / "preflow_ros" / "config").iterdir()}
+    site = colcon_prefix / "lib" / PYVER / "site-packages"
+    assert (site / "preflow_ros" / "fastdds_localhost.xml").is_file()  # the demo's localhost-only DDS profile
 
 
 def test_installed_executables_serve_an_episode(colcon_prefix, tmp_path):
