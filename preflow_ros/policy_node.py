@@ -64,7 +64,7 @@ class PolicyNode(Node):
         pol = self.runtime.policy
         self.get_logger().info(f"serving {self.p.checkpoint or 'the embedded policy'} ({pol.env}): "
                                f"K={pol.num_proposals} "
-                               f"selection={pol.selection} delta={float(pol.agent.delta):.3g}")
+                               f"selection={pol.selection} {pol.agent.summary()}")
 
     # ---- construction ----
     def load_runtime(self):
