@@ -35,7 +35,7 @@ def test_sweep_on_local_ray_then_report(netns, tiny_dataset, tmp_path):
     out = tmp_path / "sweep"
     args = ["sweep", "--out", str(out), "--workers", "2", "--grid", "seed=0,1",
             "--set", f"env={TINY_ENV}", "--set", f"dataset_path={tiny_dataset}", "--set", "steps=6",
-            "--set", "eval_interval=3", "--set", "eval_episodes=1", "--set", "log_interval=3",
+            "--set", "eval_interval=6", "--set", "eval_episodes=1", "--set", "log_interval=3",
             "--set", "save_interval=3", "--set", "threads=1"]
     args += [x for k, v in TINY_AGENT.items() for x in ("--set", f"{k}={v}")]
     r = _cli(*args, "--json", str(tmp_path / "sweep.json"), isolated=True)
