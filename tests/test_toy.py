@@ -26,9 +26,11 @@ def test_toy_command_writes_samples_kl_and_png(method, tmp_path):
     assert np.isfinite(actions).all()
     with open(out / "kl.csv") as f:
         rows = list(csv.DictReader(f))
-    assert list(rows[0]) == ["step", "kl"]
+    assert list(rows[0]) == ["step", "kl", "kl_euler"]
     assert [int(r["step"]) for r in rows] == [0, 1, 2]
-    assert all(math.isfinite(float(r["kl"])) for r in rows)
+    assert all(math.isfinite(float(r["kl"])) and math.isfinite(float(r["kl_euler"])) for r in rows)
+    if method == "gaussian":  # closed-form density: no discretisation, the two estimates are the same number
+        assert all(r["kl"] == r["kl_euler"] for r in rows)
     assert (out / "toy.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert summary["method"] == method and len(summary["mode_fractions"]) == 3

@@ -148,7 +148,7 @@ def build_parser() -> argparse.ArgumentParser:
     y.add_argument("--batch-size", type=int, default=None, help="default per method; --paper: 4096 / 32768 / 4096")
     y.add_argument("--eval-samples", type=int, default=None, help="final KL samples, saved (default 10000)")
     y.add_argument("--paper", action="store_true", help="the paper's budget: 100K steps, its batch sizes, "
-                                                        "100K KL samples (hours on a CPU)")
+                                                        "100K KL samples (1-4 days per method on one CPU core)")
     y.add_argument("--json", help="write the summary here")
     return p
 

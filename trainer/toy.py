@@ -9,7 +9,9 @@ One fixed proposal a, a fixed analytic critic Q(a~), and three ways to extract a
 
 All three target the same law q*(a~) ∝ N(a~; a, delta^2 I) exp(tau Q(a~)) (= q*(y) under a~ = a + delta y),
 so one KL(q || q*) estimator in action space compares them. Flow log-densities come from the
-instantaneous change of variables along the Euler ODE path with the exact 2x2 Jacobian trace.
+instantaneous change of variables along the Euler ODE path with the exact 2x2 Jacobian trace (`kl`);
+`kl_euler` uses the exact log-det of each Euler step instead, i.e. the density of the samples actually drawn.
+At 32 steps the two differ by O(h) (0.1-0.5 nats on sharply peaked flows: see README, "Toy experiment").
 
     preflow toy --method flow --out runs/toy/flow          # reduced budget, ~2-3 min on 2 cores
     preflow toy --method qam --paper --out runs/toy/qam    # the paper's 100K steps and batch sizes
@@ -354,7 +356,8 @@ def train_toy(cfg: ToyConfig, log=print) -> tuple[nn.Module, list[dict]]:
     return method, history
 
 
-def plot_toy(path: Path, actions: np.ndarray, history: list[dict], title: str, max_points: int = 4000) -> None:
+def plot_toy(path: Path, actions: np.ndarray, history: list[dict], title: str, kl_label: str,
+             max_points: int = 4000) -> None:
     """Left: samples over the target density q*(a~). Right: KL(q || q*) over training (log-log)."""
     import matplotlib
     matplotlib.use("Agg")
@@ -384,10 +387,10 @@ def plot_toy(path: Path, actions: np.ndarray, history: list[dict], title: str, m
     ax.set_title(title, fontsize=10)
 
     steps = np.maximum([h["step"] for h in history], 1)
-    ax_kl.plot(steps, np.clip([h["kl"] for h in history], 1e-3, None), "o-", label="ODE change of variables (kl.csv)")
+    ax_kl.plot(steps, np.clip([h["kl"] for h in history], 1e-3, None), "o-", label=kl_label)
     if any(h["kl_euler"] != h["kl"] for h in history):
         ax_kl.plot(steps, np.clip([h["kl_euler"] for h in history], 1e-3, None), "s--", ms=4, alpha=0.7,
-                   label="exact density of the Euler map (summary.json)")
+                   label="exact density of the Euler map (kl_euler)")
     ax_kl.set(xscale="log", yscale="log", xlabel="step (step 0 drawn at 1)", ylabel=r"KL$(q\,\|\,q^\star)$")
     ax_kl.grid(True, which="both", alpha=0.3)
     ax_kl.legend(fontsize=8)
@@ -397,7 +400,11 @@ def plot_toy(path: Path, actions: np.ndarray, history: list[dict], title: str, m
 
 
 def run_toy(cfg: ToyConfig, out: str | Path, log=print) -> dict:
-    """Train, then write samples.npz (`actions`, [n, 2]), kl.csv (step, kl) and toy.png into `out`."""
+    """Train, then write samples.npz (`actions`, [n, 2]), kl.csv and toy.png into `out`.
+
+    kl.csv: step, kl (log q from the ODE change of variables; closed form for the Gaussian) and kl_euler
+    (log q = the exact density of the Euler map that drew the samples; equal to kl for the Gaussian).
+    """
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     out = Path(out)
@@ -410,16 +417,17 @@ def run_toy(cfg: ToyConfig, out: str | Path, log=print) -> dict:
     np.savez(out / "samples.npz", actions=actions)
     with open(out / "kl.csv", "w", newline="") as f:
         writer = csv.writer(f)
-        writer.writerow(["step", "kl"])
-        writer.writerows((h["step"], f"{h['kl']:.6f}") for h in history)
+        writer.writerow(["step", "kl", "kl_euler"])
+        writer.writerows((h["step"], f"{h['kl']:.6f}", f"{h['kl_euler']:.6f}") for h in history)
     fractions = mode_fractions(final["actions"])
     title = (f"{cfg.method}: {final['step']} steps, KL {final['kl']:.3f}\n"
              f"near $\\mu_{{1,2,3}}$: " + ", ".join(f"{f:.2f}" for f in fractions)
              + "  (target: " + ", ".join(f"{f:.2f}" for f in target_mode_fractions()) + ")")
-    plot_toy(out / "toy.png", actions, history, title)
+    kl_label = "closed-form density (kl)" if cfg.method == "gaussian" else "ODE change of variables (kl)"
+    plot_toy(out / "toy.png", actions, history, title, kl_label)
     return {"method": cfg.method, "steps": cfg.steps, "seed": cfg.seed, "batch_size": cfg.batch_size,
             "final_kl": final["kl"], "final_kl_stderr": final["stderr"],
-            "final_kl_euler_logdet": final["kl_euler"], "initial_kl": history[0]["kl"],
+            "final_kl_euler": final["kl_euler"], "initial_kl": history[0]["kl"],
             "mode_fractions": fractions, "target_mode_fractions": target_mode_fractions(),
             "mode_radius": MODE_RADIUS, "samples": len(actions), "wall_s": round(wall, 1),
             "config": asdict(cfg), "out": str(out)}
