@@ -33,6 +33,7 @@ setup(
         "pyyaml",
         "tqdm",
         "tensorboard",
+        "matplotlib",
     ],
     extras_require={"test": ["pytest", "rosbags"], "sweep": ["ray"]},
     zip_safe=False,
