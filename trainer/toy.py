@@ -29,6 +29,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from trainer.agents.qam import memoryless_sigma, qam_adjoint_targets
 from trainer.flows import euler_rollout
 from trainer.networks import VelocityField
 from trainer.refinement import FlowRefinement, GaussianRefinement
@@ -180,43 +181,6 @@ def behavior_velocity(x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
     a = PROPOSAL.to(x)
     s2 = (1 - t) ** 2 + (t * DELTA) ** 2
     return a + (t * DELTA ** 2 - (1 - t)) / s2 * (x - t * a)
-
-
-def memoryless_sigma(t: torch.Tensor, h: float) -> torch.Tensor:
-    """sigma_t = sqrt(2 (1 - t) / t) (eq. memoryless-sde), offset by one step h as QAM's code does (notes §7)."""
-    return torch.sqrt(2 * (1 - t + h) / (t + h))
-
-
-def qam_adjoint_targets(fast, base, x0: torch.Tensor, steps: int, terminal_grad_fn, inv_temp: float):
-    """QAM's adjoint-matching targets: memoryless SDE rollout of the fine-tuned flow, lean adjoint backward.
-
-    fast, base: velocity fields (x, t) -> v of the fine-tuned flow f_theta and the reference f_beta;
-    x0: (B, D) initial noise; terminal_grad_fn: x1 -> grad_x Q(x1); inv_temp: tau.
-    Returns xs (T, B, D) = states x_0..x_{T-1}, ts (T,) = times i/T, adjs (T, B, D) = lean adjoints
-    lambda_0..lambda_{T-1}, all without autograd history. The discretisation is QAM's (notes §7):
-    time offset h in the SDE and the adjoint, and a last deterministic step with the reference flow.
-    """
-    h = 1.0 / steps
-    xs, x = [], x0
-    with torch.no_grad():
-        for i in range(steps):                        # eq. memoryless-sde, Euler-Maruyama
-            t = torch.full((1, 1), i * h, dtype=x0.dtype, device=x0.device)
-            xs.append(x)
-            if i < steps - 1:
-                x = x + h * (2 * fast(x, t) - x / (t + h)) + h ** 0.5 * memoryless_sigma(t, h) * torch.randn_like(x)
-            else:
-                x = x + h * base(x, t)
-    adj = -inv_temp * terminal_grad_fn(x)             # lambda(1) = -tau grad Q(X_1) (eq. lean-adjoint)
-    adjs = [None] * steps
-    for i in reversed(range(steps)):                  # d lambda = -J_b^T lambda dt, one VJP per step backward
-        t = torch.full((1, 1), i * h, dtype=x0.dtype, device=x0.device)
-        with torch.enable_grad():
-            xi = xs[i].detach().requires_grad_(True)
-            drift = 2 * base(xi, t + h) - xi / (t + h)   # the reference drift only: the "lean" adjoint
-            (vjp,) = torch.autograd.grad(drift, xi, grad_outputs=adj)
-        adj = (adj + h * vjp).detach()
-        adjs[i] = adj
-    return torch.stack(xs), torch.arange(steps, dtype=x0.dtype, device=x0.device) * h, torch.stack(adjs)
 
 
 # --- the three methods: loss(batch_size) -> (loss, info); sample(n) -> (a~, log q, log q_euler) -----

@@ -35,7 +35,7 @@ def qam_adjoint_targets(fast, base, x0: torch.Tensor, steps: int, terminal_grad_
     xs, x = [], x0
     with torch.no_grad():
         for i in range(steps):
-            t = torch.full((1, 1), i * h, device=x0.device)
+            t = torch.full((1, 1), i * h, dtype=x0.dtype, device=x0.device)
             xs.append(x)
             if i < steps - 1:
                 x = x + h * (2 * fast(x, t) - x / (t + h)) + h ** 0.5 * memoryless_sigma(t, h) * torch.randn_like(x)
@@ -44,14 +44,14 @@ def qam_adjoint_targets(fast, base, x0: torch.Tensor, steps: int, terminal_grad_
     adj = -inv_temp * terminal_grad_fn(x)                 # lambda(1) = -tau grad Q(s, X_1) (eq. lean-adjoint)
     adjs = [None] * steps
     for i in reversed(range(steps)):                      # backward solve: one VJP per step
-        t = torch.full((1, 1), i * h, device=x0.device)
+        t = torch.full((1, 1), i * h, dtype=x0.dtype, device=x0.device)
         xi = xs[i].detach().requires_grad_(True)
         with torch.enable_grad():
             drift = 2 * base(xi, t + h) - xi / (t + h)
             (vjp,) = torch.autograd.grad(drift, xi, grad_outputs=adj)
         adj = (adj + h * vjp).detach()
         adjs[i] = adj
-    ts = torch.arange(steps, device=x0.device) * h
+    ts = torch.arange(steps, dtype=x0.dtype, device=x0.device) * h
     return torch.stack(xs), ts, torch.stack(adjs)
 
 
