@@ -24,8 +24,14 @@ DECISION_TOPICS = ("/observation", "/action_chunk", "/policy/proposals", "/polic
 
 @pytest.fixture(scope="module")
 def bags(tmp_path_factory) -> list[Path]:
-    """Two short episodes (60 env steps = 12 decisions each) of the embedded policy on cube-single."""
-    return bh.make_bags(tmp_path_factory.mktemp("bags"), episodes=2, seed=3, max_steps=60)
+    """Two short episodes (at most 60 env steps = 12 decisions; fewer if the policy succeeds first) of the
+    embedded policy on cube-single, with K = 8 proposals so the trace has several."""
+    return bh.make_bags(tmp_path_factory.mktemp("bags"), episodes=2, seed=3, max_steps=60, num_proposals=8)
+
+
+def _decisions(path) -> int:
+    from preflow_ros.bag_reader import read_episode
+    return read_episode(path).obs.shape[0]
 
 
 def _cli(*args, env=None, timeout=240):
@@ -46,9 +52,9 @@ def test_inprocess_bags_read_by_mcap_and_rosbags(bags):
             by_topic.setdefault(channel.topic, []).append((message.log_time, decoded))
         stats = reader.get_summary().statistics
     assert stats.message_count == sum(len(v) for v in by_topic.values())
-    m = len(by_topic["/observation"])
-    assert m == 12 and all(len(by_topic[t]) == m for t in DECISION_TOPICS)
-    assert len(by_topic["/reward"]) == 60 and len(by_topic["/joint_states"]) == 61  # + the initial state
+    m, steps = len(by_topic["/observation"]), len(by_topic["/reward"])
+    assert m == -(-steps // 5) and 0 < steps <= 60 and all(len(by_topic[t]) == m for t in DECISION_TOPICS)
+    assert len(by_topic["/joint_states"]) == steps + 1  # + the initial state
     obs_stamps = [o.header.stamp.sec * 10**9 + o.header.stamp.nanosec for _, o in by_topic["/observation"]]
     chunk_stamps = [c.header.stamp.sec * 10**9 + c.header.stamp.nanosec for _, c in by_topic["/action_chunk"]]
     assert chunk_stamps == obs_stamps and np.all(np.diff(obs_stamps) == 5 * 50_000_000)
@@ -77,7 +83,7 @@ def test_replay_reproduces_recorded_chunks_and_another_seed_differs(bags, tmp_pa
 
     assert main(["replay", str(bags[1]), "--json", str(tmp_path / "same.json")]) == 0
     same = json.loads((tmp_path / "same.json").read_text())["episodes"][0]["reproduce"]
-    assert same["exact"] and same["decisions"] == 12 and same["seed"] == 4
+    assert same["exact"] and same["decisions"] == _decisions(bags[1]) > 0 and same["seed"] == 4
     assert same["checkpoint"]["matches_recording"]
     assert all(s["chunk_max_abs_diff"] == 0.0 and s["proposals_max_abs_diff"] == 0.0 for s in same["steps"])
     assert all(s["selected"] == s["recorded_selected"] for s in same["steps"])
@@ -93,7 +99,7 @@ def test_rrd_export_passes_rerun_verify(bags, tmp_path):
     out = tmp_path / "episode.rrd"
     assert main(["replay", str(bags[0]), "--no-check", "--rrd", str(out), "--json", str(tmp_path / "r.json")]) == 0
     report = json.loads((tmp_path / "r.json").read_text())["episodes"][0]["rerun"]
-    assert report["resim_obs_max_abs_diff"] == 0.0 and report["decisions"] == 12  # lockstep motion rebuilt exactly
+    assert report["resim_obs_max_abs_diff"] == 0.0 and report["decisions"] == _decisions(bags[0])  # rebuilt exactly
     verify = subprocess.run(["rerun", "rrd", "verify", str(out)], capture_output=True, text=True, timeout=120)
     assert verify.returncode == 0, verify.stderr
     printed = subprocess.run(["rerun", "rrd", "print", str(out)], capture_output=True, text=True, timeout=120)
@@ -105,7 +111,7 @@ def test_rrd_export_passes_rerun_verify(bags, tmp_path):
     unseeded = read_episode(bags[0])  # as from a robot without episode events: nothing to re-simulate from
     unseeded.episode = {"task": unseeded.env}
     report = export_episode(unseeded, tmp_path / "unseeded.rrd")
-    assert report["decisions"] == 12 and "not re-simulated" in report["notes"][0]
+    assert report["decisions"] == _decisions(bags[0]) and "not re-simulated" in report["notes"][0]
     verify = subprocess.run(["rerun", "rrd", "verify", report["rrd"]], capture_output=True, text=True, timeout=120)
     assert verify.returncode == 0, verify.stderr
 
@@ -289,7 +295,9 @@ def test_committed_sample_bag():
     assert sample and sum(p.stat().st_size for p in sample) < 400_000
     for path in sample:
         ep = read_episode(path)
-        assert ep.complete and ep.obs.shape == (40, 28) and ep.proposals.shape == (40, 8, 5, 5)
+        n = ep.obs.shape[0]
+        k = ep.run["params"]["num_proposals"] or ep.run["checkpoint"]["config"]["num_proposals"]  # 0 = checkpoint's
+        assert ep.complete and ep.obs.shape == (n, 28) and ep.proposals.shape == (n, k, 5, 5) and n > 0
         assert {"/observation", "/action_chunk", "/reward", "/joint_states", "/episode/event"} | \
             {f"/policy/{t}" for t in ("proposals", "q_values", "refinement", "latency")} <= set(ep.topics)
         with AnyReader([path]) as r:
@@ -325,4 +333,4 @@ def test_joint_states_name_the_robot_joints(bags):
     ep = read_episode(bags[0])
     assert ep.joint_names[:6] == [f"ur5e/{j}_joint" for j in ("shoulder_pan", "shoulder_lift", "elbow", "wrist_1",
                                                                "wrist_2", "wrist_3")]
-    assert ep.joint_positions.shape == (61, len(ep.joint_names))
+    assert ep.joint_positions.shape == (len(ep.rewards) + 1, len(ep.joint_names))
