@@ -86,12 +86,9 @@ class _Graph:
         return proc
 
     def spin_until(self, predicate, timeout: float) -> bool:
-        deadline = time.monotonic() + timeout
-        while not predicate():
-            if time.monotonic() > deadline:
-                return False
-            self.executor.spin_once(timeout_sec=0.01)
-        return True
+        from preflow_ros.spin import spin_until
+
+        return spin_until(self.executor, predicate, timeout, period=0.01)
 
     def close(self) -> None:
         import rclpy

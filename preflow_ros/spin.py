@@ -15,6 +15,18 @@ from typing import Callable
 SPIN_PERIOD_S = 0.1
 
 
+def spin_until(executor, predicate, timeout: float, period: float = 0.01) -> bool:
+    """Spin `executor` until `predicate()` holds (True) or `timeout` seconds pass (False)."""
+    import time
+
+    deadline = time.monotonic() + timeout
+    while not predicate():
+        if time.monotonic() > deadline:
+            return False
+        executor.spin_once(timeout_sec=period)
+    return True
+
+
 def spin_until_signalled(node) -> None:
     import rclpy
     from rclpy.executors import SingleThreadedExecutor

@@ -12,7 +12,6 @@ one thread, as the machine has two cores). Each graph leases its own ROS_DOMAIN_
 from __future__ import annotations
 
 import os
-import time
 from pathlib import Path
 
 import numpy as np
@@ -83,12 +82,9 @@ class Probe:
         return self.spin_until(lambda: self._publishers[topic].get_subscription_count() > 0, timeout)
 
     def spin_until(self, predicate, timeout: float) -> bool:
-        deadline = time.monotonic() + timeout
-        while not predicate():
-            if time.monotonic() > deadline:
-                return False
-            self.executor.spin_once(timeout_sec=0.05)
-        return True
+        from preflow_ros.spin import spin_until
+
+        return spin_until(self.executor, predicate, timeout, period=0.05)
 
     def spin_for(self, seconds: float) -> None:
         self.spin_until(lambda: False, seconds)

@@ -4,7 +4,8 @@ import math
 import pytest
 import torch
 
-from trainer.agents.preflow import PReFlowAgent, expectile_loss, pessimistic_value
+from trainer.agents.base import expectile_loss, pessimistic_value
+from trainer.agents.preflow import PReFlowAgent
 from trainer.config import AgentConfig
 from trainer.flows import reference_bridge, reference_variance, reference_velocity, refinement_velocity_target
 from trainer.networks import CriticEnsemble

@@ -9,7 +9,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from trainer.agents.base import ActorCritic, ChunkDecision, expectile_loss, pessimistic_value  # noqa: F401
+from trainer.agents.base import ActorCritic, ChunkDecision
 from trainer.config import AgentConfig
 from trainer.refinement import REFINEMENT_CLASSES
 
