@@ -8,7 +8,8 @@ from trainer.agents.base import expectile_loss, pessimistic_value
 from trainer.agents.preflow import PReFlowAgent
 from trainer.config import AgentConfig
 from trainer.flows import reference_bridge, reference_variance, reference_velocity, refinement_velocity_target
-from trainer.networks import CriticEnsemble
+from trainer.flows import euler_rollout
+from trainer.networks import CriticEnsemble, VelocityField
 
 F64 = torch.float64
 
@@ -99,6 +100,27 @@ def test_critic_ensemble_equals_independent_mlps():
         assert torch.allclose(out[m], h.squeeze(-1), atol=1e-10)
 
 
+def test_sampling_fast_paths_equal_the_plain_graph_paths():
+    """Without a graph, rollouts hoist the condition's share of the first layer and work in place; the
+    ensemble does the same in place. Both must equal the plain (graph-recording) computation."""
+    torch.manual_seed(4)
+    field = VelocityField(6, 5, (32, 32, 32))
+    for p in field.parameters():  # nonzero biases everywhere, so the hoisted bias is exercised
+        p.data.normal_(0, 0.3)
+    cond, x0 = torch.randn(7, 6), torch.randn(7, 5)
+    plain = euler_rollout(lambda x, t: field(cond, x, t), x0, 10)
+    with torch.no_grad():
+        fast = field.rollout(cond, x0, 10)
+    assert torch.allclose(fast, plain, atol=1e-5, rtol=1e-5)
+    assert torch.equal(field.rollout(cond, x0, 10), plain)  # with grad enabled it is the plain path
+    ens = CriticEnsemble(3, 6, 5, (32, 32))
+    for p in ens.parameters():
+        p.data.normal_(0, 0.3)
+    graph = ens(cond, x0)
+    with torch.inference_mode():
+        assert torch.allclose(ens(cond, x0), graph, atol=1e-5, rtol=1e-5)
+
+
 def _agent(**kw):
     cfg = AgentConfig(hidden=(16, 16), num_critics=2, flow_steps=3, horizon=2, **kw)
     return PReFlowAgent(obs_dim=4, action_dim=3, cfg=cfg)
@@ -112,7 +134,8 @@ def test_k1_and_zero_delta_reduce_to_behavior_flow():
     d = agent.act(obs, num_proposals=1, generator=g)
     g2 = torch.Generator().manual_seed(5)
     noise = torch.randn(7, agent.chunk_dim, generator=g2)
-    assert torch.equal(d.action, agent.propose(obs, noise))
+    with torch.no_grad():  # the sampling path, as act uses
+        assert torch.equal(d.action, agent.propose(obs, noise))
     assert torch.equal(d.selected, torch.zeros(7, dtype=torch.long))
     assert torch.all(d.refinement == 0)
 

@@ -11,7 +11,17 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
+from trainer.flows import euler_rollout
+
 LAYER_NORM_EPS = 1e-6  # Flax's default, which QAM uses
+
+
+def gelu(x: torch.Tensor) -> torch.Tensor:
+    """tanh-GELU (Flax's default, which QAM uses). In place when no graph is recorded: sampling and
+    TD-target rollouts then allocate one activation buffer per layer instead of two."""
+    if torch.is_grad_enabled():
+        return F.gelu(x, approximate="tanh")
+    return torch.ops.aten.gelu_(x, approximate="tanh")
 
 
 def _xavier_uniform_(w: torch.Tensor, fan_in: int, fan_out: int) -> None:
@@ -37,7 +47,7 @@ class MLP(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         for i, layer in enumerate(self.layers[:-1]):
-            x = F.gelu(layer(x), approximate="tanh")
+            x = gelu(layer(x))
             if self.norms is not None:
                 x = self.norms[i](x)
         return self.layers[-1](x)
@@ -53,6 +63,28 @@ class VelocityField(nn.Module):
     def forward(self, cond: torch.Tensor, x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
         t = t.expand(x.shape[0], 1) if t.dim() < 2 or t.shape[0] == 1 else t
         return self.net(torch.cat([cond, x, t], dim=-1))
+
+    def rollout(self, cond: torch.Tensor, x0: torch.Tensor, steps: int) -> torch.Tensor:
+        """x1 = ODE_v(x0; cond) by `steps` Euler steps from t = 0 (eq. fm-ode).
+
+        With a graph being recorded this is `euler_rollout` over `forward`. Without one (sampling, TD
+        targets) it runs the same arithmetic cheaper: the condition's share of the first layer,
+        W_c cond + b, is computed once per rollout instead of once per step, nothing is concatenated,
+        and activations are updated in place. Equal to the plain rollout to float rounding (tested).
+        """
+        if torch.is_grad_enabled():
+            return euler_rollout(lambda x, t: self(cond, x, t), x0, steps)
+        first, *hidden, last = self.net.layers
+        c, d = cond.shape[-1], x0.shape[-1]
+        w_x, w_t = first.weight[:, c:c + d].t(), first.weight[:, c + d]
+        cond_part = torch.addmm(first.bias, cond, first.weight[:, :c].t())
+        x, dt = x0, 1.0 / steps
+        for i in range(steps):
+            h = gelu(torch.addmm(cond_part, x, w_x).add_(w_t, alpha=i * dt))
+            for layer in hidden:
+                h = gelu(torch.addmm(layer.bias, h, layer.weight.t()))
+            x = x + dt * torch.addmm(last.bias, h, last.weight.t())
+        return x
 
 
 class EnsembleMLP(nn.Module):
@@ -81,9 +113,10 @@ class EnsembleMLP(nn.Module):
             x = x.expand(self.num, *x.shape)
         h = torch.baddbmm(self.biases[0], x, self.weights[0])
         for i in range(1, len(self.weights)):
-            h = F.gelu(h, approximate="tanh")
-            if self.layer_norm:
-                h = F.layer_norm(h, h.shape[-1:], eps=LAYER_NORM_EPS) * self.ln_weights[i - 1] + self.ln_biases[i - 1]
+            h = gelu(h)
+            if self.layer_norm:  # per-member affine in one pass: b + normed * w
+                normed = F.layer_norm(h, h.shape[-1:], eps=LAYER_NORM_EPS)
+                h = torch.addcmul(self.ln_biases[i - 1], normed, self.ln_weights[i - 1])
             h = torch.baddbmm(self.biases[i], h, self.weights[i])
         return h
 

@@ -17,7 +17,7 @@ from typing import Callable
 import torch
 from torch import nn
 
-from trainer.flows import euler_rollout, reference_bridge, refinement_velocity_target
+from trainer.flows import reference_bridge, refinement_velocity_target
 from trainer.networks import MLP, VelocityField
 
 QFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]  # (obs, action) -> (B,) critic mean
@@ -33,8 +33,7 @@ class FlowRefinement(nn.Module):
 
     def sample(self, obs: torch.Tensor, proposal: torch.Tensor, y0: torch.Tensor) -> torch.Tensor:
         """y1 = ODE_{v_phi}(y0; s, a) (eq. refinement-policy)."""
-        cond = torch.cat([obs, proposal], dim=-1)
-        return euler_rollout(lambda y, t: self.velocity(cond, y, t), y0, self.flow_steps)
+        return self.velocity.rollout(torch.cat([obs, proposal], dim=-1), y0, self.flow_steps)
 
     def loss(self, obs, proposal, grad_q_fn: QFn, q_fn: QFn, tau, delta: float):
         # Generate endpoints, held fixed (stop-gradient) during the update (Alg. PReFlow).

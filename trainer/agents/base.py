@@ -12,7 +12,7 @@ from torch import nn
 from torch.func import functional_call
 
 from trainer.config import AgentConfig
-from trainer.flows import euler_rollout, flow_matching_loss
+from trainer.flows import flow_matching_loss
 from trainer.networks import CriticEnsemble, VelocityField
 
 
@@ -81,7 +81,7 @@ class ActorCritic(nn.Module):
 
     def propose(self, obs: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
         """a = ODE_{f_beta}(eps; s) for a flat batch (eq. fm-ode), clipped like QAM's flow actions."""
-        return self.clip(euler_rollout(lambda x, t: self.behavior(obs, x, t), noise, self.cfg.flow_steps))
+        return self.clip(self.behavior.rollout(obs, noise, self.cfg.flow_steps))
 
     def q_mean(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         return self.critic(obs, actions).mean(0)

@@ -16,7 +16,6 @@ from torch import nn
 from trainer.agents.base import ActorCritic, ChunkDecision
 from trainer.config import AgentConfig
 from trainer.editor import GaussianEditor
-from trainer.flows import euler_rollout
 from trainer.networks import VelocityField
 
 
@@ -80,7 +79,7 @@ class QAMAgent(ActorCritic):
         return {"inv_temp": self.cfg.qam_inv_temp, "edit_scale": self.cfg.edit_scale}
 
     def base_sample(self, obs, noise):
-        return self.clip(euler_rollout(lambda x, t: self.fast(obs, x, t), noise, self.cfg.flow_steps))
+        return self.clip(self.fast.rollout(obs, noise, self.cfg.flow_steps))
 
     @torch.no_grad()
     def act(self, obs, num_proposals=None, selection=None, generator=None, with_q=True) -> ChunkDecision:
