@@ -7,7 +7,7 @@ import sys
 def test_bench_tiny_smoke(tmp_path):
     out = tmp_path / "bench.json"
     r = subprocess.run([sys.executable, "-m", "preflow_ros.cli", "bench", "--size", "tiny", "--calls", "2",
-                        "--latency-calls", "20", "--flow-steps", "3", "--threads", "1", "--json", str(out)],
+                        "--latency-calls", "20", "--flow-steps", "3", "--threads", "1", "--profile", "--json", str(out)],
                        capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr[-2000:]
     result = json.loads(out.read_text())
@@ -18,3 +18,5 @@ def test_bench_tiny_smoke(tmp_path):
     assert qam["actor_grad_gflop"] > preflow["actor_grad_gflop"]  # counted work: QAM's backward solve costs more
     assert [row["K"] for row in result["latency"]] == [1, 4, 8]
     assert "| preflow | 3 |" in r.stdout
+    profile = result["updates"][0]["profile_ms"]
+    assert profile["matmul"] > 0 and "outside aten ops (Python, autograd, profiler)" in profile and "| matmul |" in r.stdout

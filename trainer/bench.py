@@ -3,12 +3,14 @@
     preflow bench --json bench.json                     # paper size: obs 37, chunk 5x5, batch 256, 10 x 4x512
     preflow bench --size tiny                           # seconds; what the CI smoke test runs
     preflow bench --flow-steps 5,10,20,50,100 --calls 10
+    preflow bench --profile --methods preflow           # where an update's time goes, by kind of op
 
 For each method (PReFlow, QAM, the Gaussian editor), in a fresh subprocess: 5 warm-up calls, then the
 median of `--calls` timed calls of the critic gradient, the actor gradient and the full update; the
 FLOPs each performs (counted with torch's FlopCounterMode, not estimated) and the achieved fraction of
 this machine's measured dense-matmul peak. Then obs -> chunk latency (p50/p99) for K in {1, 4, 8}.
-Timings are reported, never asserted.
+With `--profile`, each method's full update also runs under torch.profiler and its time is split by
+kind of op. Timings are reported, never asserted.
 """
 from __future__ import annotations
 
@@ -64,6 +66,38 @@ def counted_flops(fn) -> int:
     return int(Counter.total)
 
 
+# aten op -> kind of work, for the profile; anything unlisted is "elementwise and other ops".
+OP_KINDS = {**dict.fromkeys(("aten::addmm", "aten::mm", "aten::bmm", "aten::baddbmm"), "matmul"),
+            **dict.fromkeys(("aten::gelu", "aten::gelu_", "aten::gelu_backward"), "GELU (forward + backward)"),
+            **dict.fromkeys(("aten::native_layer_norm", "aten::native_layer_norm_backward"), "LayerNorm"),
+            **dict.fromkeys(("aten::copy_", "aten::cat", "aten::clone", "aten::contiguous"), "copies and concat")}
+
+
+def profile_update(fn, calls: int = 5) -> dict[str, float]:
+    """Milliseconds per call of `fn` by kind of op (self time of aten ops, torch.profiler), plus the Adam
+    step's total and the time outside aten ops (Python, autograd bookkeeping, the profiler itself)."""
+    from torch.profiler import ProfilerActivity, profile
+
+    for _ in range(3):
+        fn()
+    t0 = time.perf_counter()
+    with profile(activities=[ProfilerActivity.CPU]) as prof:
+        for _ in range(calls):
+            fn()
+    wall_ms = 1000 * (time.perf_counter() - t0) / calls
+    kinds: dict[str, float] = {}
+    adam_ms = 0.0
+    for event in prof.key_averages():
+        if event.key.startswith("Optimizer.step"):
+            adam_ms += event.cpu_time_total / 1000 / calls
+        elif event.key.startswith("aten::"):
+            kind = OP_KINDS.get(event.key, "elementwise and other ops")
+            kinds[kind] = kinds.get(kind, 0.0) + event.self_cpu_time_total / 1000 / calls
+    in_ops = sum(kinds.values())
+    return {"wall_ms": wall_ms, **dict(sorted(kinds.items(), key=lambda kv: -kv[1])),
+            "outside aten ops (Python, autograd, profiler)": max(wall_ms - in_ops, 0.0), "of which the Adam step": adam_ms}
+
+
 def matmul_peak_gflops(n: int = 2048, calls: int = 10) -> float:
     a, b = torch.randn(n, n), torch.randn(n, n)
     return 2 * n ** 3 / timed(lambda: a @ b, 2, calls) / 1e9
@@ -81,7 +115,7 @@ def _agent_and_batch(method: str, size: str, flow_steps: int, obs_dim=37, action
     return agent, synthetic_batch(obs_dim, action_dim * horizon, s["batch"])
 
 
-def measure_update(method: str, size: str, flow_steps: int, calls: int) -> dict:
+def measure_update(method: str, size: str, flow_steps: int, calls: int, profile: bool = False) -> dict:
     """The numbers for one method; runs inside its own subprocess."""
     from trainer.update import make_optimizer, update_step
 
@@ -105,6 +139,8 @@ def measure_update(method: str, size: str, flow_steps: int, calls: int) -> dict:
         out[f"{name}_ms"] = 1000 * timed(fn, 5, calls)
         out[f"{name}_gflop"] = counted_flops(fn) / 1e9
     out["full_update_gflops_per_s"] = out["full_update_gflop"] / (out["full_update_ms"] / 1000)
+    if profile:
+        out["profile_ms"] = profile_update(full, calls=min(calls, 5))
     return out
 
 
@@ -129,10 +165,10 @@ def measure_latency(size: str, ks=(1, 4, 8), calls: int = 1000) -> list[dict]:
     return rows
 
 
-def _in_subprocess(method: str, size: str, flow_steps: int, calls: int, threads: int) -> dict:
+def _in_subprocess(method: str, size: str, flow_steps: int, calls: int, threads: int, profile: bool) -> dict:
     code = (f"import json, torch; torch.set_num_threads({threads}) if {threads} else None; "
             f"from trainer.bench import measure_update; "
-            f"print(json.dumps(measure_update({method!r}, {size!r}, {flow_steps}, {calls})))")
+            f"print(json.dumps(measure_update({method!r}, {size!r}, {flow_steps}, {calls}, {profile})))")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=3600)
     if r.returncode != 0:
         raise RuntimeError(f"bench subprocess for {method} failed:\n{r.stderr[-2000:]}")
@@ -148,6 +184,16 @@ def markdown(result: dict) -> str:
         lines.append(f"| {r['method']} | {r['flow_steps']} | {r['critic_grad_ms']:.1f} | {r['actor_grad_ms']:.1f} | "
                      f"{r['full_update_ms']:.1f} | {r['full_update_gflop']:.2f} | "
                      f"{100 * r['full_update_gflops_per_s'] / result['matmul_peak_gflops']:.0f} |")
+    profiled = [r for r in result["updates"] if "profile_ms" in r]
+    if profiled:
+        kinds = list(dict.fromkeys(k for r in profiled for k in r["profile_ms"] if k != "wall_ms"))
+        lines += ["", "Full update under torch.profiler, ms per update (share of the profiled wall time):", "",
+                  "| " + " | ".join(["kind of work"] + [f"{r['method']} ({r['flow_steps']} steps)" for r in profiled])
+                  + " |", "|---" * (len(profiled) + 1) + "|"]
+        for kind in ["wall_ms", *kinds]:
+            cells = [f"{r['profile_ms'].get(kind, 0):.1f} ({100 * r['profile_ms'].get(kind, 0) / r['profile_ms']['wall_ms']:.0f}%)"
+                     for r in profiled]
+            lines.append(f"| {'profiled wall time' if kind == 'wall_ms' else kind} | " + " | ".join(cells) + " |")
     lines += ["", "| K | p50 (ms) | p99 (ms) | calls |", "|---|---|---|---|"]
     lines += [f"| {r['K']} | {r['p50_ms']:.2f} | {r['p99_ms']:.2f} | {r['calls']} |" for r in result["latency"]]
     return "\n".join(lines)
@@ -160,6 +206,7 @@ def add_arguments(p) -> None:
     p.add_argument("--calls", type=int, default=30, help="timed calls per measurement (after 5 warm-up)")
     p.add_argument("--latency-calls", type=int, default=1000)
     p.add_argument("--threads", type=int, default=0, help="torch threads (0 = torch default)")
+    p.add_argument("--profile", action="store_true", help="also split each full update by kind of op")
     p.add_argument("--json", help="write the results here")
 
 
@@ -167,7 +214,7 @@ def run(args) -> dict:
     if args.threads:
         torch.set_num_threads(args.threads)
     steps = [int(s) for s in args.flow_steps.split(",")]
-    updates = [_in_subprocess(m, args.size, n, args.calls, args.threads)
+    updates = [_in_subprocess(m, args.size, n, args.calls, args.threads, args.profile)
                for n in steps for m in args.methods.split(",")]
     result = {"size": args.size, "threads": torch.get_num_threads(),
               "device": torch.cuda.get_device_name() if torch.cuda.is_available() else "cpu",
