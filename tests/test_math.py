@@ -191,3 +191,26 @@ def test_auto_tau_moves_toward_dispersion_target():
     loss.backward()
     assert agent.log_tau.grad.item() == pytest.approx(-1.0)
     assert math.isclose(float(agent.tau.detach()), 10.0, rel_tol=1e-6)
+
+
+@pytest.mark.parametrize("method", ["preflow", "qam"])
+def test_fused_adam_update_equals_plain_adam(method):
+    """The training update runs fused Adam; three updates must land where plain Adam lands."""
+    import copy
+
+    from trainer.agents import make_agent
+    from trainer.bench_step import synthetic_batch
+    from trainer.update import make_optimizer, update_step
+
+    torch.manual_seed(6)
+    cfg = AgentConfig(hidden=(32, 32), num_critics=2, flow_steps=3, horizon=2, method=method)
+    plain = make_agent(4, 3, cfg)
+    fused = copy.deepcopy(plain)
+    batch = synthetic_batch(4, 6, 16)
+    opts = {"plain": make_optimizer(plain, fused=False), "fused": make_optimizer(fused, fused=True)}
+    for step in range(3):
+        for name, agent in (("plain", plain), ("fused", fused)):
+            torch.manual_seed(100 + step)  # same noise in both updates
+            update_step(agent, opts[name], batch)
+    for (name, p), q in zip(plain.state_dict().items(), fused.state_dict().values()):
+        assert torch.allclose(p, q, atol=1e-6, rtol=1e-5), name
