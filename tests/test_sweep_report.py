@@ -58,6 +58,7 @@ def test_sweep_on_local_ray_then_report(netns, tiny_dataset, tmp_path):
     assert report["runs"] == 2
     task = report["tasks"][0]
     assert task["domain"] == "cube-single" and len(task["offline"]) == 2
+    assert len(task["wall_time_s"]) == 2 and all(w > 0 for w in task["wall_time_s"])
     text = (tmp_path / "report" / "report.md").read_text()
     assert "| cube-single | task1 | PReFlow" in text and "n=2" in text
     assert (tmp_path / "report" / "curve_cube-single.png").read_bytes()[:4] == b"\x89PNG"

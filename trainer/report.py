@@ -48,6 +48,7 @@ class RunResult:
     seed: int
     offline: float | None
     online: float | None
+    wall_time_s: float | None  # from summary.json; None for an unfinished run
     curve: list[tuple[int, float]]  # (gradient step, success)
 
 
@@ -78,8 +79,10 @@ def load_run(run_dir: Path) -> RunResult | None:
         return vals[-1] if vals else None
 
     curve = [(int(float(r["step"])), float(r["success"])) for r in rows]
+    summary = run_dir / "summary.json"
+    wall = json.loads(summary.read_text()).get("wall_time_s") if summary.exists() else None
     return RunResult(run_dir, spec.domain, spec.task, _label(cfg), int(cfg.get("seed", 0)), last("offline"),
-                     last("online"), curve)
+                     last("online"), wall, curve)
 
 
 def find_runs(paths: list[str]) -> list[RunResult]:
@@ -102,7 +105,7 @@ def _cell(values: list[float]) -> str:
 
 
 def tables(runs: list[RunResult]) -> tuple[str, dict]:
-    by_task: dict = defaultdict(lambda: {"offline": [], "online": []})
+    by_task: dict = defaultdict(lambda: {"offline": [], "online": [], "wall_time_s": []})
     per_seed_domain: dict = defaultdict(lambda: defaultdict(lambda: {"offline": [], "online": []}))
     for r in runs:
         for phase in ("offline", "online"):
@@ -110,11 +113,15 @@ def tables(runs: list[RunResult]) -> tuple[str, dict]:
             if v is not None:
                 by_task[(r.domain, r.task, r.label)][phase].append(v)
                 per_seed_domain[(r.domain, r.label)][r.seed][phase].append(v)
+        if r.wall_time_s is not None:
+            by_task[(r.domain, r.task, r.label)]["wall_time_s"].append(r.wall_time_s)
     lines = ["## Per task (success %, mean ± 95% CI over seeds)", "",
-             "| domain | task | method | offline | online |", "|---|---|---|---|---|"]
+             "| domain | task | method | offline | online | wall time per run (min) |", "|---|---|---|---|---|---|"]
     data = {"tasks": [], "domains": []}
     for (domain, task, label), v in sorted(by_task.items()):
-        lines.append(f"| {domain} | task{task} | {label} | {_cell(v['offline'])} | {_cell(v['online'])} |")
+        walls = v["wall_time_s"]
+        wall = f"{sum(walls) / len(walls) / 60:.1f}" if walls else "–"
+        lines.append(f"| {domain} | task{task} | {label} | {_cell(v['offline'])} | {_cell(v['online'])} | {wall} |")
         data["tasks"].append({"domain": domain, "task": task, "method": label, **v})
     lines += ["", "## Per domain (per-seed mean over tasks, then 95% CI over seeds)", "",
               "| domain | method | offline | online |", "|---|---|---|---|"]
