@@ -100,19 +100,24 @@ def test_critic_ensemble_equals_independent_mlps():
         assert torch.allclose(out[m], h.squeeze(-1), atol=1e-10)
 
 
-def test_sampling_fast_paths_equal_the_plain_graph_paths():
+@pytest.mark.parametrize("rows", [7, 40])  # 40: the fused oneDNN linear + GELU path
+def test_sampling_fast_paths_equal_the_plain_graph_paths(rows):
     """Without a graph, rollouts hoist the condition's share of the first layer and work in place; the
     ensemble does the same in place. Both must equal the plain (graph-recording) computation."""
     torch.manual_seed(4)
     field = VelocityField(6, 5, (32, 32, 32))
     for p in field.parameters():  # nonzero biases everywhere, so the hoisted bias is exercised
         p.data.normal_(0, 0.3)
-    cond, x0 = torch.randn(7, 6), torch.randn(7, 5)
+    cond, x0 = torch.randn(rows, 6), torch.randn(rows, 5)
     plain = euler_rollout(lambda x, t: field(cond, x, t), x0, 10)
     with torch.no_grad():
         fast = field.rollout(cond, x0, 10)
     assert torch.allclose(fast, plain, atol=1e-5, rtol=1e-5)
     assert torch.equal(field.rollout(cond, x0, 10), plain)  # with grad enabled it is the plain path
+    t = torch.full((rows, 1), 0.3)
+    with torch.no_grad():  # one forward without a graph (QAM's SDE rollout, drift evaluations)
+        no_graph = field(cond, x0, t)
+    assert torch.allclose(no_graph, field(cond, x0, t), atol=1e-5, rtol=1e-5)
     ens = CriticEnsemble(3, 6, 5, (32, 32))
     for p in ens.parameters():
         p.data.normal_(0, 0.3)
