@@ -20,3 +20,12 @@ def test_bench_tiny_smoke(tmp_path):
     assert "| preflow | 3 |" in r.stdout
     profile = result["updates"][0]["profile_ms"]
     assert profile["matmul"] > 0 and "outside aten ops (Python, autograd, profiler)" in profile and "| matmul |" in r.stdout
+
+
+def test_bench_compiled_networks_smoke():
+    """`--compile` runs the update with torch.compile'd networks (reported like the eager numbers)."""
+    r = subprocess.run([sys.executable, "-m", "preflow_ros.cli", "bench", "--size", "tiny", "--calls", "2",
+                        "--latency-calls", "5", "--flow-steps", "2", "--threads", "1", "--methods", "preflow",
+                        "--compile"], capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "| preflow | 2 |" in r.stdout

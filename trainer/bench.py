@@ -115,13 +115,25 @@ def _agent_and_batch(method: str, size: str, flow_steps: int, obs_dim=37, action
     return agent, synthetic_batch(obs_dim, action_dim * horizon, s["batch"])
 
 
-def measure_update(method: str, size: str, flow_steps: int, calls: int, profile: bool = False) -> dict:
+def compile_networks(agent) -> None:
+    """torch.compile every MLP's and ensemble's forward (Inductor); sampling rollouts stay eager."""
+    from trainer.networks import MLP, EnsembleMLP
+
+    for module in agent.modules():
+        if isinstance(module, (MLP, EnsembleMLP)):
+            module.forward = torch.compile(module.forward, dynamic=False)
+
+
+def measure_update(method: str, size: str, flow_steps: int, calls: int, profile: bool = False,
+                   compile: bool = False) -> dict:
     """The numbers for one method; runs inside its own subprocess."""
     from trainer.update import make_optimizer, update_step
 
     torch.manual_seed(0)
     agent, batch = _agent_and_batch(method, size, flow_steps)
     opt = make_optimizer(agent)
+    if compile:
+        compile_networks(agent)
 
     def critic_grad():
         opt.zero_grad(set_to_none=True)
@@ -134,7 +146,7 @@ def measure_update(method: str, size: str, flow_steps: int, calls: int, profile:
     def full():
         update_step(agent, opt, batch, validate=False)
 
-    out = {"method": method, "flow_steps": flow_steps}
+    out = {"method": method, "flow_steps": flow_steps, "compiled": compile}
     for name, fn in (("critic_grad", critic_grad), ("actor_grad", actor_grad), ("full_update", full)):
         out[f"{name}_ms"] = 1000 * timed(fn, 5, calls)
         out[f"{name}_gflop"] = counted_flops(fn) / 1e9
@@ -165,10 +177,11 @@ def measure_latency(size: str, ks=(1, 4, 8), calls: int = 1000) -> list[dict]:
     return rows
 
 
-def _in_subprocess(method: str, size: str, flow_steps: int, calls: int, threads: int, profile: bool) -> dict:
+def _in_subprocess(method: str, size: str, flow_steps: int, calls: int, threads: int, profile: bool,
+                   compile: bool) -> dict:
     code = (f"import json, torch; torch.set_num_threads({threads}) if {threads} else None; "
             f"from trainer.bench import measure_update; "
-            f"print(json.dumps(measure_update({method!r}, {size!r}, {flow_steps}, {calls}, {profile})))")
+            f"print(json.dumps(measure_update({method!r}, {size!r}, {flow_steps}, {calls}, {profile}, {compile})))")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=3600)
     if r.returncode != 0:
         raise RuntimeError(f"bench subprocess for {method} failed:\n{r.stderr[-2000:]}")
@@ -207,6 +220,8 @@ def add_arguments(p) -> None:
     p.add_argument("--latency-calls", type=int, default=1000)
     p.add_argument("--threads", type=int, default=0, help="torch threads (0 = torch default)")
     p.add_argument("--profile", action="store_true", help="also split each full update by kind of op")
+    p.add_argument("--compile", action="store_true",
+                   help="torch.compile the networks for the update timings (slow start; no gain measured on CPU)")
     p.add_argument("--json", help="write the results here")
 
 
@@ -214,7 +229,7 @@ def run(args) -> dict:
     if args.threads:
         torch.set_num_threads(args.threads)
     steps = [int(s) for s in args.flow_steps.split(",")]
-    updates = [_in_subprocess(m, args.size, n, args.calls, args.threads, args.profile)
+    updates = [_in_subprocess(m, args.size, n, args.calls, args.threads, args.profile, args.compile)
                for n in steps for m in args.methods.split(",")]
     result = {"size": args.size, "threads": torch.get_num_threads(),
               "device": torch.cuda.get_device_name() if torch.cuda.is_available() else "cpu",
