@@ -28,4 +28,4 @@ def test_bench_compiled_networks_smoke():
                         "--latency-calls", "5", "--flow-steps", "2", "--threads", "1", "--methods", "preflow",
                         "--compile"], capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr[-2000:]
-    assert "| preflow | 2 |" in r.stdout
+    assert "| preflow (compiled) | 2 |" in r.stdout

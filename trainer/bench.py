@@ -194,7 +194,7 @@ def markdown(result: dict) -> str:
              "| method | flow steps | critic grad (ms) | actor grad (ms) | full update (ms) | GFLOP/update | "
              "% of peak |", "|---|---|---|---|---|---|---|"]
     for r in result["updates"]:
-        lines.append(f"| {r['method']} | {r['flow_steps']} | {r['critic_grad_ms']:.1f} | {r['actor_grad_ms']:.1f} | "
+        lines.append(f"| {r['method']}{' (compiled)' if r.get('compiled') else ''} | {r['flow_steps']} | {r['critic_grad_ms']:.1f} | {r['actor_grad_ms']:.1f} | "
                      f"{r['full_update_ms']:.1f} | {r['full_update_gflop']:.2f} | "
                      f"{100 * r['full_update_gflops_per_s'] / result['matmul_peak_gflops']:.0f} |")
     profiled = [r for r in result["updates"] if "profile_ms" in r]
