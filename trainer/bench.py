@@ -32,15 +32,16 @@ METHODS = {"preflow": {"method": "preflow"}, "qam": {"method": "qam"},
 
 
 def timed(fn, warmup: int, calls: int) -> float:
-    """Median seconds per call after warm-up (CPU: the call returns when the work is done)."""
+    """Median seconds per call after warm-up; on a GPU each call is bracketed by device synchronisation."""
+    sync = torch.cuda.synchronize if torch.cuda.is_available() else (lambda: None)
     for _ in range(warmup):
         fn()
     times = []
     for _ in range(calls):
+        sync()
         t0 = time.perf_counter()
         fn()
-        if torch.cuda.is_available():
-            torch.cuda.synchronize()
+        sync()
         times.append(time.perf_counter() - t0)
     return statistics.median(times)
 
@@ -98,12 +99,13 @@ def profile_update(fn, calls: int = 5) -> dict[str, float]:
             "outside aten ops (Python, autograd, profiler)": max(wall_ms - in_ops, 0.0), "of which the Adam step": adam_ms}
 
 
-def matmul_peak_gflops(n: int = 2048, calls: int = 10) -> float:
-    a, b = torch.randn(n, n), torch.randn(n, n)
+def matmul_peak_gflops(device: str = "cpu", n: int = 2048, calls: int = 10) -> float:
+    a, b = torch.randn(n, n, device=device), torch.randn(n, n, device=device)
     return 2 * n ** 3 / timed(lambda: a @ b, 2, calls) / 1e9
 
 
-def _agent_and_batch(method: str, size: str, flow_steps: int, obs_dim=37, action_dim=5, horizon=5):
+def _agent_and_batch(method: str, size: str, flow_steps: int, obs_dim=37, action_dim=5, horizon=5,
+                     device: str = "cpu"):
     from trainer.agents import make_agent
     from trainer.bench_step import synthetic_batch
     from trainer.config import AgentConfig
@@ -111,8 +113,9 @@ def _agent_and_batch(method: str, size: str, flow_steps: int, obs_dim=37, action
     s = SIZES[size]
     cfg = AgentConfig(hidden=s["hidden"], num_critics=s["critics"], flow_steps=flow_steps, horizon=horizon,
                       **METHODS[method])
-    agent = make_agent(obs_dim, action_dim, cfg)
-    return agent, synthetic_batch(obs_dim, action_dim * horizon, s["batch"])
+    agent = make_agent(obs_dim, action_dim, cfg).to(device)
+    batch = {k: v.to(device) for k, v in synthetic_batch(obs_dim, action_dim * horizon, s["batch"]).items()}
+    return agent, batch
 
 
 def compile_networks(agent) -> None:
@@ -124,13 +127,13 @@ def compile_networks(agent) -> None:
             module.forward = torch.compile(module.forward, dynamic=False)
 
 
-def measure_update(method: str, size: str, flow_steps: int, calls: int, profile: bool = False,
-                   compile: bool = False) -> dict:
+def measure_update(method: str, flow_steps: int, size: str = "paper", calls: int = 30, profile: bool = False,
+                   compile: bool = False, device: str = "cpu") -> dict:
     """The numbers for one method; runs inside its own subprocess."""
     from trainer.update import make_optimizer, update_step
 
     torch.manual_seed(0)
-    agent, batch = _agent_and_batch(method, size, flow_steps)
+    agent, batch = _agent_and_batch(method, size, flow_steps, device=device)
     opt = make_optimizer(agent)
     if compile:
         compile_networks(agent)
@@ -156,14 +159,14 @@ def measure_update(method: str, size: str, flow_steps: int, calls: int, profile:
     return out
 
 
-def measure_latency(size: str, ks=(1, 4, 8), calls: int = 1000) -> list[dict]:
+def measure_latency(size: str, ks=(1, 4, 8), calls: int = 1000, device: str = "cpu") -> list[dict]:
     from trainer.policy import Policy
 
     rows = []
     for k in ks:
-        agent, _ = _agent_and_batch("preflow", size, 10, obs_dim=28)
+        agent, _ = _agent_and_batch("preflow", size, 10, obs_dim=28, device=device)
         agent.eval()
-        policy = Policy(agent, {"env": "cube-single-play-singletask-task1-v0"}, num_proposals=k)
+        policy = Policy(agent, {"env": "cube-single-play-singletask-task1-v0"}, device=device, num_proposals=k)
         obs = np.zeros(28, np.float32)
         for _ in range(20):
             policy.decide(obs)
@@ -177,11 +180,10 @@ def measure_latency(size: str, ks=(1, 4, 8), calls: int = 1000) -> list[dict]:
     return rows
 
 
-def _in_subprocess(method: str, size: str, flow_steps: int, calls: int, threads: int, profile: bool,
-                   compile: bool) -> dict:
+def _in_subprocess(method: str, flow_steps: int, threads: int, options: dict) -> dict:
     code = (f"import json, torch; torch.set_num_threads({threads}) if {threads} else None; "
             f"from trainer.bench import measure_update; "
-            f"print(json.dumps(measure_update({method!r}, {size!r}, {flow_steps}, {calls}, {profile}, {compile})))")
+            f"print(json.dumps(measure_update({method!r}, {flow_steps}, **{options!r})))")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=3600)
     if r.returncode != 0:
         raise RuntimeError(f"bench subprocess for {method} failed:\n{r.stderr[-2000:]}")
@@ -222,19 +224,23 @@ def add_arguments(p) -> None:
     p.add_argument("--profile", action="store_true", help="also split each full update by kind of op")
     p.add_argument("--compile", action="store_true",
                    help="torch.compile the networks for the update timings (slow start; no gain measured on CPU)")
+    p.add_argument("--device", default="cpu", help="cpu or cuda[:N] (timings synchronise the device)")
     p.add_argument("--json", help="write the results here")
 
 
 def run(args) -> dict:
     if args.threads:
         torch.set_num_threads(args.threads)
+    if args.device.startswith("cuda") and not torch.cuda.is_available():
+        raise SystemExit(f"--device {args.device}: no CUDA device is visible to torch")
     steps = [int(s) for s in args.flow_steps.split(",")]
-    updates = [_in_subprocess(m, args.size, n, args.calls, args.threads, args.profile, args.compile)
-               for n in steps for m in args.methods.split(",")]
+    options = {"size": args.size, "calls": args.calls, "profile": args.profile, "compile": args.compile,
+               "device": args.device}
+    updates = [_in_subprocess(m, n, args.threads, options) for n in steps for m in args.methods.split(",")]
     result = {"size": args.size, "threads": torch.get_num_threads(),
-              "device": torch.cuda.get_device_name() if torch.cuda.is_available() else "cpu",
-              "matmul_peak_gflops": matmul_peak_gflops(), "updates": updates,
-              "latency": measure_latency(args.size, calls=args.latency_calls)}
+              "device": torch.cuda.get_device_name(args.device) if args.device.startswith("cuda") else "cpu",
+              "matmul_peak_gflops": matmul_peak_gflops(args.device), "updates": updates,
+              "latency": measure_latency(args.size, calls=args.latency_calls, device=args.device)}
     print(markdown(result))
     return result
 

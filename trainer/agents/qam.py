@@ -89,7 +89,8 @@ class QAMAgent(ActorCritic):
         obs = batch["observations"]
         B, D, T = obs.shape[0], self.chunk_dim, self.cfg.flow_steps
         base = lambda x, t: self.target_behavior(obs, x, t)  # noqa: E731
-        xs, ts, adjs = qam_adjoint_targets(lambda x, t: self.fast(obs, x, t), base, torch.randn(B, D), T,
+        xs, ts, adjs = qam_adjoint_targets(lambda x, t: self.fast(obs, x, t), base,
+                                           torch.randn(B, D, device=obs.device), T,
                                            lambda x: self.target_q_gradient(obs, x), self.cfg.qam_inv_temp)
         obs_t = obs.repeat(T, 1)
         x_flat, t_flat = xs.reshape(T * B, D), ts.repeat_interleave(B)[:, None]
@@ -102,7 +103,7 @@ class QAMAgent(ActorCritic):
         info = {"qam/adj_loss": loss.detach(), "qam/adj_norm": adjs[0].norm(dim=-1).mean()}
         if self.editor is not None:
             with torch.no_grad():
-                a_fast = self.base_sample(obs, torch.randn(B, D))
+                a_fast = self.base_sample(obs, torch.randn(B, D, device=obs.device))
             edit_loss, edit_info = self.editor.loss(obs, a_fast, self.frozen_q_mean(self.critic),
                                                     self.cfg.edit_scale, self.clip)
             loss, info = loss + edit_loss, {**info, **edit_info}
@@ -132,7 +133,7 @@ class EditorAgent(ActorCritic):
     def actor_loss(self, batch):
         obs = batch["observations"]
         with torch.no_grad():
-            proposal = self.propose(obs, torch.randn(obs.shape[0], self.chunk_dim))
+            proposal = self.propose(obs, torch.randn(obs.shape[0], self.chunk_dim, device=obs.device))
         return self.editor.loss(obs, proposal, self.frozen_q_mean(self.critic), self.cfg.edit_scale, self.clip)
 
 
