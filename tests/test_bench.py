@@ -29,3 +29,17 @@ def test_bench_compiled_networks_smoke():
                         "--compile"], capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr[-2000:]
     assert "| preflow (compiled) | 2 |" in r.stdout
+
+
+def test_flop_count_includes_the_fused_linear_gelu():
+    """Sampling forwards run oneDNN's fused linear + GELU; the counter must see the same matmul work."""
+    import torch
+
+    from trainer.bench import counted_flops
+    from trainer.networks import MLP
+
+    mlp, x = MLP(64, (128,), 32), torch.randn(40, 64)
+    expected = 2 * 40 * (64 * 128 + 128 * 32)
+    assert counted_flops(lambda: mlp(x)) == expected
+    with torch.no_grad():
+        assert counted_flops(lambda: mlp(x)) == expected

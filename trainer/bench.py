@@ -60,6 +60,9 @@ def counted_flops(fn) -> int:
             packet = func._overloadpacket
             if packet in flop_registry:  # the registry's wrapper turns tensors into shapes itself
                 Counter.total += flop_registry[packet](*args, **(kwargs or {}), out_val=out)
+            elif packet is getattr(torch.ops.mkldnn, "_linear_pointwise", None):  # fused linear (networks.py)
+                x, weight = args[0], args[1]
+                Counter.total += 2 * x.numel() * weight.shape[0]  # 2 M K N for x (M, K), weight (N, K)
             return out
 
     with Counter():
@@ -69,6 +72,7 @@ def counted_flops(fn) -> int:
 
 # aten op -> kind of work, for the profile; anything unlisted is "elementwise and other ops".
 OP_KINDS = {**dict.fromkeys(("aten::addmm", "aten::mm", "aten::bmm", "aten::baddbmm"), "matmul"),
+            "mkldnn::_linear_pointwise": "matmul with fused GELU (oneDNN)",
             **dict.fromkeys(("aten::gelu", "aten::gelu_", "aten::gelu_backward"), "GELU (forward + backward)"),
             **dict.fromkeys(("aten::native_layer_norm", "aten::native_layer_norm_backward"), "LayerNorm"),
             **dict.fromkeys(("aten::copy_", "aten::cat", "aten::clone", "aten::contiguous"), "copies and concat")}
@@ -91,7 +95,7 @@ def profile_update(fn, calls: int = 5) -> dict[str, float]:
     for event in prof.key_averages():
         if event.key.startswith("Optimizer.step"):
             adam_ms += event.cpu_time_total / 1000 / calls
-        elif event.key.startswith("aten::"):
+        elif event.key.startswith(("aten::", "mkldnn::")):
             kind = OP_KINDS.get(event.key, "elementwise and other ops")
             kinds[kind] = kinds.get(kind, 0.0) + event.self_cpu_time_total / 1000 / calls
     in_ops = sum(kinds.values())
