@@ -25,10 +25,10 @@ def test_bench_tiny_smoke(tmp_path):
 def test_bench_compiled_networks_smoke():
     """`--compile` runs the update with torch.compile'd networks (reported like the eager numbers)."""
     r = subprocess.run([sys.executable, "-m", "preflow_ros.cli", "bench", "--size", "tiny", "--calls", "2",
-                        "--latency-calls", "5", "--flow-steps", "2", "--threads", "1", "--methods", "preflow",
+                        "--latency-calls", "5", "--flow-steps", "2", "--threads", "1", "--methods", "preflow,qam",
                         "--compile"], capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr[-2000:]
-    assert "| preflow (compiled) | 2 |" in r.stdout
+    assert "| preflow (compiled) | 2 |" in r.stdout and "| qam (compiled) | 2 |" in r.stdout
 
 
 def test_flop_count_includes_the_fused_linear_gelu():

@@ -32,7 +32,8 @@ _ONEDNN_MIN_ROWS = 16  # below this MKL's small-matrix path is faster (preflow b
 def linear_gelu(x: torch.Tensor, layer: nn.Linear) -> torch.Tensor:
     """gelu(x W^T + b) without a graph. On CPU with 16+ rows: one oneDNN GEMM with the GELU in its
     epilogue, so the activation costs no second pass over memory (256 x 512 x 512: 498 vs 633 us)."""
-    if _ONEDNN_LINEAR_GELU and x.device.type == "cpu" and x.shape[0] >= _ONEDNN_MIN_ROWS:
+    if (_ONEDNN_LINEAR_GELU and x.device.type == "cpu" and x.shape[0] >= _ONEDNN_MIN_ROWS
+            and not torch.compiler.is_compiling()):  # under torch.compile, Inductor does its own fusion
         return torch.ops.mkldnn._linear_pointwise(x, layer.weight, layer.bias, "gelu", [], "tanh")
     return gelu(torch.addmm(layer.bias, x, layer.weight.t()))
 
