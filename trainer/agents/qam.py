@@ -11,7 +11,6 @@ from __future__ import annotations
 import copy
 
 import torch
-from torch import nn
 
 from trainer.agents.base import ActorCritic, ChunkDecision
 from trainer.config import AgentConfig
