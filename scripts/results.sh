@@ -32,6 +32,13 @@ in_netns preflow sweep --out runs/results/ablation-cube-single --workers 2 \
     --grid env=cube-single-task1 --grid seed=0,1,2 --grid agent.refinement=none,gaussian \
     --set config=$CONFIG --set online_steps=0 --set dataset_dir=data/cube-single-400
 
+# 3. The QAM baseline on cube-single task1, offline -> online, same budget.
+in_netns preflow sweep --out runs/results/qam-cube-single --workers 2 \
+    --grid env=cube-single-task1 --grid seed=0,1,2 \
+    --set method=qam --set config=$CONFIG --set dataset_dir=data/cube-single-400
+
 preflow report runs/results/cube-single --out docs/results/cube-single --json docs/results/cube-single.json
 preflow report runs/results/ablation-cube-single runs/results/cube-single/env=cube-single-task1__seed=* \
     runs/results/ablation-cube-double --out docs/results/ablation --json docs/results/ablation.json
+preflow report runs/results/qam-cube-single runs/results/cube-single/env=cube-single-task1__seed=* \
+    --out docs/results/qam --json docs/results/qam.json
