@@ -231,10 +231,21 @@ def test_node_logger_live_mode_streams_to_a_localhost_viewer(bags, tmp_path):
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
     out = tmp_path / "live.rrd"
-    server = subprocess.Popen(["rerun", "--bind", "127.0.0.1", "--port", str(port), "--save", str(out)],
+    # The viewer binary itself, not the `rerun` Python wrapper: SIGINT must reach the process that saves.
+    import rerun_cli
+
+    binary = str(Path(rerun_cli.__file__).with_name("rerun"))
+    server = subprocess.Popen([binary, "--bind", "127.0.0.1", "--port", str(port), "--save", str(out)],
                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
-        time.sleep(2.0)
+        deadline = time.monotonic() + 60  # a loaded machine can take seconds to start it
+        while True:
+            try:
+                socket.create_connection(("127.0.0.1", port), timeout=1).close()
+                break
+            except OSError:
+                assert time.monotonic() < deadline and server.poll() is None, "rerun server did not start"
+                time.sleep(0.2)
         _node_style_logging(RerunLogger("live", url=f"rerun+http://127.0.0.1:{port}/proxy"), bags[0])
         time.sleep(1.0)
     finally:
