@@ -37,8 +37,18 @@ in_netns preflow sweep --out runs/results/qam-cube-single --workers 2 \
     --grid env=cube-single-task1 --grid seed=0,1,2 \
     --set method=qam --set config=$CONFIG --set dataset_dir=data/cube-single-400
 
-preflow report runs/results/cube-single --out docs/results/cube-single --json docs/results/cube-single.json
-preflow report runs/results/ablation-cube-single runs/results/cube-single/env=cube-single-task1__seed=* \
-    runs/results/ablation-cube-double --out docs/results/ablation --json docs/results/ablation.json
-preflow report runs/results/qam-cube-single runs/results/cube-single/env=cube-single-task1__seed=* \
+# Keep what the report reads (config, evaluations, losses, summary) under docs/results/runs, so the
+# tables re-render without training: preflow report docs/results/runs/cube-single
+for sweep in cube-single ablation-cube-double ablation-cube-single qam-cube-single; do
+    for trial in runs/results/$sweep/*/; do
+        mkdir -p "docs/results/runs/$sweep/$(basename "$trial")"
+        cp "$trial"/{config.yaml,eval.csv,metrics.csv,summary.json} "docs/results/runs/$sweep/$(basename "$trial")/"
+    done
+    cp runs/results/$sweep/sweep.json docs/results/runs/$sweep/
+done
+R=docs/results/runs
+preflow report $R/cube-single --out docs/results/cube-single --json docs/results/cube-single.json
+preflow report $R/ablation-cube-single $R/cube-single/env=cube-single-task1__seed=* \
+    $R/ablation-cube-double --out docs/results/ablation --json docs/results/ablation.json
+preflow report $R/qam-cube-single $R/cube-single/env=cube-single-task1__seed=* \
     --out docs/results/qam --json docs/results/qam.json

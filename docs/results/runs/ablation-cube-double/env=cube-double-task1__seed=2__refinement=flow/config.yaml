@@ -1,0 +1,40 @@
+env: cube-double-play-singletask-task1-v0
+dataset_path: null
+dataset_dir: /work/main/data/cube-double-300
+out: /work/main/runs/results/ablation-cube-double/env=cube-double-task1__seed=2__refinement=flow
+seed: 2
+steps: 5000
+online_steps: 0
+online_warmup: 500
+utd: 1
+online_delta: null
+batch_size: 256
+eval_interval: 5000
+eval_episodes: 20
+log_interval: 250
+save_interval: 1000
+threads: 1
+agent:
+  method: preflow
+  hidden:
+  - 256
+  - 256
+  num_critics: 2
+  flow_steps: 10
+  horizon: 5
+  discount: 0.99
+  rho: 0.5
+  kappa: 0.7
+  refinement: flow
+  delta: 0.1
+  tau: 3.0
+  auto_tau: false
+  dispersion_target: 2.0
+  num_proposals: 1
+  selection: argmax
+  qam_inv_temp: 1.0
+  edit_scale: 0.0
+  lr: 0.0003
+  target_ema: 0.005
+  grad_clip: 1.0
+  clip_per_module: false
