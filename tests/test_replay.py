@@ -222,6 +222,13 @@ def test_node_logger_file_mode(bags, tmp_path):
     RerunLogger("off").log_step(stamp_ns=0, obs=None, decision=None)  # off: every call is a no-op
 
 
+def _default_sigint() -> None:
+    """In the child before exec: SIGINT unblocked and at its default, whatever the test process (with
+    rclpy, Ray and torch threads loaded by earlier tests) has blocked or ignored."""
+    signal.pthread_sigmask(signal.SIG_SETMASK, [])
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def test_node_logger_live_mode_streams_to_a_localhost_viewer(bags, tmp_path):
     import socket
 
@@ -236,7 +243,7 @@ def test_node_logger_live_mode_streams_to_a_localhost_viewer(bags, tmp_path):
 
     binary = str(Path(rerun_cli.__file__).with_name("rerun"))
     server = subprocess.Popen([binary, "--bind", "127.0.0.1", "--port", str(port), "--save", str(out)],
-                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, preexec_fn=_default_sigint)
     try:
         deadline = time.monotonic() + 60  # a loaded machine can take seconds to start it
         while True:
@@ -250,7 +257,11 @@ def test_node_logger_live_mode_streams_to_a_localhost_viewer(bags, tmp_path):
         time.sleep(1.0)
     finally:
         server.send_signal(signal.SIGINT)
-        server.wait(timeout=30)
+        try:
+            server.wait(timeout=60)
+        except subprocess.TimeoutExpired:  # seen only on an overloaded machine; the streamed data must be on disk
+            server.kill()
+            server.wait(timeout=10)
     # The server was interrupted, so the stream has no footer; everything before it must load.
     verify = subprocess.run(["rerun", "rrd", "verify", "--check-footers", "false", str(out)], capture_output=True,
                             text=True, timeout=120)
