@@ -1,0 +1,40 @@
+env: cube-single-play-singletask-task1-v0
+dataset_path: null
+dataset_dir: /work/main/data/cube-single-400
+out: /work/main/runs/results/qam-cube-single/env=cube-single-task1__seed=0
+seed: 0
+steps: 5000
+online_steps: 3000
+online_warmup: 500
+utd: 1
+online_delta: null
+batch_size: 256
+eval_interval: 5000
+eval_episodes: 20
+log_interval: 250
+save_interval: 1000
+threads: 1
+agent:
+  method: qam
+  hidden:
+  - 256
+  - 256
+  num_critics: 2
+  flow_steps: 10
+  horizon: 5
+  discount: 0.99
+  rho: 0.5
+  kappa: 0.5
+  refinement: flow
+  delta: 0.1
+  tau: 3.0
+  auto_tau: false
+  dispersion_target: 2.0
+  num_proposals: 1
+  selection: argmax
+  qam_inv_temp: 1.0
+  edit_scale: 0.0
+  lr: 0.0003
+  target_ema: 0.005
+  grad_clip: 1.0
+  clip_per_module: false
