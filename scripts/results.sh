@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Reproduce docs/results.md: datasets, the three sweeps, the report. About 2 h on 2 CPU cores.
+# Reproduce docs/results.md: datasets, the four sweeps, the reports. About 2½ h on 2 CPU cores.
 #   bash scripts/results.sh            # everything; finished trials are skipped on a rerun
 # Each sweep runs on a private local Ray instance inside a loopback-only network namespace
 # (Ray binds to the node IP otherwise); drop the `in_netns` prefix on a machine where that is fine.
