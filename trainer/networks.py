@@ -30,12 +30,13 @@ _ONEDNN_MIN_ROWS = 16  # below this MKL's small-matrix path is faster (preflow b
 
 
 def linear_gelu(x: torch.Tensor, layer: nn.Linear) -> torch.Tensor:
-    """gelu(x W^T + b) without a graph. On CPU with 16+ rows: one oneDNN GEMM with the GELU in its
-    epilogue, so the activation costs no second pass over memory (256 x 512 x 512: 498 vs 633 us)."""
-    if (_ONEDNN_LINEAR_GELU and x.device.type == "cpu" and x.shape[0] >= _ONEDNN_MIN_ROWS
-            and not torch.compiler.is_compiling()):  # under torch.compile, Inductor does its own fusion
+    """gelu(x W^T + b). Without a graph, on CPU, for a 2-D input of 16+ rows: one oneDNN GEMM with the
+    GELU in its epilogue, so the activation costs no second pass over memory (256 x 512 x 512: 498 vs
+    633 us). Under torch.compile, Inductor does its own fusion."""
+    if (not torch.is_grad_enabled() and _ONEDNN_LINEAR_GELU and x.device.type == "cpu" and x.dim() == 2
+            and x.shape[0] >= _ONEDNN_MIN_ROWS and not torch.compiler.is_compiling()):
         return torch.ops.mkldnn._linear_pointwise(x, layer.weight, layer.bias, "gelu", [], "tanh")
-    return gelu(torch.addmm(layer.bias, x, layer.weight.t()))
+    return gelu(layer(x))
 
 
 def _xavier_uniform_(w: torch.Tensor, fan_in: int, fan_out: int) -> None:
@@ -61,7 +62,7 @@ class MLP(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         for i, layer in enumerate(self.layers[:-1]):
-            x = gelu(layer(x)) if torch.is_grad_enabled() or x.dim() != 2 else linear_gelu(x, layer)
+            x = linear_gelu(x, layer)
             if self.norms is not None:
                 x = self.norms[i](x)
         return self.layers[-1](x)
@@ -84,8 +85,8 @@ class VelocityField(nn.Module):
         With a graph being recorded this is `euler_rollout` over `forward`. Without one (sampling, TD
         targets) it runs the same arithmetic cheaper: the condition's share of the first layer,
         W_c cond + b, is computed once per rollout instead of once per step, nothing is concatenated,
-        activations are updated in place, and hidden layers fuse their GELU into the matmul. Equal to the plain rollout to float rounding (tested).
-        """
+        activations are updated in place, and hidden layers fuse their GELU into the matmul (see
+        `linear_gelu`). Equal to the plain rollout to float rounding (tested)."""
         if torch.is_grad_enabled():
             return euler_rollout(lambda x, t: self(cond, x, t), x0, steps)
         first, *hidden, last = self.net.layers
