@@ -19,7 +19,8 @@ def test_bench_tiny_smoke(tmp_path):
     assert [row["K"] for row in result["latency"]] == [1, 4, 8]
     assert "| preflow | 3 |" in r.stdout
     profile = result["updates"][0]["profile_ms"]
-    assert profile["matmul"] > 0 and "outside aten ops (Python, autograd, profiler)" in profile and "| matmul |" in r.stdout
+    assert profile["matmul"] > 0 and "outside aten ops (Python, autograd, profiler)" in profile
+    assert "| matmul |" in r.stdout
 
 
 def test_bench_compiled_networks_smoke():

@@ -223,8 +223,8 @@ def test_node_logger_file_mode(bags, tmp_path):
 
 
 def _default_sigint() -> None:
-    """In the child before exec: SIGINT unblocked and at its default, whatever the test process (with
-    rclpy, Ray and torch threads loaded by earlier tests) has blocked or ignored."""
+    """In the child before exec: SIGINT unblocked and at its default, whatever the test process has
+    blocked or ignored (blocked and ignored signals survive exec)."""
     signal.pthread_sigmask(signal.SIG_SETMASK, [])
     signal.signal(signal.SIGINT, signal.SIG_DFL)
 

@@ -70,7 +70,7 @@ def counted_flops(fn) -> int:
     return int(Counter.total)
 
 
-# aten op -> kind of work, for the profile; anything unlisted is "elementwise and other ops".
+# profiler op -> kind of work; any other aten/mkldnn op is "elementwise and other ops".
 OP_KINDS = {**dict.fromkeys(("aten::addmm", "aten::mm", "aten::bmm", "aten::baddbmm"), "matmul"),
             "mkldnn::_linear_pointwise": "matmul with fused GELU (oneDNN)",
             **dict.fromkeys(("aten::gelu", "aten::gelu_", "aten::gelu_backward"), "GELU (forward + backward)"),
@@ -100,7 +100,8 @@ def profile_update(fn, calls: int = 5) -> dict[str, float]:
             kinds[kind] = kinds.get(kind, 0.0) + event.self_cpu_time_total / 1000 / calls
     in_ops = sum(kinds.values())
     return {"wall_ms": wall_ms, **dict(sorted(kinds.items(), key=lambda kv: -kv[1])),
-            "outside aten ops (Python, autograd, profiler)": max(wall_ms - in_ops, 0.0), "of which the Adam step": adam_ms}
+            "outside aten ops (Python, autograd, profiler)": max(wall_ms - in_ops, 0.0),
+            "of which the Adam step": adam_ms}
 
 
 def matmul_peak_gflops(device: str = "cpu", n: int = 2048, calls: int = 10) -> float:
@@ -200,7 +201,8 @@ def markdown(result: dict) -> str:
              "| method | flow steps | critic grad (ms) | actor grad (ms) | full update (ms) | GFLOP/update | "
              "% of peak |", "|---|---|---|---|---|---|---|"]
     for r in result["updates"]:
-        lines.append(f"| {r['method']}{' (compiled)' if r.get('compiled') else ''} | {r['flow_steps']} | {r['critic_grad_ms']:.1f} | {r['actor_grad_ms']:.1f} | "
+        name = r["method"] + (" (compiled)" if r.get("compiled") else "")
+        lines.append(f"| {name} | {r['flow_steps']} | {r['critic_grad_ms']:.1f} | {r['actor_grad_ms']:.1f} | "
                      f"{r['full_update_ms']:.1f} | {r['full_update_gflop']:.2f} | "
                      f"{100 * r['full_update_gflops_per_s'] / result['matmul_peak_gflops']:.0f} |")
     profiled = [r for r in result["updates"] if "profile_ms" in r]
@@ -210,8 +212,10 @@ def markdown(result: dict) -> str:
                   "| " + " | ".join(["kind of work"] + [f"{r['method']} ({r['flow_steps']} steps)" for r in profiled])
                   + " |", "|---" * (len(profiled) + 1) + "|"]
         for kind in ["wall_ms", *kinds]:
-            cells = [f"{r['profile_ms'].get(kind, 0):.1f} ({100 * r['profile_ms'].get(kind, 0) / r['profile_ms']['wall_ms']:.0f}%)"
-                     for r in profiled]
+            cells = []
+            for r in profiled:
+                ms = r["profile_ms"].get(kind, 0.0)
+                cells.append(f"{ms:.1f} ({100 * ms / r['profile_ms']['wall_ms']:.0f}%)")
             lines.append(f"| {'profiled wall time' if kind == 'wall_ms' else kind} | " + " | ".join(cells) + " |")
     lines += ["", "| K | p50 (ms) | p99 (ms) | calls |", "|---|---|---|---|"]
     lines += [f"| {r['K']} | {r['p50_ms']:.2f} | {r['p99_ms']:.2f} | {r['calls']} |" for r in result["latency"]]

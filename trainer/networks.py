@@ -26,13 +26,13 @@ def gelu(x: torch.Tensor) -> torch.Tensor:
 
 # oneDNN's linear with a GELU epilogue, the op torch.compile's CPU backend emits (torch >= 2.0).
 _ONEDNN_LINEAR_GELU = torch.backends.mkldnn.is_available() and hasattr(torch.ops.mkldnn, "_linear_pointwise")
-_ONEDNN_MIN_ROWS = 16  # below this MKL's small-matrix path is faster (preflow bench, 2-core Xeon)
+_ONEDNN_MIN_ROWS = 16  # below this MKL's small-matrix path was faster in a microbenchmark on the 2-core Xeon
 
 
 def linear_gelu(x: torch.Tensor, layer: nn.Linear) -> torch.Tensor:
     """gelu(x W^T + b). Without a graph, on CPU, for a 2-D input of 16+ rows: one oneDNN GEMM with the
-    GELU in its epilogue, so the activation costs no second pass over memory (256 x 512 x 512: 498 vs
-    633 us). Under torch.compile, Inductor does its own fusion."""
+    GELU in its epilogue, so the activation costs no second pass over memory. Under torch.compile,
+    Inductor does its own fusion."""
     if (not torch.is_grad_enabled() and _ONEDNN_LINEAR_GELU and x.device.type == "cpu" and x.dim() == 2
             and x.shape[0] >= _ONEDNN_MIN_ROWS and not torch.compiler.is_compiling()):
         return torch.ops.mkldnn._linear_pointwise(x, layer.weight, layer.bias, "gelu", [], "tanh")
