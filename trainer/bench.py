@@ -20,15 +20,23 @@ import statistics
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import torch
 
+from trainer.precision import compute_precision
+
 HELP = "time training updates (PReFlow, QAM, editor) and action generation"
-SIZES = {"paper": {"hidden": (512, 512, 512, 512), "critics": 10, "batch": 256},
-         "tiny": {"hidden": (32, 32), "critics": 2, "batch": 16}}
+SIZES = {"paper": {"hidden": (512, 512, 512, 512), "critics": 10, "batch": 256, "obs_dim": 37},
+         # the embedded policy's networks (trainer/configs/embedded/), cube-single observations
+         "embedded": {"hidden": (256, 256, 256), "critics": 4, "batch": 256, "obs_dim": 28},
+         "tiny": {"hidden": (32, 32), "critics": 2, "batch": 16, "obs_dim": 37}}
 METHODS = {"preflow": {"method": "preflow"}, "qam": {"method": "qam"},
            "editor": {"method": "editor", "edit_scale": 0.2}}
+# The reference row: the update as it was before the fast paths (fp32, tanh-GELU, every loss drawing its
+# own samples, no fused oneDNN linear, no fused Adam), so each speed-up is a ratio within one run.
+REFERENCE = {"precision": "fp32", "activation": "gelu_tanh", "reference": True}
 
 
 def timed(fn, warmup: int, calls: int) -> float:
@@ -109,15 +117,16 @@ def matmul_peak_gflops(device: str = "cpu", n: int = 2048, calls: int = 10) -> f
     return 2 * n ** 3 / timed(lambda: a @ b, 2, calls) / 1e9
 
 
-def _agent_and_batch(method: str, size: str, flow_steps: int, obs_dim=37, action_dim=5, horizon=5,
-                     device: str = "cpu"):
+def _agent_and_batch(method: str, size: str, flow_steps: int, obs_dim=None, action_dim=5, horizon=5,
+                     device: str = "cpu", precision: str = "fp32", activation: str = "gelu_tanh"):
     from trainer.agents import make_agent
     from trainer.bench_step import synthetic_batch
     from trainer.config import AgentConfig
 
     s = SIZES[size]
+    obs_dim = obs_dim or s["obs_dim"]
     cfg = AgentConfig(hidden=s["hidden"], num_critics=s["critics"], flow_steps=flow_steps, horizon=horizon,
-                      **METHODS[method])
+                      precision=precision, activation=activation, **METHODS[method])
     agent = make_agent(obs_dim, action_dim, cfg).to(device)
     batch = {k: v.to(device) for k, v in synthetic_batch(obs_dim, action_dim * horizon, s["batch"]).items()}
     return agent, batch
@@ -133,28 +142,39 @@ def compile_networks(agent) -> None:
 
 
 def measure_update(method: str, flow_steps: int, size: str = "paper", calls: int = 30, profile: bool = False,
-                   compile: bool = False, device: str = "cpu") -> dict:
-    """The numbers for one method; runs inside its own subprocess."""
+                   compile: bool = False, device: str = "cpu", precision: str = "fp32",
+                   activation: str = "gelu_tanh", reference: bool = False) -> dict:
+    """The numbers for one configuration; runs inside its own subprocess (so `reference` may switch the
+    process's fused kernels off)."""
+    from trainer import networks
     from trainer.update import make_optimizer, update_step
 
     torch.manual_seed(0)
-    agent, batch = _agent_and_batch(method, size, flow_steps, device=device)
-    opt = make_optimizer(agent)
+    agent, batch = _agent_and_batch(method, size, flow_steps, device=device, precision=precision,
+                                    activation=activation)
+    if reference:
+        networks._ONEDNN_LINEAR_GELU = False
+    opt = make_optimizer(agent, fused=not reference)
     if compile:
         compile_networks(agent)
 
     def critic_grad():
         opt.zero_grad(set_to_none=True)
-        agent.critic_loss(batch)[0].backward()
+        with compute_precision(precision, device):
+            loss = agent.critic_loss(batch)[0]
+        loss.backward()
 
     def actor_grad():
         opt.zero_grad(set_to_none=True)
-        agent.actor_loss(batch)[0].backward()
+        with compute_precision(precision, device):
+            loss = agent.actor_loss(batch)[0]
+        loss.backward()
 
     def full():
-        update_step(agent, opt, batch, validate=False)
+        update_step(agent, opt, batch, validate=False, batched_samples=not reference)
 
-    out = {"method": method, "flow_steps": flow_steps, "compiled": compile}
+    out = {"method": method, "size": size, "precision": precision, "activation": activation,
+           "reference": reference, "flow_steps": flow_steps, "compiled": compile, "threads": torch.get_num_threads()}
     for name, fn in (("critic_grad", critic_grad), ("actor_grad", actor_grad), ("full_update", full)):
         out[f"{name}_ms"] = 1000 * timed(fn, 5, calls)
         out[f"{name}_gflop"] = counted_flops(fn) / 1e9
@@ -164,12 +184,14 @@ def measure_update(method: str, flow_steps: int, size: str = "paper", calls: int
     return out
 
 
-def measure_latency(size: str, ks=(1, 4, 8), calls: int = 1000, device: str = "cpu") -> list[dict]:
+def measure_latency(size: str, ks=(1, 4, 8), calls: int = 1000, device: str = "cpu", precision: str = "fp32",
+                    activation: str = "gelu_tanh") -> list[dict]:
     from trainer.policy import Policy
 
     rows = []
     for k in ks:
-        agent, _ = _agent_and_batch("preflow", size, 10, obs_dim=28, device=device)
+        agent, _ = _agent_and_batch("preflow", size, 10, obs_dim=28, device=device, precision=precision,
+                                    activation=activation)
         agent.eval()
         policy = Policy(agent, {"env": "cube-single-play-singletask-task1-v0"}, device=device, num_proposals=k)
         obs = np.zeros(28, np.float32)
@@ -180,55 +202,155 @@ def measure_latency(size: str, ks=(1, 4, 8), calls: int = 1000, device: str = "c
             t0 = time.perf_counter()
             policy.decide(obs)
             lat.append(time.perf_counter() - t0)
-        rows.append({"K": k, "p50_ms": 1000 * float(np.percentile(lat, 50)),
+        rows.append({"K": k, "size": size, "precision": precision, "activation": activation,
+                     "threads": torch.get_num_threads(), "p50_ms": 1000 * float(np.percentile(lat, 50)),
                      "p99_ms": 1000 * float(np.percentile(lat, 99)), "calls": calls})
     return rows
 
 
-def _in_subprocess(method: str, flow_steps: int, threads: int, options: dict) -> dict:
+def busy_process() -> subprocess.Popen:
+    """One competing CPU-bound process (a pure-Python spin loop), as a shared robot computer has."""
+    return subprocess.Popen([sys.executable, "-c", "while True: pass"])
+
+
+def _in_subprocess(method: str, flow_steps: int, threads: int, options: dict, contention: bool = False) -> dict:
     code = (f"import json, torch; torch.set_num_threads({threads}) if {threads} else None; "
             f"from trainer.bench import measure_update; "
             f"print(json.dumps(measure_update({method!r}, {flow_steps}, **{options!r})))")
-    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=3600)
+    busy = busy_process() if contention else None
+    try:
+        r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=3600)
+    finally:
+        if busy is not None:
+            busy.kill()
+            busy.wait()
     if r.returncode != 0:
         raise RuntimeError(f"bench subprocess for {method} failed:\n{r.stderr[-2000:]}")
     return json.loads(r.stdout.strip().splitlines()[-1])
 
 
+def update_configs(args) -> list[dict]:
+    """One dict of measure_update options per row: for each size and thread count, the reference row,
+    then every (precision, activation, method, flow steps)."""
+    rows = []
+    for size in args.size.split(","):
+        for threads in [int(t) for t in args.threads.split(",")]:
+            base = {"size": size, "threads": threads}
+            if args.reference:
+                rows += [{**base, **REFERENCE, "method": m, "flow_steps": n}
+                         for n in _ints(args.flow_steps) for m in args.methods.split(",")]
+            rows += [{**base, "precision": p, "activation": a, "reference": False, "method": m, "flow_steps": n}
+                     for p in args.precision.split(",") for a in args.activation.split(",")
+                     for n in _ints(args.flow_steps) for m in args.methods.split(",")]
+    return rows
+
+
+def _ints(text: str) -> list[int]:
+    return [int(v) for v in text.split(",")]
+
+
+def measure_rows(args) -> list[dict]:
+    updates = []
+    for row in update_configs(args):
+        options = {"size": row["size"], "calls": args.calls, "profile": args.profile, "compile": args.compile,
+                   "device": args.device, "precision": row["precision"], "activation": row["activation"],
+                   "reference": row["reference"]}
+        out = _in_subprocess(row["method"], row["flow_steps"], row["threads"], options)
+        if args.contention:
+            busy = _in_subprocess(row["method"], row["flow_steps"], row["threads"], options, contention=True)
+            out["contended_full_update_ms"] = busy["full_update_ms"]
+            out["contention_slowdown"] = busy["full_update_ms"] / out["full_update_ms"]
+        updates.append(out)
+    for out in updates:  # speed-up against the reference row of the same method, size, steps and threads
+        ref = [r for r in updates if r["reference"] and all(r[k] == out[k] for k in
+                                                             ("method", "size", "flow_steps", "threads"))]
+        if ref:
+            out["speedup_vs_reference"] = ref[0]["full_update_ms"] / out["full_update_ms"]
+    return updates
+
+
+def measure_train_loop(args) -> list[dict]:
+    """Gradient steps per hour of `preflow train` itself (sampling, update, logging, checkpointing) at the
+    embedded policy's config, offline phase, no evaluation, one fresh process per precision."""
+    import tempfile
+
+    from trainer.config import CONFIG_DIR
+
+    rows = []
+    for precision in args.precision.split(","):
+        for activation in args.activation.split(","):
+            with tempfile.TemporaryDirectory() as out:
+                cmd = [sys.executable, "-m", "trainer.cli", "train", "--config",
+                       str(CONFIG_DIR / "embedded" / "cube-single-task1.yaml"), "--dataset-path", args.dataset_path,
+                       "--steps", str(args.train_loop), "--out", out, "--precision", precision, "--no-progress",
+                       f"--agent.activation={activation}", "--eval_episodes=0", "--threads", args.threads.split(",")[0]]
+                r = subprocess.run(cmd, capture_output=True, text=True, timeout=7200)
+                if r.returncode != 0:
+                    raise RuntimeError(f"train loop ({precision}) failed:\n{r.stderr[-2000:]}")
+                summary = json.loads((Path(out) / "summary.json").read_text())
+            rows.append({"precision": precision, "activation": activation, "steps": args.train_loop,
+                         "wall_s": summary["wall_time_s"],
+                         "steps_per_hour": 3600 * args.train_loop / summary["wall_time_s"]})
+    return rows
+
+
 def markdown(result: dict) -> str:
-    lines = [f"Device: {result['device']}, torch threads {result['threads']}, size {result['size']}; "
-             f"measured matmul peak {result['matmul_peak_gflops']:.1f} GFLOP/s.", "",
-             "| method | flow steps | critic grad (ms) | actor grad (ms) | full update (ms) | GFLOP/update | "
-             "% of peak |", "|---|---|---|---|---|---|---|"]
+    lines = [f"Device: {result['device']}; measured matmul peak {result['matmul_peak_gflops']:.1f} GFLOP/s (fp32).", "",
+             "| method | size | threads | precision | activation | flow steps | critic grad (ms) | actor grad (ms) "
+             "| full update (ms) | speed-up | GFLOP/update | under load (ms, slowdown) |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in result["updates"]:
-        name = r["method"] + (" (compiled)" if r.get("compiled") else "")
-        lines.append(f"| {name} | {r['flow_steps']} | {r['critic_grad_ms']:.1f} | {r['actor_grad_ms']:.1f} | "
-                     f"{r['full_update_ms']:.1f} | {r['full_update_gflop']:.2f} | "
-                     f"{100 * r['full_update_gflops_per_s'] / result['matmul_peak_gflops']:.0f} |")
+        name = r["method"] + (" (compiled)" if r.get("compiled") else "") + (" **reference**" if r["reference"] else "")
+        load = (f"{r['contended_full_update_ms']:.1f} ({r['contention_slowdown']:.1f}x)"
+                if "contention_slowdown" in r else "")
+        speedup = f"{r['speedup_vs_reference']:.2f}x" if "speedup_vs_reference" in r else ""
+        lines.append(f"| {name} | {r['size']} | {r['threads']} | {r['precision']} | {r['activation']} | "
+                     f"{r['flow_steps']} | {r['critic_grad_ms']:.1f} | {r['actor_grad_ms']:.1f} | "
+                     f"{r['full_update_ms']:.1f} | {speedup} | {r['full_update_gflop']:.2f} | {load} |")
     profiled = [r for r in result["updates"] if "profile_ms" in r]
     if profiled:
         kinds = list(dict.fromkeys(k for r in profiled for k in r["profile_ms"] if k != "wall_ms"))
         lines += ["", "Full update under torch.profiler, ms per update (share of the profiled wall time):", "",
-                  "| " + " | ".join(["kind of work"] + [f"{r['method']} ({r['flow_steps']} steps)" for r in profiled])
-                  + " |", "|---" * (len(profiled) + 1) + "|"]
+                  "| " + " | ".join(["kind of work"] + [_row_label(r) for r in profiled]) + " |",
+                  "|---" * (len(profiled) + 1) + "|"]
         for kind in ["wall_ms", *kinds]:
             cells = []
             for r in profiled:
                 ms = r["profile_ms"].get(kind, 0.0)
                 cells.append(f"{ms:.1f} ({100 * ms / r['profile_ms']['wall_ms']:.0f}%)")
             lines.append(f"| {'profiled wall time' if kind == 'wall_ms' else kind} | " + " | ".join(cells) + " |")
-    lines += ["", "| K | p50 (ms) | p99 (ms) | calls |", "|---|---|---|---|"]
-    lines += [f"| {r['K']} | {r['p50_ms']:.2f} | {r['p99_ms']:.2f} | {r['calls']} |" for r in result["latency"]]
+    if result.get("train_loop"):
+        lines += ["", "| `preflow train` (embedded config) | activation | steps | wall (s) | steps per hour |",
+                  "|---|---|---|---|---|"]
+        lines += [f"| {r['precision']} | {r['activation']} | {r['steps']} | {r['wall_s']:.0f} | "
+                  f"{r['steps_per_hour']:.0f} |" for r in result["train_loop"]]
+    lines += ["", "| K | size | precision | activation | threads | p50 (ms) | p99 (ms) | calls |",
+              "|---|---|---|---|---|---|---|---|"]
+    lines += [f"| {r['K']} | {r['size']} | {r['precision']} | {r['activation']} | {r['threads']} | "
+              f"{r['p50_ms']:.2f} | {r['p99_ms']:.2f} | {r['calls']} |" for r in result["latency"]]
     return "\n".join(lines)
 
 
+def _row_label(r: dict) -> str:
+    return f"{r['method']} {r['size']} {r['precision']} {r['activation']} ({r['flow_steps']} steps, {r['threads']} thr)"
+
+
 def add_arguments(p) -> None:
-    p.add_argument("--size", choices=sorted(SIZES), default="paper")
+    p.add_argument("--size", default="paper", help=f"comma-separated of {', '.join(SIZES)}")
     p.add_argument("--methods", default="preflow,qam,editor")
+    p.add_argument("--precision", default="fp32", help="comma-separated of fp32, bf16")
+    p.add_argument("--activation", default="gelu_tanh", help="comma-separated of gelu_tanh, gelu")
+    p.add_argument("--no-reference", dest="reference", action="store_false",
+                   help="skip the plain fp32 reference row (no fused kernels, unbatched samples)")
     p.add_argument("--flow-steps", default="10", help="comma-separated, e.g. 5,10,20,50,100")
     p.add_argument("--calls", type=int, default=30, help="timed calls per measurement (after 5 warm-up)")
     p.add_argument("--latency-calls", type=int, default=1000)
-    p.add_argument("--threads", type=int, default=0, help="torch threads (0 = torch default)")
+    p.add_argument("--threads", default="0", help="torch threads, comma-separated (0 = torch default)")
+    p.add_argument("--contention", action="store_true",
+                   help="repeat each update row beside one busy process of its own and report the slowdown")
+    p.add_argument("--train-loop", type=int, default=0, metavar="STEPS",
+                   help="also time STEPS steps of `preflow train` (embedded config) per precision; needs --dataset-path")
+    p.add_argument("--dataset-path", default=None, help="dataset for --train-loop")
     p.add_argument("--profile", action="store_true", help="also split each full update by kind of op")
     p.add_argument("--compile", action="store_true",
                    help="torch.compile the networks for the update timings (slow start; no gain measured on CPU)")
@@ -237,18 +359,29 @@ def add_arguments(p) -> None:
 
 
 def run(args) -> dict:
-    if args.threads:
-        torch.set_num_threads(args.threads)
+    from trainer.precision import resolve_precision
+
+    sizes = args.size.split(",")
+    unknown = [s for s in sizes if s not in SIZES]
+    if unknown:
+        raise ValueError(f"unknown --size {unknown}; choose from {', '.join(SIZES)}")
+    for p in args.precision.split(","):
+        resolve_precision(p, args.device)  # a one-line error for an unknown or unsupported precision
+    if args.train_loop and not args.dataset_path:
+        raise ValueError("--train-loop needs --dataset-path (a cube-single play dataset)")
+    threads = _ints(args.threads)
+    if threads[0]:
+        torch.set_num_threads(threads[0])
     if args.device.startswith("cuda") and not torch.cuda.is_available():
         raise SystemExit(f"--device {args.device}: no CUDA device is visible to torch")
-    steps = [int(s) for s in args.flow_steps.split(",")]
-    options = {"size": args.size, "calls": args.calls, "profile": args.profile, "compile": args.compile,
-               "device": args.device}
-    updates = [_in_subprocess(m, n, args.threads, options) for n in steps for m in args.methods.split(",")]
-    result = {"size": args.size, "threads": torch.get_num_threads(),
+    updates = measure_rows(args)
+    latency = [row for p in args.precision.split(",") for a in args.activation.split(",")
+               for row in measure_latency(sizes[0], calls=args.latency_calls, device=args.device, precision=p,
+                                          activation=a)]
+    result = {"size": args.size, "threads": threads,
               "device": torch.cuda.get_device_name(args.device) if args.device.startswith("cuda") else "cpu",
-              "matmul_peak_gflops": matmul_peak_gflops(args.device), "updates": updates,
-              "latency": measure_latency(args.size, calls=args.latency_calls, device=args.device)}
+              "matmul_peak_gflops": matmul_peak_gflops(args.device), "updates": updates, "latency": latency,
+              "train_loop": measure_train_loop(args) if args.train_loop else []}
     print(markdown(result))
     return result
 

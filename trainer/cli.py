@@ -21,6 +21,7 @@ from pathlib import Path
 from trainer.checkpoint import CheckpointError
 from trainer.data.dataset import DatasetError
 from trainer.envs import GENERATABLE, UnknownEnvError
+from trainer.precision import PRECISIONS
 from trainer.update import NonFiniteBatchError
 
 USER_ERRORS = (UnknownEnvError, DatasetError, CheckpointError, NonFiniteBatchError, FileNotFoundError, ValueError)
@@ -69,6 +70,8 @@ def cmd_train(args, extra: list[str]) -> dict:
     for key in ("dataset_path", "dataset_dir", "out", "steps", "seed", "online_steps"):
         if getattr(args, key) is not None:
             overrides[key] = str(getattr(args, key))
+    if args.precision is not None:
+        overrides["agent.precision"] = args.precision
     cfg = build_config(args.env, args.config, overrides)
     summary = train(cfg, resume=args.resume, progress=not args.no_progress)
     print(json.dumps(summary, indent=2))
@@ -80,7 +83,7 @@ def cmd_eval(args) -> dict:
     from trainer.policy import Policy
 
     policy = Policy.load(args.checkpoint, num_proposals=args.num_proposals, delta=args.delta,
-                         selection=args.selection)
+                         selection=args.selection, precision=args.precision)
     result = evaluate(policy, args.env or policy.env, args.episodes, args.seed, progress=not args.no_progress)
     lo, hi = result.success_ci95
     print(f"{result.env}: success {result.success_rate:.3f} (95% CI {lo:.3f}-{hi:.3f}) over {result.episodes} "
@@ -125,6 +128,9 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--seed", type=int, default=None)
     t.add_argument("--online-steps", type=int, default=None,
                    help="online env steps after the offline phase (with --resume: fine-tune a finished run)")
+    t.add_argument("--precision", default=None, choices=PRECISIONS,
+                   help="compute precision of hidden layers (default fp32; bf16 needs AMX/AVX512-BF16 or a GPU; "
+                        "auto picks bf16 where supported). Weights, losses and output layers stay fp32")
     t.add_argument("--resume", action="store_true", help="continue from <out>/checkpoint")
     t.add_argument("--no-progress", action="store_true")
     t.add_argument("--json", help="write the run summary here")
@@ -137,6 +143,8 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--num-proposals", "-K", type=int, default=None, help="override K")
     e.add_argument("--delta", type=float, default=None, help="override the refinement scale")
     e.add_argument("--selection", default=None, choices=["argmax", "softmax", "uniform"])
+    e.add_argument("--precision", default=None, choices=PRECISIONS,
+                   help="compute precision (default: the checkpoint's training precision)")
     e.add_argument("--no-progress", action="store_true")
     e.add_argument("--json", help="write the result here")
 

@@ -11,9 +11,12 @@ from typing import Any
 
 import yaml
 
+from trainer.precision import PRECISIONS
+
 CONFIG_DIR = Path(__file__).parent / "configs"
 REFINEMENTS = ("flow", "gaussian", "none")
 METHOD_NAMES = ("preflow", "qam", "editor")
+ACTIVATION_NAMES = ("gelu_tanh", "gelu")
 SELECTIONS = ("argmax", "softmax", "uniform")
 
 
@@ -23,6 +26,8 @@ class AgentConfig:
 
     method: str = "preflow"        # preflow | qam (edit_scale > 0: QAM-E) | editor (FEdit/EXPO); see agents/
     hidden: tuple[int, ...] = (512, 512, 512, 512)  # every MLP's hidden layers (critic, both flows)
+    activation: str = "gelu_tanh"  # gelu_tanh (Flax/QAM) | gelu (exact erf GELU; faster on CPU, networks.py)
+    precision: str = "fp32"        # compute precision of hidden layers: fp32 | bf16 | auto (trainer/precision.py)
     num_critics: int = 10          # critic ensemble size M
     flow_steps: int = 10           # Euler steps of both the behavior and the refinement flow
     horizon: int = 5               # action chunk length h
@@ -49,6 +54,10 @@ class AgentConfig:
             raise ValueError(f"method must be one of {METHOD_NAMES}, got {self.method!r}")
         if self.method == "editor" and self.edit_scale <= 0:
             raise ValueError(f"the editor method needs edit_scale > 0, got {self.edit_scale}")
+        if self.activation not in ACTIVATION_NAMES:
+            raise ValueError(f"activation must be one of {ACTIVATION_NAMES}, got {self.activation!r}")
+        if self.precision not in PRECISIONS:
+            raise ValueError(f"precision must be one of {PRECISIONS}, got {self.precision!r}")
         if self.refinement not in REFINEMENTS:
             raise ValueError(f"refinement must be one of {REFINEMENTS}, got {self.refinement!r}")
         if self.selection not in SELECTIONS:
@@ -81,6 +90,8 @@ class TrainConfig:
     eval_episodes: int = 50
     log_interval: int = 1_000
     save_interval: int = 10_000
+    snapshot_interval: int = 0        # also keep a policy-only copy every N steps in snapshots/ (0 = never),
+                                      # so a checkpoint can be chosen afterwards on validation seeds
     threads: int = 0                  # torch intra-op threads (0 = torch default)
     agent: AgentConfig = field(default_factory=AgentConfig)
 

@@ -18,10 +18,10 @@ LOG_STD_MIN, LOG_STD_MAX = -20.0, 2.0
 
 
 class GaussianEditor(nn.Module):
-    def __init__(self, obs_dim: int, chunk_dim: int, hidden: tuple[int, ...]):
+    def __init__(self, obs_dim: int, chunk_dim: int, hidden: tuple[int, ...], activation: str = "gelu_tanh"):
         super().__init__()
         # QAM's editor MLP ends in an activation before the two heads; the heads are the last layer here.
-        self.net = MLP(obs_dim + chunk_dim, hidden, 2 * chunk_dim)
+        self.net = MLP(obs_dim + chunk_dim, hidden, 2 * chunk_dim, activation=activation)
         self.log_alpha = nn.Parameter(torch.zeros(()))  # alpha = 1 at init (QAM's LogParam)
         self.target_entropy = -0.5 * chunk_dim
 

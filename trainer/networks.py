@@ -12,16 +12,23 @@ from torch import nn
 from torch.nn import functional as F
 
 from trainer.flows import euler_rollout
+from trainer.precision import fp32_baddbmm, fp32_linear, low_precision_dtype
 
 LAYER_NORM_EPS = 1e-6  # Flax's default, which QAM uses
 
 
-def gelu(x: torch.Tensor) -> torch.Tensor:
-    """tanh-GELU (Flax's default, which QAM uses). In place when no graph is recorded: sampling and
-    TD-target rollouts then allocate one activation buffer per layer instead of two."""
+# Activation name -> torch's GELU `approximate` argument. "gelu_tanh" is Flax's default, which QAM uses,
+# and what checkpoints without the field were trained with; "gelu" (erf) is the exact GELU, which this
+# CPU computes 2-4x faster (forward, backward) than the tanh form (`preflow bench` rows, docs/bench/).
+ACTIVATIONS = {"gelu_tanh": "tanh", "gelu": "none"}
+
+
+def gelu(x: torch.Tensor, approximate: str = "tanh") -> torch.Tensor:
+    """GELU. In place when no graph is recorded: sampling and TD-target rollouts then allocate one
+    activation buffer per layer instead of two."""
     if torch.is_grad_enabled():
-        return F.gelu(x, approximate="tanh")
-    return torch.ops.aten.gelu_(x, approximate="tanh")
+        return F.gelu(x, approximate=approximate)
+    return torch.ops.aten.gelu_(x, approximate=approximate)
 
 
 # oneDNN's linear with a GELU epilogue, the op torch.compile's CPU backend emits (torch >= 2.0).
@@ -29,14 +36,24 @@ _ONEDNN_LINEAR_GELU = torch.backends.mkldnn.is_available() and hasattr(torch.ops
 _ONEDNN_MIN_ROWS = 16  # below this MKL's small-matrix path was faster in a microbenchmark on the 2-core Xeon
 
 
-def linear_gelu(x: torch.Tensor, layer: nn.Linear) -> torch.Tensor:
-    """gelu(x W^T + b). Without a graph, on CPU, for a 2-D input of 16+ rows: one oneDNN GEMM with the
-    GELU in its epilogue, so the activation costs no second pass over memory. Under torch.compile,
-    Inductor does its own fusion."""
-    if (not torch.is_grad_enabled() and _ONEDNN_LINEAR_GELU and x.device.type == "cpu" and x.dim() == 2
-            and x.shape[0] >= _ONEDNN_MIN_ROWS and not torch.compiler.is_compiling()):
-        return torch.ops.mkldnn._linear_pointwise(x, layer.weight, layer.bias, "gelu", [], "tanh")
-    return gelu(layer(x))
+def _fused_linear_gelu(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor,
+                       approximate: str = "tanh") -> torch.Tensor | None:
+    """gelu(x W^T + b) as one oneDNN GEMM with the GELU in its epilogue (no second pass over memory), or
+    None where that kernel does not apply: a graph being recorded, not CPU, not 2-D, under 16 rows, or
+    inside torch.compile (Inductor does its own fusion). x, weight and bias must share one dtype, so a
+    bf16 caller passes bf16 copies of the weights (`linear_gelu`, `VelocityField.rollout`)."""
+    if (torch.is_grad_enabled() or not _ONEDNN_LINEAR_GELU or x.device.type != "cpu" or x.dim() != 2
+            or x.shape[0] < _ONEDNN_MIN_ROWS or torch.compiler.is_compiling()):
+        return None
+    with torch.autocast("cpu", enabled=False):
+        return torch.ops.mkldnn._linear_pointwise(x, weight, bias, "gelu", [], approximate)
+
+
+def linear_gelu(x: torch.Tensor, layer: nn.Linear, approximate: str = "tanh") -> torch.Tensor:
+    """gelu(x W^T + b) at the compute precision (fp32, or bf16 inside an autocast region)."""
+    dtype = low_precision_dtype(x) or x.dtype
+    fused = _fused_linear_gelu(x.to(dtype), layer.weight.to(dtype), layer.bias.to(dtype), approximate)
+    return fused if fused is not None else gelu(layer(x), approximate)
 
 
 def _xavier_uniform_(w: torch.Tensor, fan_in: int, fan_out: int) -> None:
@@ -46,11 +63,12 @@ def _xavier_uniform_(w: torch.Tensor, fan_in: int, fan_out: int) -> None:
 
 
 class MLP(nn.Module):
-    """Dense layers with tanh-GELU between them; optional LayerNorm after each hidden activation."""
+    """Dense layers with GELU between them; optional LayerNorm after each hidden activation."""
 
     def __init__(self, in_dim: int, hidden: tuple[int, ...], out_dim: int, layer_norm: bool = False,
-                 zero_last: bool = False):
+                 zero_last: bool = False, activation: str = "gelu_tanh"):
         super().__init__()
+        self.approximate = ACTIVATIONS[activation]
         dims = (in_dim, *hidden, out_dim)
         self.layers = nn.ModuleList(nn.Linear(a, b) for a, b in zip(dims[:-1], dims[1:]))
         self.norms = nn.ModuleList(nn.LayerNorm(h, eps=LAYER_NORM_EPS) for h in hidden) if layer_norm else None
@@ -62,18 +80,20 @@ class MLP(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         for i, layer in enumerate(self.layers[:-1]):
-            x = linear_gelu(x, layer)
+            x = linear_gelu(x, layer, self.approximate)
             if self.norms is not None:
                 x = self.norms[i](x)
-        return self.layers[-1](x)
+        last = self.layers[-1]
+        return fp32_linear(x, last.weight, last.bias)  # output layers stay fp32 (trainer/precision.py)
 
 
 class VelocityField(nn.Module):
     """v(x, t | cond): an MLP on concat(cond, x, t). The raw scalar t is the time input, as in QAM."""
 
-    def __init__(self, cond_dim: int, x_dim: int, hidden: tuple[int, ...], zero_last: bool = False):
+    def __init__(self, cond_dim: int, x_dim: int, hidden: tuple[int, ...], zero_last: bool = False,
+                 activation: str = "gelu_tanh"):
         super().__init__()
-        self.net = MLP(cond_dim + x_dim + 1, hidden, x_dim, zero_last=zero_last)
+        self.net = MLP(cond_dim + x_dim + 1, hidden, x_dim, zero_last=zero_last, activation=activation)
 
     def forward(self, cond: torch.Tensor, x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
         t = t.expand(x.shape[0], 1) if t.dim() < 2 or t.shape[0] == 1 else t
@@ -89,24 +109,31 @@ class VelocityField(nn.Module):
         `linear_gelu`). Equal to the plain rollout to float rounding (tested)."""
         if torch.is_grad_enabled():
             return euler_rollout(lambda x, t: self(cond, x, t), x0, steps)
+        dtype = low_precision_dtype(x0) or x0.dtype  # hidden layers' dtype; the state x stays fp32
         first, *hidden, last = self.net.layers
+        approximate = self.net.approximate
+        hidden = [(layer.weight.to(dtype), layer.bias.to(dtype)) for layer in hidden]  # cast once per rollout
         c, d = cond.shape[-1], x0.shape[-1]
-        w_x, w_t = first.weight[:, c:c + d].t(), first.weight[:, c + d]
-        cond_part = torch.addmm(first.bias, cond, first.weight[:, :c].t())
-        x, dt = x0, 1.0 / steps
-        for i in range(steps):
-            h = gelu(torch.addmm(cond_part, x, w_x).add_(w_t, alpha=i * dt))
-            for layer in hidden:
-                h = linear_gelu(h, layer)
-            x = x + dt * torch.addmm(last.bias, h, last.weight.t())
+        w_x, w_t = first.weight[:, c:c + d].t().to(dtype), first.weight[:, c + d].to(dtype)
+        with torch.autocast(x0.device.type, enabled=False):
+            cond_part = torch.addmm(first.bias, cond, first.weight[:, :c].t()).to(dtype)
+            x, dt = x0, 1.0 / steps
+            for i in range(steps):
+                h = gelu(torch.addmm(cond_part, x.to(dtype), w_x).add_(w_t, alpha=i * dt), approximate)
+                for weight, bias in hidden:
+                    fused = _fused_linear_gelu(h, weight, bias, approximate)
+                    h = fused if fused is not None else gelu(torch.addmm(bias, h, weight.t()), approximate)
+                x = x + dt * torch.addmm(last.bias, h.to(last.weight.dtype), last.weight.t())  # fp32 output layer
         return x
 
 
 class EnsembleMLP(nn.Module):
     """M independent MLPs (B, in) -> (M, B, out), evaluated as one batched matmul per layer."""
 
-    def __init__(self, num: int, in_dim: int, hidden: tuple[int, ...], out_dim: int, layer_norm: bool = True):
+    def __init__(self, num: int, in_dim: int, hidden: tuple[int, ...], out_dim: int, layer_norm: bool = True,
+                 activation: str = "gelu_tanh"):
         super().__init__()
+        self.approximate = ACTIVATIONS[activation]
         dims = (in_dim, *hidden, out_dim)
         self.num = num
         self.weights = nn.ParameterList()
@@ -128,20 +155,24 @@ class EnsembleMLP(nn.Module):
             x = x.expand(self.num, *x.shape)
         h = torch.baddbmm(self.biases[0], x, self.weights[0])
         for i in range(1, len(self.weights)):
-            h = gelu(h)
-            if self.layer_norm:  # per-member affine in one pass: b + normed * w
+            h = gelu(h, self.approximate)
+            if self.layer_norm:  # per-member affine in one pass: b + normed * w, in h's dtype (no promotion)
                 normed = F.layer_norm(h, h.shape[-1:], eps=LAYER_NORM_EPS)
-                h = torch.addcmul(self.ln_biases[i - 1], normed, self.ln_weights[i - 1])
-            h = torch.baddbmm(self.biases[i], h, self.weights[i])
+                w, b = self.ln_weights[i - 1], self.ln_biases[i - 1]
+                h = torch.addcmul(b.to(normed.dtype), normed, w.to(normed.dtype))
+            if i < len(self.weights) - 1:
+                h = torch.baddbmm(self.biases[i], h, self.weights[i])
+            else:  # the Q head stays fp32 (trainer/precision.py)
+                h = fp32_baddbmm(self.biases[i], h, self.weights[i])
         return h
 
 
 class CriticEnsemble(nn.Module):
     """Q_j(s, a) for j = 1..M: (B, obs), (B, act) -> (M, B)."""
 
-    def __init__(self, num: int, obs_dim: int, act_dim: int, hidden: tuple[int, ...]):
+    def __init__(self, num: int, obs_dim: int, act_dim: int, hidden: tuple[int, ...], activation: str = "gelu_tanh"):
         super().__init__()
-        self.net = EnsembleMLP(num, obs_dim + act_dim, hidden, 1, layer_norm=True)
+        self.net = EnsembleMLP(num, obs_dim + act_dim, hidden, 1, layer_norm=True, activation=activation)
 
     def forward(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         return self.net(torch.cat([obs, actions], dim=-1)).squeeze(-1)

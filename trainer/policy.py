@@ -13,6 +13,7 @@ import numpy as np
 import torch
 
 from trainer.checkpoint import load_checkpoint
+from trainer.precision import compute_precision, resolve_precision
 
 EMBEDDED_POLICY = Path(__file__).parent / "default_policy"
 
@@ -28,8 +29,11 @@ class Decision:
 
 class Policy:
     def __init__(self, agent, config: dict, device: str = "cpu", num_proposals: int | None = None,
-                 selection: str | None = None, delta: float | None = None):
+                 selection: str | None = None, delta: float | None = None, precision: str | None = None):
         self.agent, self.config, self.device = agent, config, device
+        # Decisions run in fp32 unless asked: at 1-8 rows bf16 casts cost more than its matmuls save on the
+        # CPU (`preflow bench` latency rows, docs/bench/precision.md), whatever precision trained the weights.
+        self.precision = resolve_precision(precision or "fp32", device)
         self.num_proposals = num_proposals or agent.cfg.num_proposals
         self.selection = selection or agent.cfg.selection
         if delta is not None:
@@ -59,7 +63,8 @@ class Policy:
         if not np.isfinite(obs).all():
             raise ValueError("observation contains NaN or inf")
         o = torch.from_numpy(obs).to(self.device).unsqueeze(0)
-        d = self.agent.act(o, self.num_proposals, self.selection, self.generator)
+        with compute_precision(self.precision, self.device):
+            d = self.agent.act(o, self.num_proposals, self.selection, self.generator)
         h, A = self.horizon, self.action_dim
         return Decision(
             chunk=d.action[0].view(h, A).cpu().numpy(),

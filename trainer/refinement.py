@@ -7,8 +7,10 @@ Three interchangeable classes with one interface, selected by `AgentConfig.refin
   (App. abl-edit-family).
 - `NoRefinement`: y = 0 (the delta = 0 ablation).
 
-`loss(obs, proposal, grad_q_fn, q_fn, tau, delta)` returns (loss, info, y1): y1 are the endpoints the
-temperature update measures its dispersion on.
+`loss(obs, proposal, grad_q_fn, q_fn, tau, delta, endpoints=None)` returns (loss, info, y1): y1 are the
+endpoints the temperature update measures its dispersion on. `endpoints` are samples of this refiner
+at (obs, proposal) drawn beforehand (the agent batches that rollout with the TD target's); a class whose
+loss does not regress on endpoints ignores them.
 """
 from __future__ import annotations
 
@@ -24,10 +26,11 @@ QFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]  # (obs, action) -> (
 
 
 class FlowRefinement(nn.Module):
-    def __init__(self, obs_dim: int, act_dim: int, hidden: tuple[int, ...], flow_steps: int):
+    def __init__(self, obs_dim: int, act_dim: int, hidden: tuple[int, ...], flow_steps: int,
+                 activation: str = "gelu_tanh"):
         super().__init__()
         # Zero output layer: v_phi starts at 0, so y1 = y0 ~ N(0, I) is exactly the reference.
-        self.velocity = VelocityField(obs_dim + act_dim, act_dim, hidden, zero_last=True)
+        self.velocity = VelocityField(obs_dim + act_dim, act_dim, hidden, zero_last=True, activation=activation)
         self.flow_steps = flow_steps
         self.act_dim = act_dim
 
@@ -35,10 +38,12 @@ class FlowRefinement(nn.Module):
         """y1 = ODE_{v_phi}(y0; s, a) (eq. refinement-policy)."""
         return self.velocity.rollout(torch.cat([obs, proposal], dim=-1), y0, self.flow_steps)
 
-    def loss(self, obs, proposal, grad_q_fn: QFn, q_fn: QFn, tau, delta: float):
-        # Generate endpoints, held fixed (stop-gradient) during the update (Alg. PReFlow).
-        with torch.no_grad():
-            y1 = self.sample(obs, proposal, torch.randn_like(proposal))
+    def loss(self, obs, proposal, grad_q_fn: QFn, q_fn: QFn, tau, delta: float, endpoints=None):
+        # Endpoints from a forward rollout, held fixed (stop-gradient) during the update (Alg. PReFlow).
+        if endpoints is None:
+            with torch.no_grad():
+                endpoints = self.sample(obs, proposal, torch.randn_like(proposal))
+        y1 = endpoints.detach()
         grad_q = grad_q_fn(obs, proposal + delta * y1)  # grad_{a~} Q(s, a~_1), no graph kept
         t = torch.rand(obs.shape[0], 1, device=obs.device)
         eps = torch.randn_like(y1)
@@ -55,9 +60,10 @@ class GaussianRefinement(nn.Module):
 
     LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
 
-    def __init__(self, obs_dim: int, act_dim: int, hidden: tuple[int, ...], flow_steps: int = 0):
+    def __init__(self, obs_dim: int, act_dim: int, hidden: tuple[int, ...], flow_steps: int = 0,
+                 activation: str = "gelu_tanh"):
         super().__init__()
-        self.net = MLP(obs_dim + act_dim, hidden, 2 * act_dim, zero_last=True)  # starts at N(0, I)
+        self.net = MLP(obs_dim + act_dim, hidden, 2 * act_dim, zero_last=True, activation=activation)  # N(0, I)
         self.act_dim = act_dim
 
     def _dist(self, obs, proposal):
@@ -68,7 +74,7 @@ class GaussianRefinement(nn.Module):
         mean, log_std = self._dist(obs, proposal)
         return mean + log_std.exp() * y0  # reparameterised: y0 ~ N(0, I)
 
-    def loss(self, obs, proposal, grad_q_fn: QFn, q_fn: QFn, tau, delta: float):
+    def loss(self, obs, proposal, grad_q_fn: QFn, q_fn: QFn, tau, delta: float, endpoints=None):
         mean, log_std = self._dist(obs, proposal)
         y = mean + log_std.exp() * torch.randn_like(mean)
         q = q_fn(obs, proposal + delta * y)
@@ -78,13 +84,13 @@ class GaussianRefinement(nn.Module):
 
 
 class NoRefinement(nn.Module):
-    def __init__(self, obs_dim: int = 0, act_dim: int = 0, hidden=(), flow_steps: int = 0):
+    def __init__(self, obs_dim: int = 0, act_dim: int = 0, hidden=(), flow_steps: int = 0, activation: str = ""):
         super().__init__()
 
     def sample(self, obs, proposal, y0):
         return torch.zeros_like(proposal)
 
-    def loss(self, obs, proposal, grad_q_fn, q_fn, tau, delta):
+    def loss(self, obs, proposal, grad_q_fn, q_fn, tau, delta, endpoints=None):
         zero = torch.zeros((), device=obs.device)
         return zero, {}, torch.zeros_like(proposal)
 

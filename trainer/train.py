@@ -11,6 +11,7 @@ online part of the replay buffer, so a killed run continues with `--resume`) and
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 import time
 from dataclasses import dataclass, field
@@ -30,6 +31,7 @@ from trainer.data.dataset import ChunkSampler, load_task_datasets
 from trainer.envs import make_env, parse_env_name
 from trainer.evaluation import evaluate
 from trainer.policy import Policy
+from trainer.precision import compute_precision, resolve_precision
 from trainer.update import make_optimizer, update_step
 
 
@@ -117,6 +119,11 @@ class Run:
         save_checkpoint(self.run_dir / "checkpoint", self.agent, self.cfg.env, self.step, self.dataset_id,
                         {"tensors": tensors, "meta": meta})
 
+    def snapshot(self) -> None:
+        """A policy-only copy (no optimizer or replay), kept beside the rolling resumable checkpoint."""
+        save_checkpoint(self.run_dir / "snapshots" / f"step_{self.step:07d}", self.agent, self.cfg.env, self.step,
+                        self.dataset_id)
+
 
 def _tensorboard(run_dir: Path):
     try:
@@ -143,6 +150,9 @@ def _restore(run: Run) -> None:
 
 
 def _setup(cfg: TrainConfig, resume: bool) -> Run:
+    # 'auto' becomes what this machine runs, so config.yaml and the checkpoint record the real precision
+    cfg = dataclasses.replace(cfg, agent=dataclasses.replace(cfg.agent,
+                                                             precision=resolve_precision(cfg.agent.precision)))
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     run_dir = Path(cfg.out)
@@ -182,6 +192,8 @@ def offline_phase(run: Run, progress: bool) -> None:
             run.evaluate("offline")
         if step % cfg.save_interval == 0 or step == cfg.steps:
             run.save("offline")
+        if cfg.snapshot_interval and step % cfg.snapshot_interval == 0:
+            run.snapshot()
 
 
 def online_phase(run: Run, progress: bool) -> None:
@@ -224,6 +236,8 @@ def online_phase(run: Run, progress: bool) -> None:
             run.evaluate("online")
         if env_step % cfg.save_interval == 0 or env_step == cfg.online_steps:
             run.save("online")
+        if cfg.snapshot_interval and env_step % cfg.snapshot_interval == 0:
+            run.snapshot()
 
 
 def train(cfg: TrainConfig, resume: bool = False, progress: bool = True) -> dict:
@@ -246,5 +260,7 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True) -> dict
 @torch.no_grad()
 def _val_critic_loss(agent: ActorCritic, val_sampler: ChunkSampler, batch_size: int) -> float:
     """The training critic loss on a held-out batch (FQL's trick: same loss function, val data)."""
-    loss, _ = agent.critic_loss(val_sampler.sample(batch_size))
+    batch = val_sampler.sample(batch_size)
+    with compute_precision(agent.cfg.precision, batch["observations"].device):
+        loss, _ = agent.critic_loss(batch)
     return float(loss)

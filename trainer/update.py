@@ -4,6 +4,7 @@ from __future__ import annotations
 import torch
 
 from trainer.agents.base import ActorCritic
+from trainer.precision import compute_precision
 
 
 class NonFiniteBatchError(ValueError):
@@ -35,12 +36,13 @@ def _clip(agent: ActorCritic) -> dict[str, torch.Tensor]:
     return {"grad/norm": torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip or float("inf"))}
 
 
-def update_step(agent: ActorCritic, optimizer: torch.optim.Optimizer,
-                batch: dict[str, torch.Tensor], validate: bool = True) -> dict[str, torch.Tensor]:
+def update_step(agent: ActorCritic, optimizer: torch.optim.Optimizer, batch: dict[str, torch.Tensor],
+                validate: bool = True, batched_samples: bool = True) -> dict[str, torch.Tensor]:
     """One gradient step. Returns detached metric tensors (convert with float() only when logging)."""
     if validate:
         check_finite(batch)
-    total, info = agent.losses(batch)
+    with compute_precision(agent.cfg.precision, batch["observations"].device):  # forward only; backward follows it
+        total, info = agent.losses(batch, batched_samples)
     optimizer.zero_grad(set_to_none=True)
     total.backward()
     info.update(_clip(agent))

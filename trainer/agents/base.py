@@ -47,9 +47,9 @@ class ActorCritic(nn.Module):
         self.obs_dim, self.action_dim = obs_dim, action_dim
         self.chunk_dim = action_dim * cfg.horizon
         self.action_low, self.action_high = action_low, action_high
-        self.behavior = VelocityField(obs_dim, self.chunk_dim, cfg.hidden)
-        self.critic = CriticEnsemble(cfg.num_critics, obs_dim, self.chunk_dim, cfg.hidden)
-        self.target_critic = CriticEnsemble(cfg.num_critics, obs_dim, self.chunk_dim, cfg.hidden)
+        self.behavior = VelocityField(obs_dim, self.chunk_dim, cfg.hidden, activation=cfg.activation)
+        self.critic = CriticEnsemble(cfg.num_critics, obs_dim, self.chunk_dim, cfg.hidden, cfg.activation)
+        self.target_critic = CriticEnsemble(cfg.num_critics, obs_dim, self.chunk_dim, cfg.hidden, cfg.activation)
         self.target_critic.load_state_dict(self.critic.state_dict())
         self.target_critic.requires_grad_(False)
 
@@ -57,7 +57,9 @@ class ActorCritic(nn.Module):
     def act(self, obs, num_proposals=None, selection=None, generator=None, with_q=True) -> ChunkDecision:
         raise NotImplementedError
 
-    def actor_loss(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict]:
+    def actor_loss(self, batch: dict[str, torch.Tensor],
+                   samples: dict[str, torch.Tensor] | None = None) -> tuple[torch.Tensor, dict]:
+        """The method's actor loss; `samples` is what `update_samples` drew for this batch (None: draw)."""
         raise NotImplementedError
 
     def actor_modules(self) -> dict[str, list[nn.Parameter]]:
@@ -129,10 +131,17 @@ class ActorCritic(nn.Module):
             probs = torch.ones_like(q)
         return torch.multinomial(probs, 1, generator=generator).squeeze(1)
 
-    def critic_loss(self, batch: dict[str, torch.Tensor]):
+    @torch.no_grad()
+    def update_samples(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """Every no-graph sample an update needs, drawn before the losses: here the TD target's action at
+        s'. A method whose actor also samples at s overrides this to draw both in one batched rollout."""
+        return {"next_actions": self.act(batch["next_observations"], num_proposals=1, with_q=False).action}
+
+    def critic_loss(self, batch: dict[str, torch.Tensor], next_action: torch.Tensor | None = None):
         cfg = self.cfg
         with torch.no_grad():  # TD target with the current policy's K = 1 action at s' (Alg. preflow-full)
-            next_action = self.act(batch["next_observations"], num_proposals=1, with_q=False).action
+            if next_action is None:
+                next_action = self.act(batch["next_observations"], num_proposals=1, with_q=False).action
             next_q = pessimistic_value(self.target_critic(batch["next_observations"], next_action), cfg.rho)
             target = batch["rewards"] + cfg.discount ** cfg.horizon * batch["masks"] * next_q
         q = self.critic(batch["observations"], batch["actions"])                    # (M, B)
@@ -149,10 +158,13 @@ class ActorCritic(nn.Module):
         loss = (per_sample * batch["valid"]).mean()                                 # eq. flow-matching
         return loss, {"behavior/loss": loss.detach()}
 
-    def losses(self, batch: dict[str, torch.Tensor]):
-        critic_loss, info = self.critic_loss(batch)
+    def losses(self, batch: dict[str, torch.Tensor], batched_samples: bool = True):
+        """Critic + behavior-flow + actor loss. `batched_samples=False` lets each loss draw its own samples:
+        the plain computation the batched one is tested against, and `preflow bench`'s reference row."""
+        samples = self.update_samples(batch) if batched_samples else {"next_actions": None}
+        critic_loss, info = self.critic_loss(batch, samples["next_actions"])
         bc_loss, bc_info = self.behavior_flow_loss(batch)
-        actor_loss, actor_info = self.actor_loss(batch)
+        actor_loss, actor_info = self.actor_loss(batch, samples if batched_samples else None)
         return critic_loss + bc_loss + actor_loss, {**info, **bc_info, **actor_info}
 
     def target_pairs(self):

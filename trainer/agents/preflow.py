@@ -20,7 +20,8 @@ class PReFlowAgent(ActorCritic):
     def __init__(self, obs_dim: int, action_dim: int, cfg: AgentConfig,
                  action_low: float = -1.0, action_high: float = 1.0):
         super().__init__(obs_dim, action_dim, cfg, action_low, action_high)
-        self.refiner = REFINEMENT_CLASSES[cfg.refinement](obs_dim, self.chunk_dim, cfg.hidden, cfg.flow_steps)
+        self.refiner = REFINEMENT_CLASSES[cfg.refinement](obs_dim, self.chunk_dim, cfg.hidden, cfg.flow_steps,
+                                                          activation=cfg.activation)
         self.log_tau = nn.Parameter(torch.tensor(float(cfg.tau)).log(), requires_grad=cfg.auto_tau)
         # delta at action and TD-target time; `set_delta` changes it (delta_online, ROS parameter).
         self.register_buffer("delta", torch.tensor(0.0 if cfg.refinement == "none" else float(cfg.delta)))
@@ -52,13 +53,31 @@ class PReFlowAgent(ActorCritic):
         return ChunkDecision(self.clip(a + refinement), proposals, q, selected, refinement)
 
     # ---- refinement update (Algorithm PReFlow) ----
-    def refinement_loss(self, batch: dict[str, torch.Tensor]):
+    @torch.no_grad()
+    def update_samples(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """The TD target's K = 1 action at s' (Alg. preflow-full) and the refinement update's proposal and
+        endpoint at s (Alg. PReFlow) are independent draws of the same two flows, so both states go
+        through one rollout of pi_beta and one of v_phi at twice the batch: half the kernel launches,
+        the same arithmetic as two `act` calls (tested)."""
+        s_next, s = batch["next_observations"], batch["observations"]
+        B, D = s.shape[0], self.chunk_dim
+        states = torch.cat([s_next, s])
+        proposals = self.propose(states, torch.randn(2 * B, D, device=s.device))
+        y1 = self.refiner.sample(states, proposals, torch.randn(2 * B, D, device=s.device))
+        next_actions = self.clip(proposals[:B] + self.delta * y1[:B])   # eq. refinement-policy at s'
+        return {"next_actions": next_actions, "proposals": proposals[B:], "endpoints": y1[B:]}
+
+    def refinement_loss(self, batch: dict[str, torch.Tensor], samples: dict[str, torch.Tensor] | None = None):
         obs = batch["observations"]
-        with torch.no_grad():  # training proposals come straight from pi_beta, K = 1
-            proposal = self.propose(obs, torch.randn(obs.shape[0], self.chunk_dim, device=obs.device))
+        if samples is None:  # training proposals come straight from pi_beta, K = 1
+            with torch.no_grad():
+                proposal = self.propose(obs, torch.randn(obs.shape[0], self.chunk_dim, device=obs.device))
+            endpoints = None
+        else:
+            proposal, endpoints = samples["proposals"], samples["endpoints"]
         tau = self.tau.detach()
         loss, info, y1 = self.refiner.loss(obs, proposal, self.target_q_gradient, self.frozen_q_mean(self.critic),
-                                           tau, float(self.delta))
+                                           tau, float(self.delta), endpoints=endpoints)
         dispersion = (y1 ** 2).mean()  # disp = E||y1||^2 / d_act (App. autotau)
         return loss, {**info, "refine/dispersion": dispersion, "refine/tau": tau}, dispersion
 
@@ -66,8 +85,8 @@ class PReFlowAgent(ActorCritic):
         """L_tau = log tau * (sg[disp] - c) (App. autotau)."""
         return self.log_tau * (dispersion.detach() - self.cfg.dispersion_target)
 
-    def actor_loss(self, batch: dict[str, torch.Tensor]):
-        loss, info, dispersion = self.refinement_loss(batch)
+    def actor_loss(self, batch: dict[str, torch.Tensor], samples: dict[str, torch.Tensor] | None = None):
+        loss, info, dispersion = self.refinement_loss(batch, samples)
         if self.cfg.auto_tau:
             loss = loss + self.temperature_loss(dispersion)
         return loss, info

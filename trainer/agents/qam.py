@@ -61,9 +61,9 @@ class QAMAgent(ActorCritic):
     def __init__(self, obs_dim: int, action_dim: int, cfg: AgentConfig,
                  action_low: float = -1.0, action_high: float = 1.0):
         super().__init__(obs_dim, action_dim, cfg, action_low, action_high)
-        self.fast = VelocityField(obs_dim, self.chunk_dim, cfg.hidden)  # randomly initialised, as QAM
+        self.fast = VelocityField(obs_dim, self.chunk_dim, cfg.hidden, activation=cfg.activation)  # randomly initialised, as QAM
         self.target_behavior = copy.deepcopy(self.behavior).requires_grad_(False)  # the AM reference
-        self.editor = GaussianEditor(obs_dim, self.chunk_dim, cfg.hidden) if cfg.edit_scale > 0 else None
+        self.editor = GaussianEditor(obs_dim, self.chunk_dim, cfg.hidden, cfg.activation) if cfg.edit_scale > 0 else None
 
     def actor_modules(self):
         groups = {"fast": list(self.fast.parameters())}
@@ -84,7 +84,7 @@ class QAMAgent(ActorCritic):
     def act(self, obs, num_proposals=None, selection=None, generator=None, with_q=True) -> ChunkDecision:
         return editor_decision(self, self.base_sample, obs, num_proposals, selection, generator, with_q)
 
-    def actor_loss(self, batch):
+    def actor_loss(self, batch, samples=None):
         obs = batch["observations"]
         B, D, T = obs.shape[0], self.chunk_dim, self.cfg.flow_steps
         base = lambda x, t: self.target_behavior(obs, x, t)  # noqa: E731
@@ -117,7 +117,7 @@ class EditorAgent(ActorCritic):
     def __init__(self, obs_dim: int, action_dim: int, cfg: AgentConfig,
                  action_low: float = -1.0, action_high: float = 1.0):
         super().__init__(obs_dim, action_dim, cfg, action_low, action_high)
-        self.editor = GaussianEditor(obs_dim, self.chunk_dim, cfg.hidden)
+        self.editor = GaussianEditor(obs_dim, self.chunk_dim, cfg.hidden, cfg.activation)
 
     def actor_modules(self):
         return {"editor": list(self.editor.parameters())}
@@ -129,7 +129,7 @@ class EditorAgent(ActorCritic):
     def act(self, obs, num_proposals=None, selection=None, generator=None, with_q=True) -> ChunkDecision:
         return editor_decision(self, self.propose, obs, num_proposals, selection, generator, with_q)
 
-    def actor_loss(self, batch):
+    def actor_loss(self, batch, samples=None):
         obs = batch["observations"]
         with torch.no_grad():
             proposal = self.propose(obs, torch.randn(obs.shape[0], self.chunk_dim, device=obs.device))

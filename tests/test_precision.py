@@ -1,0 +1,192 @@
+"""Compute precision (trainer/precision.py), the erf-GELU option and the batched update samples.
+
+bf16 needs AMX / AVX512-BF16 (or a GPU); tests that compute in bf16 are skipped where it is missing,
+and the refusal to run bf16 there is tested instead."""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+import torch
+
+from trainer.agents import make_agent
+from trainer.bench_step import synthetic_batch
+from trainer.config import AgentConfig
+from trainer.networks import MLP, CriticEnsemble, VelocityField, linear_gelu
+from trainer.precision import PrecisionError, bf16_supported, compute_precision, resolve_precision
+from trainer.update import make_optimizer, update_step
+
+needs_bf16 = pytest.mark.skipif(not bf16_supported("cpu"), reason="this CPU has no bf16 matmul kernels")
+
+
+def _cosine(a: torch.Tensor, b: torch.Tensor) -> float:
+    return float(torch.nn.functional.cosine_similarity(a.flatten(), b.flatten(), dim=0))
+
+
+def test_resolve_precision_names_the_choices():
+    assert resolve_precision("fp32") == "fp32"
+    assert resolve_precision("auto") in ("fp32", "bf16")
+    with pytest.raises(PrecisionError, match="fp32, bf16, auto"):
+        resolve_precision("fp16")
+    with pytest.raises(ValueError, match="precision must be one of"):
+        AgentConfig(precision="half")
+
+
+def test_bf16_refused_where_unsupported_and_auto_falls_back(monkeypatch):
+    import trainer.precision as precision
+
+    monkeypatch.setattr(precision, "bf16_supported", lambda device="cpu": False)
+    with pytest.raises(PrecisionError, match="not supported .* choose fp32 or auto"):
+        precision.resolve_precision("bf16")
+    assert precision.resolve_precision("auto") == "fp32"
+
+
+@needs_bf16
+def test_output_layers_stay_fp32_under_bf16():
+    torch.manual_seed(0)
+    mlp, ens = MLP(12, (32, 32), 3), CriticEnsemble(3, 6, 6, (32, 32))
+    x = torch.randn(40, 12)
+    with compute_precision("bf16"):
+        assert mlp(x).dtype == torch.float32
+        assert ens(x[:, :6], x[:, 6:]).dtype == torch.float32
+        hidden = linear_gelu(x, mlp.layers[0])
+    assert hidden.dtype == torch.bfloat16  # hidden layers do run in bf16
+
+
+@needs_bf16
+@pytest.mark.parametrize("activation", ["gelu_tanh", "gelu"])
+@pytest.mark.parametrize("rows", [7, 40])  # 40: the bf16 oneDNN fused linear + GELU path
+def test_bf16_rollout_agrees_with_fp32(rows, activation):
+    torch.manual_seed(1)
+    field = VelocityField(6, 5, (64, 64, 64), activation=activation)
+    for p in field.parameters():
+        p.data.normal_(0, 0.2)
+    cond, x0 = torch.randn(rows, 6), torch.randn(rows, 5)
+    with torch.no_grad():
+        fp32 = field.rollout(cond, x0, 10)
+        with compute_precision("bf16"):
+            bf16 = field.rollout(cond, x0, 10)
+    assert bf16.dtype == torch.float32
+    assert (bf16 - fp32).abs().max() < 0.05 * fp32.abs().max()
+    assert _cosine(bf16, fp32) > 0.999
+
+
+@needs_bf16
+@pytest.mark.parametrize("method", ["preflow", "qam"])
+def test_bf16_gradients_agree_with_fp32_per_module(method):
+    """The same update's gradients at both precisions: per-module cosine similarity."""
+    cfg = AgentConfig(method=method, hidden=(64, 64), num_critics=3, flow_steps=4, horizon=2)
+    torch.manual_seed(2)
+    agent = make_agent(8, 3, cfg)
+    batch = synthetic_batch(8, 6, 128)
+    grads = {}
+    for precision in ("fp32", "bf16"):
+        torch.manual_seed(3)  # the same noise draws at both precisions
+        agent.zero_grad(set_to_none=True)
+        with compute_precision(precision):
+            total, _ = agent.losses(batch)
+        total.backward()
+        grads[precision] = {name: torch.cat([p.grad.flatten() for p in ps if p.grad is not None])
+                            for name, ps in agent.module_groups().items() if any(p.grad is not None for p in ps)}
+    for name, g in grads["fp32"].items():
+        assert _cosine(g, grads["bf16"][name]) > 0.98, name
+
+
+@needs_bf16
+def test_bf16_keeps_the_critic_ranking_of_proposals():
+    """Selection ranks K proposals by Q; bf16 hidden layers with an fp32 head must keep the argmax."""
+    torch.manual_seed(4)
+    critic = CriticEnsemble(4, 10, 6, (128, 128))
+    obs = torch.randn(64, 1, 10).expand(64, 16, 10).reshape(-1, 10)
+    actions = torch.randn(64 * 16, 6)
+    with torch.no_grad():
+        q32 = critic(obs, actions).mean(0).view(64, 16)
+        with compute_precision("bf16"):
+            q16 = critic(obs, actions).mean(0).view(64, 16)
+    assert (q32.argmax(1) == q16.argmax(1)).float().mean() >= 0.9
+
+
+@pytest.mark.parametrize("refinement", ["flow", "gaussian", "none"])
+def test_batched_update_samples_equal_separate_draws(refinement):
+    """PReFlow draws the TD target's action at s' and the refinement's proposal/endpoint at s in one
+    rollout at twice the batch; it must equal the two separate computations on the same noise."""
+    cfg = AgentConfig(hidden=(32, 32), num_critics=2, flow_steps=3, horizon=2, refinement=refinement)
+    torch.manual_seed(5)
+    agent = make_agent(6, 3, cfg)
+    for p in agent.refiner.parameters():  # a refiner that does something (its last layer starts at zero)
+        p.data.normal_(0, 0.2)
+    batch = synthetic_batch(6, 6, 24)
+    B, D = 24, 6
+    torch.manual_seed(6)
+    samples = agent.update_samples(batch)
+    torch.manual_seed(6)
+    noise_a, noise_y = torch.randn(2 * B, D), torch.randn(2 * B, D)
+    with torch.no_grad():
+        for rows, states in ((slice(0, B), batch["next_observations"]), (slice(B, 2 * B), batch["observations"])):
+            proposal = agent.propose(states, noise_a[rows])
+            y1 = agent.refiner.sample(states, proposal, noise_y[rows])
+            if rows.start == 0:
+                assert torch.allclose(samples["next_actions"], agent.clip(proposal + agent.delta * y1), atol=1e-6)
+            else:
+                assert torch.allclose(samples["proposals"], proposal, atol=1e-6)
+                assert torch.allclose(samples["endpoints"], y1, atol=1e-6)
+    # the critic loss given these next actions is the loss the plain path computes from them
+    loss, _ = agent.critic_loss(batch, samples["next_actions"])
+    assert torch.isfinite(loss)
+
+
+def test_activation_option_builds_and_differs_only_slightly():
+    torch.manual_seed(7)
+    tanh_net = MLP(4, (16,), 2)
+    erf_net = MLP(4, (16,), 2, activation="gelu")
+    erf_net.load_state_dict(tanh_net.state_dict())
+    x = torch.randn(20, 4)
+    assert not torch.equal(tanh_net(x), erf_net(x))
+    assert torch.allclose(tanh_net(x), erf_net(x), atol=0.02)
+    with pytest.raises(ValueError, match="activation must be one of"):
+        AgentConfig(activation="relu")
+
+
+@needs_bf16
+def test_precision_round_trips_through_config_and_checkpoint(tiny_dataset, tmp_path):
+    from trainer.checkpoint import load_checkpoint
+    from trainer.policy import Policy
+
+    out = tmp_path / "run"
+    cmd = [sys.executable, "-m", "trainer.cli", "train", "--dataset-path", str(tiny_dataset), "--out", str(out),
+           "--steps", "4", "--precision", "bf16", "--no-progress", "--eval_episodes", "0", "--threads", "1",
+           "--agent.hidden", "16,16", "--agent.num_critics", "2", "--agent.flow_steps", "2",
+           "--agent.activation", "gelu"]
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-2000:]
+    config = json.loads((out / "checkpoint" / "config.json").read_text())
+    assert config["agent"]["precision"] == "bf16" and config["agent"]["activation"] == "gelu"
+    assert "precision: bf16" in (out / "config.yaml").read_text()
+    agent, _ = load_checkpoint(out / "checkpoint")
+    assert agent.cfg.precision == "bf16"
+    assert next(agent.parameters()).dtype == torch.float32  # checkpoints stay fp32
+    assert Policy(agent, config).precision == "fp32"  # decisions default to fp32
+    assert Policy(agent, config, precision="bf16").precision == "bf16"
+
+
+def test_unknown_precision_is_a_one_line_error(tiny_dataset, tmp_path):
+    r = subprocess.run([sys.executable, "-m", "trainer.cli", "train", "--dataset-path", str(tiny_dataset),
+                        "--out", str(tmp_path / "r"), "--steps", "1", "--agent.precision", "fp8"],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 2
+    assert "precision must be one of ('fp32', 'bf16', 'auto')" in r.stderr
+    assert "Traceback" not in r.stderr
+
+
+@needs_bf16
+def test_bf16_training_step_is_finite_and_learns_the_same_direction():
+    cfg = AgentConfig(hidden=(32, 32), num_critics=2, flow_steps=3, horizon=2, precision="bf16")
+    torch.manual_seed(8)
+    agent = make_agent(6, 3, cfg)
+    opt = make_optimizer(agent)
+    batch = synthetic_batch(6, 6, 64)
+    losses = [float(update_step(agent, opt, batch)["critic/loss"]) for _ in range(30)]
+    assert all(torch.isfinite(torch.tensor(losses)))
+    assert losses[-1] < losses[0]

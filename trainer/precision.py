@@ -1,0 +1,70 @@
+"""Compute precision: fp32, or bf16 matmuls on CPUs with AMX/AVX-512-BF16 (and on GPUs).
+
+bf16 is a *compute* precision only. Weights, optimizer state and checkpoints stay fp32; every hidden
+matmul runs in bf16 (`torch.autocast`, or an explicit bf16 oneDNN kernel in no-graph rollouts); every
+network's output layer, the losses, TD targets and velocity targets stay fp32, because Q-values of
+competing proposals differ by small amounts and a bf16 critic head would quantise the ranking that
+selection depends on (`docs/bench/precision.md` measures the agreement).
+
+    with compute_precision("bf16", device):   # around a loss computation or a decision
+        ...
+"""
+from __future__ import annotations
+
+import contextlib
+
+import torch
+from torch.nn import functional as F
+
+PRECISIONS = ("fp32", "bf16", "auto")
+
+
+class PrecisionError(ValueError):
+    """An unknown precision, or bf16 asked for on a machine that cannot run it."""
+
+
+def bf16_supported(device: str | torch.device = "cpu") -> bool:
+    device = torch.device(device)
+    if device.type == "cuda":
+        return torch.cuda.is_available() and torch.cuda.is_bf16_supported()
+    return torch.backends.mkldnn.is_available() and bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+
+
+def resolve_precision(precision: str, device: str | torch.device = "cpu") -> str:
+    """'fp32' | 'bf16' | 'auto' -> 'fp32' | 'bf16'. Only 'auto' falls back; a bf16 request that cannot be
+    met is an error, so a run never silently trains at a precision other than the one asked for."""
+    if precision not in PRECISIONS:
+        raise PrecisionError(f"unknown precision {precision!r}; choose one of {', '.join(PRECISIONS)}")
+    if precision == "auto":
+        return "bf16" if bf16_supported(device) else "fp32"
+    if precision == "bf16" and not bf16_supported(device):
+        raise PrecisionError(f"precision 'bf16' is not supported on this {torch.device(device).type} "
+                             f"(no bf16 matmul kernels); choose fp32 or auto")
+    return precision
+
+
+def compute_precision(precision: str, device: str | torch.device = "cpu"):
+    """The context that makes hidden layers run at `precision` ('fp32' or 'bf16', already resolved)."""
+    if precision == "bf16":
+        return torch.autocast(torch.device(device).type, dtype=torch.bfloat16)
+    return contextlib.nullcontext()
+
+
+def low_precision_dtype(x: torch.Tensor) -> torch.dtype | None:
+    """bf16 when an autocast region asks for it on x's device, else None (run as x's own dtype)."""
+    device = x.device.type
+    if torch.is_autocast_enabled(device) and torch.get_autocast_dtype(device) == torch.bfloat16:
+        return torch.bfloat16
+    return None
+
+
+def fp32_linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
+    """An output layer: at the weights' own precision (fp32), whatever autocast region it is called in."""
+    with torch.autocast(x.device.type, enabled=False):
+        return F.linear(x.to(weight.dtype), weight, bias)
+
+
+def fp32_baddbmm(bias: torch.Tensor, x: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
+    """An ensemble's output layer: at the weights' own precision (fp32)."""
+    with torch.autocast(x.device.type, enabled=False):
+        return torch.baddbmm(bias, x.to(weight.dtype), weight)
