@@ -14,8 +14,10 @@
     seed: 0
     # torch device (cpu, cuda, cuda:1, ...)
     device: "cpu"
-    # torch intra-op threads; 0 = torch's default
-    torch_threads: 0
+    # torch intra-op threads; 1 holds up on a shared machine (docs/reliability.md); 0 = torch's default (all cores)
+    torch_threads: 1
+    # compute precision of decisions (bf16 needs AMX/AVX512-BF16 or a GPU) (fp32, bf16, auto)
+    precision: "fp32"
     # directory for one MCAP bag per episode; '' = no recording
     record_dir: ""
     # seconds between bag flushes: the most of an open episode a crash loses

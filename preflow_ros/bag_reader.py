@@ -49,6 +49,16 @@ def _read_records(path: Path):
         yield from StreamReader(f, validate_crcs=True, record_size_limit=1 << 30).records
 
 
+MCAP_MAGIC = b"\x89MCAP0\r\n"
+
+
+def _starts_like_mcap(path: Path) -> bool:
+    """True for an MCAP file, or for one cut off before its magic was complete (a kill at open)."""
+    with open(path, "rb") as f:
+        head = f.read(len(MCAP_MAGIC))
+    return MCAP_MAGIC.startswith(head)
+
+
 def read_raw(path: str | Path) -> RawBag:
     """Every message (undecoded), schema and metadata record of one episode file."""
     from mcap.exceptions import McapError
@@ -78,7 +88,9 @@ def read_raw(path: str | Path) -> RawBag:
         if isinstance(e, BagError):
             raise
         problem = f"{type(e).__name__}: {e}"
-        if not path.name.endswith(PARTIAL_SUFFIX) or not schemas:
+        # A `.partial` may stop anywhere, even before its first message (no schema yet): whatever was
+        # read is what it holds. A finished file must be whole, and a partial must at least be MCAP.
+        if not path.name.endswith(PARTIAL_SUFFIX) or not _starts_like_mcap(path):
             raise BagError(f"{path} is not a readable MCAP bag (corrupt or truncated: {problem})") from None
     return RawBag(path, {s.name: s.data.decode() for s in schemas.values()},
                   _raw_messages(messages, channels, schemas), metadata, complete, problem)

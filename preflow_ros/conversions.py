@@ -7,6 +7,7 @@ Validation raises `MessageRejected(reason, detail)`; `reason` is a short counter
 from __future__ import annotations
 
 import json
+import math
 
 import numpy as np
 
@@ -19,6 +20,11 @@ class MessageRejected(ValueError):
     def __init__(self, reason: str, detail: str):
         super().__init__(f"{reason}: {detail}")
         self.reason, self.detail = reason, detail
+
+    @property
+    def counter(self) -> str:
+        """The diagnostics counter this rejection increments."""
+        return f"rejected_{self.reason}"
 
 
 # ---- time ----
@@ -126,14 +132,58 @@ def event_msg(event: dict):
     return String(data=json.dumps(event, sort_keys=True))
 
 
+# Every field an episode event may carry, with its rule. Integers are JSON integers (not booleans, not
+# floats) in [0, 2**63): they reach torch.manual_seed, nanosecond arithmetic and message stamps.
+MAX_INT = 2 ** 63 - 1
+EVENT_INT_FIELDS = ("episode", "seed", "stamp_ns", "length", "episodes")
+EVENT_STR_FIELDS = ("event", "task", "reason")
+DT_NS_RANGE = (1_000_000, 10 * NS)  # a control period between 1 ms and 10 s
+
+
+def _is_int(value) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
+def _number_in(value, low: float, high: float) -> bool:
+    """A JSON number (int of any size or float, not bool) that is finite and within [low, high]."""
+    if _is_int(value):
+        return low <= value <= high
+    return isinstance(value, float) and math.isfinite(value) and low <= value <= high
+
+
+def validate_event(event) -> dict:
+    """The event with every known field checked (type, finiteness, range); `dt_ns` made an int.
+    Raises MessageRejected('bad_event') naming the first bad field. Unknown fields pass through."""
+    if not isinstance(event, dict) or not isinstance(event.get("event"), str):
+        raise MessageRejected("bad_event", "episode event must be a JSON object with an 'event' string")
+    for name in EVENT_STR_FIELDS:
+        if name in event and not (isinstance(event[name], str) and len(event[name]) <= 256):
+            raise MessageRejected("bad_event", f"event field {name!r} must be a string of at most 256 characters")
+    for name in EVENT_INT_FIELDS:
+        if name in event and not (_is_int(event[name]) and 0 <= event[name] <= MAX_INT):
+            raise MessageRejected("bad_event", f"event field {name!r}={event[name]!r:.40} must be an integer "
+                                               f"in [0, 2**63)")
+    if "dt_ns" in event:
+        dt = event["dt_ns"]
+        if not _number_in(dt, *DT_NS_RANGE):
+            raise MessageRejected("bad_event", f"event field 'dt_ns'={dt!r:.40} must be a finite number of "
+                                               f"nanoseconds in [{DT_NS_RANGE[0]}, {DT_NS_RANGE[1]}]")
+        event = {**event, "dt_ns": int(dt)}
+    if "success" in event and not isinstance(event["success"], bool):
+        raise MessageRejected("bad_event", "event field 'success' must be true or false")
+    if "return" in event and not _number_in(event["return"], -1e300, 1e300):
+        raise MessageRejected("bad_event", "event field 'return' must be a finite number")
+    if event["event"] == "start" and "seed" not in event:
+        raise MessageRejected("bad_event", "start event without an integer seed")
+    return event
+
+
 def event_from_msg(msg) -> dict:
     try:
         event = json.loads(msg.data)
-    except (json.JSONDecodeError, TypeError) as e:
+    except (json.JSONDecodeError, TypeError, RecursionError) as e:
         raise MessageRejected("bad_json", f"episode event is not JSON ({e})") from e
-    if not isinstance(event, dict) or not isinstance(event.get("event"), str):
-        raise MessageRejected("bad_event", "episode event must be a JSON object with an 'event' string")
-    return event
+    return validate_event(event)
 
 
 # ---- diagnostics: diagnostic_msgs/DiagnosticArray, the standard health topic ----

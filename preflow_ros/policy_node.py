@@ -20,6 +20,7 @@ from trajectory_msgs.msg import JointTrajectory
 
 from preflow_ros import conversions as cv
 from preflow_ros import topics as tp
+from preflow_ros.policy_runtime import NonFiniteDecision
 from preflow_ros.ros_params import Param, declare
 
 PARAMS = (
@@ -29,7 +30,10 @@ PARAMS = (
     Param("selection", "", "proposal selection; '' = the checkpoint's", choices=("", "argmax", "softmax", "uniform")),
     Param("seed", 0, "noise seed used until an episode start event reseeds the policy"),
     Param("device", "cpu", "torch device (cpu, cuda, cuda:1, ...)"),
-    Param("torch_threads", 0, "torch intra-op threads; 0 = torch's default", min=0),
+    Param("torch_threads", 1, "torch intra-op threads; 1 holds up on a shared machine (docs/reliability.md); "
+                              "0 = torch's default (all cores)", min=0),
+    Param("precision", "fp32", "compute precision of decisions (bf16 needs AMX/AVX512-BF16 or a GPU)",
+          choices=("fp32", "bf16", "auto")),
     Param("record_dir", "", "directory for one MCAP bag per episode; '' = no recording"),
     Param("record_flush_period", 1.0, "seconds between bag flushes: the most of an open episode a crash loses",
           min=0.01),
@@ -77,7 +81,7 @@ class PolicyNode(Node):
             torch.set_num_threads(self.p.torch_threads)
         policy = Policy.load(self.p.checkpoint or None, device=self.p.device,
                              num_proposals=self.p.num_proposals or None, selection=self.p.selection or None,
-                             delta=self.p.delta if self.p.delta >= 0 else None)
+                             delta=self.p.delta if self.p.delta >= 0 else None, precision=self.p.precision)
         return PolicyRuntime(policy, self.p.seed, self.p.strict_labels, warn=self.get_logger().warn)
 
     def make_recording(self):
@@ -111,6 +115,12 @@ class PolicyNode(Node):
 
     # ---- callbacks ----
     def on_event(self, msg: String) -> None:
+        self.guard("event_callback", lambda: self.serve_event(msg))
+
+    def on_observation(self, msg: JointState) -> None:
+        self.guard("observation_callback", lambda: self.serve_observation(msg))
+
+    def serve_event(self, msg: String) -> None:
         try:
             event = self.runtime.on_event(msg)
         except cv.MessageRejected as e:
@@ -123,12 +133,14 @@ class PolicyNode(Node):
         if event["event"] == "end":
             self.publish_diagnostics()
 
-    def on_observation(self, msg: JointState) -> None:
+    def serve_observation(self, msg: JointState) -> None:
         received = time.perf_counter_ns()
         try:
             answer = self.runtime.answer(msg)
         except cv.MessageRejected as e:
             self.reject("observation", e)
+            if isinstance(e, NonFiniteDecision):  # the bag keeps the state that produced it
+                self.record(tp.OBSERVATION, msg)
             return
         self.chunk_pub.publish(answer.chunk)
         if answer.repeated:
@@ -153,7 +165,9 @@ class PolicyNode(Node):
             self.guard("recording", lambda: self.recording.write(topic, msg, self.now_ns()))
 
     def guard(self, what: str, call) -> None:
-        """Recording and visualisation must never take the controller down: count, log, go on."""
+        """Nothing may take the node down: validation rejects what it knows is bad (counted as
+        rejected_*); anything else that raises in a callback, in recording or in the Rerun view is
+        counted as <what>_errors, logged (throttled), and the node goes on serving."""
         try:
             call()
         except Exception as e:  # noqa: BLE001 - disk full, closed viewer, ...: all non-fatal here
@@ -161,7 +175,7 @@ class PolicyNode(Node):
             self.get_logger().error(f"{what} failed: {e}", throttle_duration_sec=5.0)
 
     def reject(self, what: str, e: cv.MessageRejected) -> None:
-        self.runtime.counts[f"rejected_{e.reason}"] += 1
+        self.runtime.counts[e.counter] += 1
         self.get_logger().warn(f"ignored {what}: {e}", throttle_duration_sec=1.0)
 
     def report(self) -> None:
@@ -173,7 +187,7 @@ class PolicyNode(Node):
 
     def publish_diagnostics(self) -> None:
         values = self.runtime.diagnostics()
-        warn = any(k.startswith("rejected_") or k.endswith("_errors") for k in values)
+        warn = any(k.startswith("rejected_") or k.endswith("_errors") or k == "non_finite_decisions" for k in values)
         self.diag_pub.publish(cv.diagnostics_msg("policy_node", self.runtime.policy.env, values, self.now_ns(), warn))
 
     def close(self) -> None:
@@ -188,8 +202,10 @@ def main(args=None) -> int:
     from preflow_ros.spin import run_node
     from trainer.checkpoint import CheckpointError
 
+    from trainer.precision import PrecisionError
+
     return run_node(lambda: PolicyNode(tp.qos_profiles()), "policy_node",
-                    (ParameterError, CheckpointError, FileNotFoundError), args)
+                    (ParameterError, CheckpointError, FileNotFoundError, PrecisionError), args)
 
 
 if __name__ == "__main__":

@@ -17,6 +17,20 @@ from preflow_ros import topics as tp
 from preflow_ros.labels import action_labels, observation_labels
 
 DEFAULT_DT_NS = 50_000_000  # OGBench manipulation control period; episode start events carry the env's own
+# Observations are positions, angles and velocities of order 1 (OGBench); any entry beyond this is not a
+# physical state, and values near the float32 limit overflow inside the networks. Rejected as out_of_range.
+OBS_ABS_LIMIT = 1e6
+
+
+class NonFiniteDecision(cv.MessageRejected):
+    """The networks returned NaN/inf for a finite observation: nothing is published for it."""
+
+    def __init__(self, detail: str):
+        super().__init__("non_finite_decision", detail)
+
+    @property
+    def counter(self) -> str:
+        return "non_finite_decisions"
 
 
 class LatencyStats:
@@ -69,7 +83,8 @@ class PolicyRuntime:
         self.latency = LatencyStats()
         self.episode: dict | None = None
         self.last: Answer | None = None
-        self.max_answered_ns = -1
+        # observation stamps answered since the last event (bounded: a robot without events never clears it)
+        self.answered_since_event: deque[int] = deque(maxlen=4096)
         self.labels_warned = False
         policy.decide(np.zeros(policy.obs_dim, dtype=np.float32))  # warm-up: the first torch call is slow
         policy.reset(seed)  # without episode events (a real robot) the node's seed parameter rules
@@ -77,19 +92,20 @@ class PolicyRuntime:
     # ---- episodes ----
     def on_event(self, msg) -> dict:
         """Parse an episode event; a start reseeds the policy so its noise matches in-process evaluation."""
-        event = cv.event_from_msg(msg)
+        event = cv.event_from_msg(msg)  # every field validated (type, finiteness, range)
         if event["event"] == "start":
-            if not isinstance(event.get("seed"), int):
-                raise cv.MessageRejected("bad_event", "start event without an integer seed")
             self.policy.reset(event["seed"])
             self.episode, self.last = event, None
-            self.dt_ns = int(event.get("dt_ns") or self.dt_ns)
+            self.dt_ns = event.get("dt_ns", self.dt_ns)
             self.counts["episodes"] += 1
-            if int(event.get("stamp_ns", -1)) <= self.max_answered_ns:
+            if event.get("stamp_ns") in self.answered_since_event:
                 # Its first observation was answered before this event arrived: with the wrong seed.
                 self.counts["late_episode_start"] += 1
                 self.warn(f"episode {event.get('episode')} start arrived after its first observation was "
                           "answered; that episode's decisions are not reproducible")
+        # Stamps restart with a restarted bridge, so lateness is judged only against what was answered
+        # since the previous event, never against all history.
+        self.answered_since_event.clear()
         return event
 
     # ---- observations ----
@@ -107,6 +123,9 @@ class PolicyRuntime:
     def answer(self, msg) -> Answer:
         """Observation message -> Answer; raises MessageRejected for input the node must not act on."""
         stamp, obs = cv.observation_from_msg(msg, self.policy.obs_dim)
+        if np.abs(obs).max() > OBS_ABS_LIMIT:
+            bad = np.flatnonzero(np.abs(obs) > OBS_ABS_LIMIT)[:5].tolist()
+            raise cv.MessageRejected("out_of_range", f"observation entries {bad} exceed |x| <= {OBS_ABS_LIMIT:g}")
         self.check_labels(msg.name)
         if self.last is not None and stamp == self.last.stamp_ns:
             # A re-sent observation: answering again would consume noise and diverge from evaluation.
@@ -116,9 +135,12 @@ class PolicyRuntime:
             decision = self.policy.decide(obs)
         except ValueError as e:
             raise cv.MessageRejected("invalid", str(e)) from e
+        if not all(np.isfinite(a).all() for a in (decision.chunk, decision.proposals, decision.refinement)):
+            raise NonFiniteDecision(f"the policy returned NaN/inf for the observation at stamp {stamp}; "
+                                    "no chunk is published (the bridge holds, as for a late chunk)")
         chunk = cv.chunk_msg(decision.chunk, stamp, self.dt_ns, self.joint_names)
         self.last = Answer(stamp, obs, chunk, trace_messages(decision), decision)
-        self.max_answered_ns = max(self.max_answered_ns, stamp)
+        self.answered_since_event.append(stamp)
         self.counts["chunks"] += 1
         return self.last
 

@@ -21,7 +21,8 @@ DIAGNOSTICS = "diagnostics"
 RESET_SERVICE = "~/reset"
 
 # depth per topic; all RELIABLE. Observation depth 1: only the newest state matters.
-DEPTH = {OBSERVATION: 1, ACTION_CHUNK: 10, JOINT_STATES: 10, REWARD: 50, EPISODE_EVENT: 10,
+# action_chunk 100: a flood of bad chunks must not push the one valid answer out of the queue.
+DEPTH = {OBSERVATION: 1, ACTION_CHUNK: 100, JOINT_STATES: 10, REWARD: 50, EPISODE_EVENT: 10,
          PROPOSALS: 10, Q_VALUES: 10, REFINEMENT: 10, LATENCY: 10, DIAGNOSTICS: 10}
 # The event publisher keeps only the latest event for late joiners: a node that starts mid-run
 # must learn the current episode, not replay old starts (which would reseed it wrongly).

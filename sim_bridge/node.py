@@ -37,6 +37,9 @@ PARAMS = (
     Param("wait_for_policy", True,
           "start episode 0 only once a policy subscribes to observation and publishes action_chunk"),
     Param("resend_timeout", 1.0, "seconds without an answer before the observation is published again", min=0.05),
+    Param("flood_resend_timeout", 0.1,
+          "the same, once chunks were rejected since the observation went out (a flood may have pushed the "
+          "answer out of the queue)", min=0.01),
     Param("request_lead", 0, "realtime: publish the next observation when this many points are left to run", min=0),
     Param("max_chunk_points", 64, "longest chunk accepted; longer ones are rejected", min=1),
     Param("diagnostics_period", 1.0, "seconds between diagnostics messages", min=0.1),
@@ -53,6 +56,7 @@ class SimBridge(Node):
         self.counts: Counter = Counter()
         self.started = self.late_flagged = False
         self.last_obs_wall = 0.0
+        self.rejected_since_obs = 0
         self.obs_pub = self.create_publisher(JointState, tp.OBSERVATION, qos[tp.OBSERVATION])
         self.joints_pub = self.create_publisher(JointState, tp.JOINT_STATES, qos[tp.JOINT_STATES])
         self.reward_pub = self.create_publisher(Float32, tp.REWARD, qos[tp.REWARD])
@@ -60,15 +64,27 @@ class SimBridge(Node):
         self.diag_pub = self.create_publisher(DiagnosticArray, tp.DIAGNOSTICS, qos[tp.DIAGNOSTICS])
         self.create_subscription(JointTrajectory, tp.ACTION_CHUNK, self.on_chunk, qos[tp.ACTION_CHUNK])
         self.create_service(Trigger, tp.RESET_SERVICE, self.on_reset)
-        self.create_timer(0.05, self.on_watchdog)
+        self.create_timer(0.05, lambda: self.guard("watchdog", self.on_watchdog))
+        self.tick_timer = None
         if self.p.mode == "realtime":
-            self.create_timer(self.runner.dt_ns / cv.NS, self.on_tick)
+            self.tick_timer = self.create_timer(self.runner.dt_ns / cv.NS, lambda: self.guard("tick", self.on_tick))
         self.create_timer(self.p.diagnostics_period, self.publish_diagnostics)
         self.get_logger().info(f"{self.runner.task}: {self.p.mode}, base seed {self.p.seed}, "
                                f"dt {self.runner.dt_ns / 1e6:.0f} ms")
 
-    # ---- callbacks ----
+    # ---- callbacks (each wrapped by `guard`: nothing raises out of a callback) ----
+    def guard(self, what: str, call):
+        try:
+            return call()
+        except Exception as e:  # noqa: BLE001 - counted, logged, and the bridge goes on
+            self.counts[f"{what}_errors"] += 1
+            self.get_logger().error(f"{what} failed: {e}", throttle_duration_sec=5.0)
+            return None
+
     def on_chunk(self, msg: JointTrajectory) -> None:
+        self.guard("chunk_callback", lambda: self.serve_chunk(msg))
+
+    def serve_chunk(self, msg: JointTrajectory) -> None:
         try:
             stamp, actions = cv.chunk_from_msg(msg, self.runner.action_dim, self.p.max_chunk_points)
             self.gate.accept(stamp)
@@ -77,6 +93,7 @@ class SimBridge(Node):
                 self.counts["duplicate_chunks"] += 1
                 return
             self.counts[f"rejected_{e.reason}"] += 1
+            self.rejected_since_obs += 1
             self.get_logger().warn(f"rejected action chunk: {e}", throttle_duration_sec=1.0)
             return
         self.counts["chunks_accepted"] += 1
@@ -86,6 +103,11 @@ class SimBridge(Node):
             self.schedule.add(TimedChunk(stamp, self.runner.dt_ns, actions))
 
     def on_reset(self, request, response):
+        response.success = False
+        response.message = "reset failed (see the bridge's log)"
+        return self.guard("reset", lambda: self.serve_reset(response)) or response
+
+    def serve_reset(self, response):
         self.started = True
         if self.runner.active:
             self.end_episode(self.runner.abort(), auto_continue=False)
@@ -102,7 +124,8 @@ class SimBridge(Node):
                 self.start_episode()
             return
         waited = time.monotonic() - self.last_obs_wall
-        if self.runner.active and self.gate.pending_ns is not None and waited > self.p.resend_timeout:
+        timeout = self.p.flood_resend_timeout if self.rejected_since_obs else self.p.resend_timeout
+        if self.runner.active and self.gate.pending_ns is not None and waited > timeout:
             self.counts["resends"] += 1  # lost in discovery, or the policy rejected it; same state in lockstep
             self.publish_observation()
 
@@ -131,6 +154,10 @@ class SimBridge(Node):
         event = self.runner.start()
         self.gate.clear()
         self.schedule.clear()
+        if self.tick_timer is not None:
+            # The first tick comes one full period after the first observation, as every later one
+            # does: episode 0 (started from the watchdog, off the tick phase) would otherwise hold once.
+            self.tick_timer.reset()
         self.publish_event(event)
         self.publish_step(StepResult(self.runner.stamp_ns, self.runner.obs, 0.0, False, *self.runner.joint_state()),
                           reward=False)
@@ -161,7 +188,7 @@ class SimBridge(Node):
     def publish_observation(self) -> None:
         stamp = self.runner.stamp_ns
         self.gate.published(stamp)
-        self.last_obs_wall, self.late_flagged = time.monotonic(), False
+        self.last_obs_wall, self.late_flagged, self.rejected_since_obs = time.monotonic(), False, 0
         self.obs_pub.publish(cv.observation_msg(self.runner.obs, self.runner.labels, stamp))
 
     def publish_step(self, step: StepResult, reward: bool = True) -> None:

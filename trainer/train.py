@@ -155,11 +155,12 @@ def _setup(cfg: TrainConfig, resume: bool) -> Run:
                                                              precision=resolve_precision(cfg.agent.precision)))
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
-    run_dir = Path(cfg.out)
-    run_dir.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(cfg.seed)
     np.random.seed(cfg.seed)
+    # Data first: a missing or bad dataset must not leave an empty run directory behind.
     train_data, val_data = load_task_datasets(cfg.env, cfg.dataset_path, cfg.dataset_dir)
+    run_dir = Path(cfg.out)
+    run_dir.mkdir(parents=True, exist_ok=True)
     a = cfg.agent
     replay = ChunkSampler.from_arrays(train_data, a.horizon, a.discount, extra_capacity=cfg.online_steps)
     agent = make_agent(train_data["observations"].shape[1], train_data["actions"].shape[1], a)

@@ -45,6 +45,8 @@ def _check_npz(path: Path) -> None:
             if missing:
                 raise DatasetError(f"{path} is not an OGBench dataset: missing arrays {missing} (has {f.files})")
             lengths = {k: len(f[k]) for k in f.files}
+    except DatasetError:
+        raise
     except (zipfile.BadZipFile, EOFError, ValueError, OSError) as e:
         raise DatasetError(f"{path} is truncated or corrupt ({type(e).__name__}: {e}); regenerate it") from e
     if len(set(lengths.values())) != 1:
