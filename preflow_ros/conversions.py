@@ -135,7 +135,7 @@ def event_msg(event: dict):
 # Every field an episode event may carry, with its rule. Integers are JSON integers (not booleans, not
 # floats) in [0, 2**63): they reach torch.manual_seed, nanosecond arithmetic and message stamps.
 MAX_INT = 2 ** 63 - 1
-EVENT_INT_FIELDS = ("episode", "seed", "stamp_ns", "length", "episodes")
+EVENT_INT_FIELDS = ("episode", "seed", "stamp_ns", "length", "episodes", "hold_ticks")
 EVENT_STR_FIELDS = ("event", "task", "reason")
 DT_NS_RANGE = (1_000_000, 10 * NS)  # a control period between 1 ms and 10 s
 

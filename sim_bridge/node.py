@@ -57,6 +57,7 @@ class SimBridge(Node):
         self.started = self.late_flagged = False
         self.last_obs_wall = 0.0
         self.rejected_since_obs = 0
+        self.episode_holds = 0  # hold ticks of the current episode (realtime), reported in its end event
         self.obs_pub = self.create_publisher(JointState, tp.OBSERVATION, qos[tp.OBSERVATION])
         self.joints_pub = self.create_publisher(JointState, tp.JOINT_STATES, qos[tp.JOINT_STATES])
         self.reward_pub = self.create_publisher(Float32, tp.REWARD, qos[tp.REWARD])
@@ -136,6 +137,7 @@ class SimBridge(Node):
         if action is None:
             action = np.zeros(self.runner.action_dim)  # hold: see sim_bridge.schedule
             self.counts["hold_ticks"] += 1
+            self.episode_holds += 1
             if self.gate.pending_ns is not None and not self.late_flagged:
                 self.counts["late_chunks"] += 1
                 self.late_flagged = True
@@ -154,14 +156,16 @@ class SimBridge(Node):
         event = self.runner.start()
         self.gate.clear()
         self.schedule.clear()
-        if self.tick_timer is not None:
-            # The first tick comes one full period after the first observation, as every later one
-            # does: episode 0 (started from the watchdog, off the tick phase) would otherwise hold once.
-            self.tick_timer.reset()
+        self.episode_holds = 0
         self.publish_event(event)
         self.publish_step(StepResult(self.runner.stamp_ns, self.runner.obs, 0.0, False, *self.runner.joint_state()),
                           reward=False)
         self.publish_observation()
+        if self.tick_timer is not None:
+            # The first tick comes one full period after the first observation, as in every later
+            # episode: episode 0 starts from the watchdog, off the tick phase, and after the first
+            # event's acknowledgement, which can take longer than a period.
+            self.tick_timer.reset()
         self.get_logger().info(f"episode {event['episode']} started (seed {event['seed']})")
 
     def execute(self, actions: np.ndarray) -> None:
@@ -175,7 +179,10 @@ class SimBridge(Node):
     def end_episode(self, outcome, auto_continue: bool = True) -> None:
         self.gate.clear()
         self.counts["episodes"] += 1
-        self.publish_event(outcome.as_event(self.runner.task, self.runner.stamp_ns))
+        end = outcome.as_event(self.runner.task, self.runner.stamp_ns)
+        if self.p.mode == "realtime":
+            end["hold_ticks"] = self.episode_holds
+        self.publish_event(end)
         self.get_logger().info(f"episode {outcome.episode} ended: success={outcome.success} "
                                f"return={outcome.ret:.1f} length={outcome.length}")
         budget_left = self.p.episodes == 0 or self.runner.episode + 1 < self.p.episodes

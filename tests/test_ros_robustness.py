@@ -139,7 +139,7 @@ def test_killing_the_policy_node_mid_episode_leaves_earlier_bags_readable(tmp_pa
 def test_realtime_mode_runs_an_episode_at_the_control_rate(tmp_path, checkpoint):
     with RosGraph(tmp_path) as g:
         g.start("policy_node", checkpoint=str(checkpoint))
-        g.start("sim_bridge", episodes=1, mode="realtime")
+        g.start("sim_bridge", episodes=2, mode="realtime")
         p = g.probe
         assert p.spin_until(lambda: p.events, timeout=90)
         assert p.spin_until(p.finished, timeout=60), g.log("sim_bridge")[-2000:]
@@ -147,6 +147,9 @@ def test_realtime_mode_runs_an_episode_at_the_control_rate(tmp_path, checkpoint)
         bridge = p.diagnostics["sim_bridge"]
     start, end = p.events[0], p.ends()[0]
     assert end["length"] == 200 and end["stamp_ns"] - start["stamp_ns"] == 200 * 50_000_000
+    # Episode 0 starts off the tick phase (from the watchdog); its first tick must still come a full
+    # period after the first observation, as every later episode's does, so it holds no more than they do.
+    assert [e["hold_ticks"] for e in p.ends()][0] <= max(e["hold_ticks"] for e in p.ends()[1:])
     # A tiny network answers within one 50 ms period nearly always; a loaded 2-core machine may
     # miss a few, which the bridge counts and holds through.
     assert counter(bridge, "chunks_accepted") >= 30
