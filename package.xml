@@ -4,8 +4,9 @@
   <name>preflow_ros</name>
   <version>0.1.0</version>
   <description>PReFlow controller for ROS 2: trainer, MuJoCo/OGBench sim bridge, policy node publishing action chunks, MCAP episode logging and Rerun views.</description>
-  <maintainer email="preflow-ros@localhost">preflow_ros developers</maintainer>
+  <maintainer email="preflow-ros@example.org">preflow_ros developers</maintainer>
   <license>Apache-2.0</license>
+  <author email="preflow-ros@example.org">preflow_ros developers</author>
 
   <exec_depend>rclpy</exec_depend>
   <exec_depend>std_msgs</exec_depend>

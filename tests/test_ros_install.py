@@ -45,19 +45,32 @@ def ros2_run_executables(package: str, prefix: Path) -> dict[str, Path]:
 
 @pytest.fixture(scope="module")
 def colcon_prefix(tmp_path_factory):
-    """Install the way colcon's ament_python build does (setup.py install, honouring setup.cfg)."""
+    """`colcon build --packages-select preflow_ros` in a fresh workspace whose src/ holds the sources,
+    with colcon from PyPI (the test extras), exactly as a ROS user builds it."""
     root = tmp_path_factory.mktemp("colcon")
-    src = copy_sources(root / "src")
-    prefix = root / "install" / "preflow_ros"
-    (root / "build").mkdir()
-    subprocess.run([sys.executable, "setup.py", "-q", "egg_info", "--egg-base", str(root / "build"),
-                    "build", "--build-base", str(root / "build"), "install", "--prefix", str(prefix),
-                    "--record", str(root / "install_manifest.txt"), "--single-version-externally-managed"],
-                   cwd=src, check=True, capture_output=True)
-    return prefix
+    copy_sources(root / "src" / "preflow_ros")
+    colcon = Path(sys.executable).with_name("colcon")
+    listed = subprocess.run([str(colcon), "list"], cwd=root, capture_output=True, text=True, timeout=120)
+    assert listed.returncode == 0, listed.stderr
+    name, _, kind = listed.stdout.split()[:3]
+    assert (name, kind) == ("preflow_ros", "(ros.ament_python)"), listed.stdout  # a ROS package, not plain Python
+    build = subprocess.run([str(colcon), "build", "--packages-select", "preflow_ros"], cwd=root,
+                           capture_output=True, text=True, timeout=600)
+    assert build.returncode == 0, (build.stdout + build.stderr)[-3000:]
+    return root / "install" / "preflow_ros"
 
 
-def test_ros2_run_finds_the_executables_after_a_colcon_style_install(colcon_prefix):
+def test_the_manifest_parses_as_a_ros_package():
+    """catkin_pkg is what colcon, rosdep and bloom parse package.xml with."""
+    from catkin_pkg.package import parse_package
+
+    pkg = parse_package(str(REPO / "package.xml"))
+    pkg.validate()
+    assert pkg.name == "preflow_ros" and pkg.get_build_type() == "ament_python"
+    assert pkg.maintainers and "@" in pkg.maintainers[0].email and pkg.licenses == ["Apache-2.0"]
+
+
+def test_ros2_run_finds_the_executables_after_a_colcon_build(colcon_prefix):
     exes = ros2_run_executables("preflow_ros", colcon_prefix)
     assert {"policy_node", "sim_bridge"} <= set(exes)
     share = colcon_prefix / "share"

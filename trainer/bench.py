@@ -294,6 +294,50 @@ def measure_train_loop(args) -> list[dict]:
     return rows
 
 
+def measure_equivalence(checkpoint: str | None, dataset_path: str, states: int = 256, proposals: int = 32,
+                        seed: int = 0) -> dict:
+    """fp32 vs bf16 on a trained checkpoint and real data: per-module gradient cosine similarity of one
+    full update on a fixed batch (same noise at both precisions), and how well the critic's ranking of
+    K proposals per state survives bf16 (Spearman per state, and how often the argmax agrees)."""
+    from trainer.checkpoint import load_checkpoint
+    from trainer.data.dataset import ChunkSampler, load_task_datasets
+    from trainer.policy import EMBEDDED_POLICY
+
+    agent, config = load_checkpoint(checkpoint or EMBEDDED_POLICY)
+    train, _ = load_task_datasets(config["env"], dataset_path)
+    sampler = ChunkSampler.from_arrays(train, agent.cfg.horizon, agent.cfg.discount)
+    batch = sampler.sample(256, torch.Generator().manual_seed(seed))
+    cosines = {}
+    grads = {}
+    for precision in ("fp32", "bf16"):
+        torch.manual_seed(seed)
+        agent.zero_grad(set_to_none=True)
+        with compute_precision(precision):
+            total, _ = agent.losses(batch)
+        total.backward()
+        grads[precision] = {name: torch.cat([p.grad.flatten() for p in ps if p.grad is not None])
+                            for name, ps in agent.module_groups().items() if any(p.grad is not None for p in ps)}
+    for name, g in grads["fp32"].items():
+        cosines[name] = float(torch.nn.functional.cosine_similarity(g, grads["bf16"][name], dim=0))
+    obs = sampler.sample(states, torch.Generator().manual_seed(seed + 1))["observations"]
+    obs_k = obs.repeat_interleave(proposals, dim=0)
+    with torch.no_grad():
+        acts = agent.propose(obs_k, torch.randn(obs_k.shape[0], agent.chunk_dim, generator=torch.Generator()
+                                                .manual_seed(seed + 2)))
+        q = {}
+        for precision in ("fp32", "bf16"):
+            with compute_precision(precision):
+                q[precision] = agent.q_mean(obs_k, acts).view(states, proposals)
+    ranks = {p: v.argsort(1).argsort(1).double() for p, v in q.items()}
+    centred = {p: r - r.mean(1, keepdim=True) for p, r in ranks.items()}
+    spearman = (centred["fp32"] * centred["bf16"]).sum(1) / (centred["fp32"].norm(dim=1) * centred["bf16"].norm(dim=1))
+    return {"checkpoint": str(checkpoint or "embedded"), "states": states, "proposals": proposals,
+            "grad_cosine": cosines, "spearman_mean": float(spearman.mean()), "spearman_min": float(spearman.min()),
+            "argmax_agreement": float((q["fp32"].argmax(1) == q["bf16"].argmax(1)).double().mean()),
+            "q_abs_diff_mean": float((q["fp32"] - q["bf16"]).abs().mean()),
+            "q_spread_mean": float((q["fp32"].max(1).values - q["fp32"].min(1).values).mean())}
+
+
 def markdown(result: dict) -> str:
     lines = [f"Device: {result['device']}; measured matmul peak {result['matmul_peak_gflops']:.1f} GFLOP/s (fp32).", "",
              "| method | size | threads | precision | activation | flow steps | critic grad (ms) | actor grad (ms) "
@@ -324,6 +368,15 @@ def markdown(result: dict) -> str:
                   "|---|---|---|---|---|"]
         lines += [f"| {r['precision']} | {r['activation']} | {r['steps']} | {r['wall_s']:.0f} | "
                   f"{r['steps_per_hour']:.0f} |" for r in result["train_loop"]]
+    eq = result.get("equivalence")
+    if eq:
+        lines += ["", f"fp32 vs bf16 on {eq['checkpoint']} ({eq['states']} dataset states, K = {eq['proposals']}):",
+                  "", "| measure | value |", "|---|---|"]
+        lines += [f"| gradient cosine, {name} | {v:.4f} |" for name, v in eq["grad_cosine"].items()]
+        lines += [f"| Spearman of Q ranking (mean / min over states) | {eq['spearman_mean']:.4f} / "
+                  f"{eq['spearman_min']:.4f} |", f"| argmax agreement | {eq['argmax_agreement']:.3f} |",
+                  f"| mean abs Q difference / mean Q spread over proposals | {eq['q_abs_diff_mean']:.4f} / "
+                  f"{eq['q_spread_mean']:.4f} |"]
     lines += ["", "| K | size | precision | activation | threads | p50 (ms) | p99 (ms) | calls |",
               "|---|---|---|---|---|---|---|---|"]
     lines += [f"| {r['K']} | {r['size']} | {r['precision']} | {r['activation']} | {r['threads']} | "
@@ -350,7 +403,10 @@ def add_arguments(p) -> None:
                    help="repeat each update row beside one busy process of its own and report the slowdown")
     p.add_argument("--train-loop", type=int, default=0, metavar="STEPS",
                    help="also time STEPS steps of `preflow train` (embedded config) per precision; needs --dataset-path")
-    p.add_argument("--dataset-path", default=None, help="dataset for --train-loop")
+    p.add_argument("--dataset-path", default=None, help="dataset for --train-loop and --equivalence")
+    p.add_argument("--equivalence", nargs="?", const="embedded", default=None, metavar="CHECKPOINT",
+                   help="also compare fp32 and bf16 on a checkpoint (default the embedded policy) and dataset "
+                        "states: gradient cosines, Q-ranking agreement; needs --dataset-path")
     p.add_argument("--profile", action="store_true", help="also split each full update by kind of op")
     p.add_argument("--compile", action="store_true",
                    help="torch.compile the networks for the update timings (slow start; no gain measured on CPU)")
@@ -367,8 +423,8 @@ def run(args) -> dict:
         raise ValueError(f"unknown --size {unknown}; choose from {', '.join(SIZES)}")
     for p in args.precision.split(","):
         resolve_precision(p, args.device)  # a one-line error for an unknown or unsupported precision
-    if args.train_loop and not args.dataset_path:
-        raise ValueError("--train-loop needs --dataset-path (a cube-single play dataset)")
+    if (args.train_loop or args.equivalence) and not args.dataset_path:
+        raise ValueError("--train-loop and --equivalence need --dataset-path (a cube-single play dataset)")
     threads = _ints(args.threads)
     if threads[0]:
         torch.set_num_threads(threads[0])
@@ -381,7 +437,9 @@ def run(args) -> dict:
     result = {"size": args.size, "threads": threads,
               "device": torch.cuda.get_device_name(args.device) if args.device.startswith("cuda") else "cpu",
               "matmul_peak_gflops": matmul_peak_gflops(args.device), "updates": updates, "latency": latency,
-              "train_loop": measure_train_loop(args) if args.train_loop else []}
+              "train_loop": measure_train_loop(args) if args.train_loop else [],
+              "equivalence": (measure_equivalence(None if args.equivalence == "embedded" else args.equivalence,
+                                                  args.dataset_path) if args.equivalence else None)}
     print(markdown(result))
     return result
 

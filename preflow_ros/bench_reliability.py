@@ -1,0 +1,133 @@
+"""Load and contention benchmark of the ROS runtime (a measurement, not a test): docs/reliability.md.
+
+    python -m preflow_ros.bench_reliability --seconds 20 --json docs/bench/reliability.json
+
+1. Threads under contention: the embedded policy at K = 8 served by a real policy_node with
+   torch_threads 0 (torch's default: all cores), 1 and 2, observations published open-loop at
+   `--rate` Hz, once on the machine as it is and once beside one busy process of the benchmark's own.
+   Reported: the share of observations answered, and the round trip (publish -> chunk) p50/p99.
+2. Chunk flood: lockstep episodes through sim_bridge + policy_node while a flooder publishes
+   stale chunks as fast as it can; env steps per second and the bridge's re-sends, against the same
+   episodes without a flood.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from preflow_ros import conversions as cv
+from preflow_ros.bench_latency import ENV, _Graph, _percentiles, observation_pool
+from trainer.bench import busy_process
+
+
+def measure_threads(threads: int, contention: bool, seconds: float, rate: float, workdir: Path) -> dict:
+    from sensor_msgs.msg import JointState
+    from trajectory_msgs.msg import JointTrajectory
+
+    from preflow_ros import topics as tp
+    from preflow_ros.labels import observation_labels
+
+    g, busy = _Graph(workdir), None
+    try:
+        g.start("policy_node", {"num_proposals": 8, "torch_threads": threads, "stats_period": 600.0}, threads)
+        pub = g.node.create_publisher(JointState, tp.OBSERVATION, tp.qos_profiles()[tp.OBSERVATION])
+        got: dict[int, float] = {}
+        g.node.create_subscription(JointTrajectory, tp.ACTION_CHUNK,
+                                   lambda m: got.setdefault(cv.stamp_to_ns(m.header.stamp), time.perf_counter()), 100)
+        assert g.spin_until(lambda: pub.get_subscription_count() > 0 and g.node.count_publishers(tp.ACTION_CHUNK),
+                            120), "policy_node did not come up"
+        g.spin_until(lambda: False, 1.0)
+        busy = busy_process() if contention else None
+        pool, labels, sent = observation_pool(), observation_labels(ENV, 28), {}
+        period, start = 1.0 / rate, time.perf_counter()
+        for i in range(int(seconds * rate)):
+            stamp = (i + 1) * 50_000_000
+            sent[stamp] = time.perf_counter()
+            pub.publish(cv.observation_msg(pool[i % len(pool)], labels, stamp))
+            g.spin_until(lambda: time.perf_counter() >= start + (i + 1) * period, period + 1.0)
+        g.spin_until(lambda: False, 1.0)
+    finally:
+        if busy is not None:
+            busy.kill()
+            busy.wait()
+        g.close()
+    rtt = [(got[s] - t) * 1e3 for s, t in sent.items() if s in got]
+    return {"torch_threads": threads, "contention": contention, "rate_hz": rate, "sent": len(sent),
+            "answered": len(rtt), "answered_share": round(len(rtt) / len(sent), 4),
+            "round_trip": _percentiles(rtt) if rtt else {}}
+
+
+def measure_flood(flood: bool, episodes: int, workdir: Path) -> dict:
+    from std_msgs.msg import String
+    from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
+
+    from preflow_ros import topics as tp
+
+    g, events = _Graph(workdir), []
+    diag: dict = {}
+    try:
+        from diagnostic_msgs.msg import DiagnosticArray
+
+        g.node.create_subscription(String, tp.EPISODE_EVENT, lambda m: events.append((time.perf_counter(),
+                                   json.loads(m.data))), tp.qos_profiles()[tp.EPISODE_EVENT])
+        g.node.create_subscription(DiagnosticArray, tp.DIAGNOSTICS,
+                                   lambda m: diag.update(cv.diagnostics_values(m)), 10)
+        flood_pub = g.node.create_publisher(JointTrajectory, tp.ACTION_CHUNK, tp.qos_profiles()[tp.ACTION_CHUNK])
+        g.start("policy_node", {"torch_threads": 1}, 1)
+        g.start("sim_bridge", {"episodes": episodes, "diagnostics_period": 0.5}, 1)
+        stale = JointTrajectory(points=[JointTrajectoryPoint(positions=[0.0] * 5) for _ in range(5)])
+        stale.header.stamp = cv.ns_to_stamp(1)
+        sent = 0
+        deadline = time.monotonic() + 900
+        while not any(e["event"] == "finished" for _, e in events):
+            if time.monotonic() > deadline:
+                raise RuntimeError("episodes did not finish")
+            if flood and any(e["event"] == "start" for _, e in events):
+                for _ in range(20):
+                    flood_pub.publish(stale)
+                sent += 20
+            g.executor.spin_once(timeout_sec=0.0 if flood else 0.05)
+        g.spin_until(lambda: False, 1.0)
+    finally:
+        g.close()
+    starts = [t for t, e in events if e["event"] == "start"]
+    ends = [(t, e) for t, e in events if e["event"] == "end"]
+    steps = sum(e["length"] for _, e in ends)
+    bridge = diag.get("sim_bridge", {})
+    return {"flood": flood, "episodes": len(ends), "steps_per_s": round(steps / (ends[-1][0] - starts[0]), 1),
+            "flood_chunks_sent": sent, "resends": int(bridge.get("resends", 0)),
+            "rejected_stale": int(bridge.get("rejected_stale", 0))}
+
+
+def main(argv=None) -> dict:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--seconds", type=float, default=20.0, help="observation stream per thread setting")
+    p.add_argument("--rate", type=float, default=20.0, help="observations per second")
+    p.add_argument("--threads", default="0,1,2")
+    p.add_argument("--episodes", type=int, default=3, help="episodes per flood measurement")
+    p.add_argument("--json", default=None)
+    args = p.parse_args(argv)
+    os.environ.setdefault("MUJOCO_GL", "disable")
+    work = Path(tempfile.mkdtemp(prefix="preflow_reliability_"))
+    out = {"machine": {"cpus": os.cpu_count(), "load_avg_start": os.getloadavg()}, "threads": [], "flood": []}
+    for contention in (False, True):
+        for threads in map(int, args.threads.split(",")):
+            out["threads"].append(measure_threads(threads, contention, args.seconds, args.rate, work))
+            print(json.dumps(out["threads"][-1]), flush=True)
+    for flood in (False, True):
+        out["flood"].append(measure_flood(flood, args.episodes, work))
+        print(json.dumps(out["flood"][-1]), flush=True)
+    out["machine"]["load_avg_end"] = os.getloadavg()
+    if args.json:
+        Path(args.json).write_text(json.dumps(out, indent=2))
+    return out
+
+
+if __name__ == "__main__":
+    main()
