@@ -154,11 +154,14 @@ def learning_curves(runs: list[RunResult], out: Path) -> list[Path]:
             stats = [mean_ci95(curves[s]) for s in steps]
             means = [100 * m for m, _ in stats]
             hws = [0.0 if math.isnan(hw) else 100 * hw for _, hw in stats]
-            ax.plot(steps, means, label=label)
-            ax.fill_between(steps, [m - h for m, h in zip(means, hws)], [m + h for m, h in zip(means, hws)],
-                            alpha=0.2)
-        ax.set(title=f"{domain}: success over training", xlabel="gradient step", ylabel="success (%)",
-               ylim=(-2, 102))
+            # markers and error bars at every evaluation: a run with one evaluation is still drawn
+            line = ax.errorbar(steps, means, yerr=hws, marker="o", markersize=4, capsize=3, label=label)
+            if len(steps) > 1:
+                ax.fill_between(steps, [m - h for m, h in zip(means, hws)], [m + h for m, h in zip(means, hws)],
+                                alpha=0.15, color=line[0].get_color())
+        ax.set(title=f"{domain}: success over training (mean, 95% CI over seeds)", xlabel="gradient step",
+               ylabel="success (%)", ylim=(-2, 102))
+        ax.set_xlim(left=0)
         ax.legend(fontsize=8)
         fig.tight_layout()
         path = out / f"curve_{domain}.png"
