@@ -172,6 +172,8 @@ class Episode:
     joint_names: list[str]
     joint_positions: np.ndarray     # (J, n)
     joint_log_ns: np.ndarray
+    executed: np.ndarray            # (E, A) executed_action: the action applied at each env step
+    executed_stamp_ns: np.ndarray   # (E,) stamp of the state each was applied in
     events: list[dict] = field(default_factory=list)   # episode/event JSON, each with 'log_ns'
 
     @property
@@ -303,12 +305,15 @@ def _trace_fields(decode, by_topic, chunks: np.ndarray, config: dict) -> dict:
 def _step_fields(decode, by_topic) -> dict:
     rewards = _find(by_topic, "reward")
     joints = [(decode(m), m.log_time_ns) for m in _find(by_topic, "joint_states")]
+    executed = [decode(m) for m in _find(by_topic, "executed_action")]
     return {"rewards": np.asarray([float(decode(m).data) for m in rewards], dtype=np.float64),
             "reward_log_ns": _ns(m.log_time_ns for m in rewards),
             "joint_names": list(joints[0][0].name) if joints else [],
             "joint_positions": _stack([np.asarray(j.position, dtype=np.float64) for j, _ in joints], (0,),
                                       "joint_states"),
-            "joint_log_ns": _ns(t for _, t in joints)}
+            "joint_log_ns": _ns(t for _, t in joints),
+            "executed": _stack([np.asarray(e.position, dtype=np.float64) for e in executed], (0,), "executed_action"),
+            "executed_stamp_ns": _ns(_stamp_ns(e.header.stamp) for e in executed)}
 
 
 def _events(decode, msgs) -> list[dict]:

@@ -11,7 +11,7 @@ import sys
 
 from trainer.cli import LazyCommand, main as trainer_main
 
-ROS_COMMANDS = {"demo": "preflow_ros.demo", "replay": "preflow_ros.replay"}
+ROS_COMMANDS = {"demo": "preflow_ros.demo", "replay": "preflow_ros.replay", "improve": "preflow_ros.improve"}
 
 
 def main(argv: list[str] | None = None) -> int:

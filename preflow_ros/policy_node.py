@@ -59,7 +59,7 @@ class PolicyNode(Node):
         # The executor serves ready subscriptions in creation order and the bridge delivers (acked)
         # a start event before the episode's first observation: the seed is applied before answering.
         if self.recording is not None:
-            for topic, kind in ((tp.JOINT_STATES, JointState), (tp.REWARD, Float32)):
+            for topic, kind in ((tp.JOINT_STATES, JointState), (tp.REWARD, Float32), (tp.EXECUTED_ACTION, JointState)):
                 self.create_subscription(kind, topic, lambda m, t=topic: self.record(t, m), qos[f"{topic}:record"])
             self.create_timer(0.1, lambda: self.recording.poll(self.now_ns()))
         self.create_subscription(String, tp.EPISODE_EVENT, self.on_event, qos[tp.EPISODE_EVENT])

@@ -6,7 +6,8 @@ rclpy takes one message per subscription per executor cycle, and the policy's de
 the executor. So the boundary between two episodes is decided by content, not arrival:
 
 - `joint_states` carry the sim-time stamp: stamps up to the `end` event's `stamp_ns` belong to
-  the ending episode (the sim clock never repeats across episodes);
+  the ending episode (the sim clock never repeats across episodes); `executed_action` is stamped
+  with the state before its step, so stamps below the end's belong to it;
 - `reward` is unstamped but ordered: the ending episode takes rewards until it holds `length`.
 
 While an ended episode still waits for such stragglers, whatever belongs to later episodes is
@@ -42,6 +43,8 @@ class EpisodeRecording:
         self.ending: _Ending | None = None
         self.held: list = []          # (topic, msg, log_ns, event or None) for after the ending episode
         self.rewards = 0              # rewards in the open episode
+        self.executed = 0             # executed actions in the open episode
+        self.executed_seen = False    # the bridge publishes executed_action: wait for them too
         self.last_joint_ns = -1       # newest joint_states stamp in the open episode
         self.events_seen = False
         self.paths: list[Path] = []
@@ -98,6 +101,8 @@ class EpisodeRecording:
     def _belongs_to_ending(self, topic: str, msg) -> bool:
         if topic == "joint_states":
             return stamp_to_ns(msg.header.stamp) <= self.ending.end_stamp_ns
+        if topic == "executed_action":  # stamped with the state before the step
+            return stamp_to_ns(msg.header.stamp) < self.ending.end_stamp_ns
         if topic == "reward":
             return self.rewards < self.ending.length
         return not self._holding  # e.g. the `finished` event after the last episode
@@ -109,18 +114,21 @@ class EpisodeRecording:
         self.recorder.write(topic, msg, now_ns)
         if topic == "reward":
             self.rewards += 1
+        elif topic == "executed_action":
+            self.executed, self.executed_seen = self.executed + 1, True
         elif topic == "joint_states":
             self.last_joint_ns = max(self.last_joint_ns, stamp_to_ns(msg.header.stamp))
 
     # ---- lifecycle ----
     def _finish_if_complete(self, now_ns: int) -> None:
         e = self.ending
-        if self._holding and self.rewards >= e.length and self.last_joint_ns >= e.end_stamp_ns:
+        executed_done = not self.executed_seen or self.executed >= e.length
+        if self._holding and self.rewards >= e.length and self.last_joint_ns >= e.end_stamp_ns and executed_done:
             self._finalise()
 
     def _start(self, meta: dict) -> None:
         self.recorder.start_episode(meta)
-        self.rewards, self.last_joint_ns = 0, -1
+        self.rewards, self.executed, self.last_joint_ns = 0, 0, -1
 
     def _finalise(self) -> None:
         """Close the ending episode, then replay what was held, in arrival order."""

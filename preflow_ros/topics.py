@@ -8,6 +8,10 @@ from __future__ import annotations
 OBSERVATION = "observation"
 ACTION_CHUNK = "action_chunk"
 JOINT_STATES = "joint_states"
+# sensor_msgs/JointState per env step from the sim bridge (or a robot driver): the action actually applied
+# (names = action labels), stamped with the state it was applied in. In real time this includes held
+# zero actions and misses skipped points, so fine-tuning from bags learns what was executed.
+EXECUTED_ACTION = "executed_action"
 REWARD = "reward"
 EPISODE_EVENT = "episode/event"
 PROPOSALS = "policy/proposals"
@@ -22,7 +26,7 @@ RESET_SERVICE = "~/reset"
 
 # depth per topic; all RELIABLE. Observation depth 1: only the newest state matters.
 # action_chunk 100: a flood of bad chunks must not push the one valid answer out of the queue.
-DEPTH = {OBSERVATION: 1, ACTION_CHUNK: 100, JOINT_STATES: 10, REWARD: 50, EPISODE_EVENT: 10,
+DEPTH = {OBSERVATION: 1, ACTION_CHUNK: 100, JOINT_STATES: 10, EXECUTED_ACTION: 10, REWARD: 50, EPISODE_EVENT: 10,
          PROPOSALS: 10, Q_VALUES: 10, REFINEMENT: 10, LATENCY: 10, DIAGNOSTICS: 10}
 # The event publisher keeps only the latest event for late joiners: a node that starts mid-run
 # must learn the current episode, not replay old starts (which would reseed it wrongly).
@@ -43,6 +47,6 @@ def qos_profiles() -> dict[str, object]:
     profiles["episode/event:publisher"] = QoSProfile(depth=EVENT_PUBLISHER_DEPTH,
                                                      reliability=ReliabilityPolicy.RELIABLE,
                                                      durability=DurabilityPolicy.TRANSIENT_LOCAL)
-    for name in (JOINT_STATES, REWARD):
+    for name in (JOINT_STATES, REWARD, EXECUTED_ACTION):
         profiles[f"{name}:record"] = QoSProfile(depth=RECORD_DEPTH, reliability=ReliabilityPolicy.RELIABLE)
     return profiles

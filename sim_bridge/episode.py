@@ -27,6 +27,8 @@ class StepResult:
     done: bool
     qpos: np.ndarray  # the robot joints after the step (EpisodeRunner.joint_names order)
     qvel: np.ndarray
+    action: np.ndarray | None = None   # the action applied (after clipping to the action space)
+    start_stamp_ns: int | None = None  # stamp of the state it was applied in
 
 
 @dataclass
@@ -113,7 +115,8 @@ class EpisodeRunner:
         # differently from in-process evaluation, which passes the policy's float32 actions.
         action = np.asarray(action, dtype=self.action_dtype)
         low, high = self.env.action_space.low, self.env.action_space.high
-        self.obs, reward, terminated, truncated, info = self.env.step(np.clip(action, low, high))
+        applied, start_ns = np.clip(action, low, high), self.stamp_ns
+        self.obs, reward, terminated, truncated, info = self.env.step(applied)
         self._steps += 1
         self.length += 1
         self.ret += float(reward)
@@ -122,7 +125,7 @@ class EpisodeRunner:
         if done:
             self.active = False
             self.end_reason = "terminated" if terminated else "truncated"
-        return StepResult(self.stamp_ns, self.obs, float(reward), done, *self.joint_state())
+        return StepResult(self.stamp_ns, self.obs, float(reward), done, *self.joint_state(), applied, start_ns)
 
     def execute(self, actions: np.ndarray) -> list[StepResult]:
         """Step the chunk's actions in order; stops at the end of the episode (the rest is dropped)."""

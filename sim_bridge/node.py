@@ -61,6 +61,7 @@ class SimBridge(Node):
         self.obs_pub = self.create_publisher(JointState, tp.OBSERVATION, qos[tp.OBSERVATION])
         self.joints_pub = self.create_publisher(JointState, tp.JOINT_STATES, qos[tp.JOINT_STATES])
         self.reward_pub = self.create_publisher(Float32, tp.REWARD, qos[tp.REWARD])
+        self.executed_pub = self.create_publisher(JointState, tp.EXECUTED_ACTION, qos[tp.EXECUTED_ACTION])
         self.event_pub = self.create_publisher(String, tp.EPISODE_EVENT, qos["episode/event:publisher"])
         self.diag_pub = self.create_publisher(DiagnosticArray, tp.DIAGNOSTICS, qos[tp.DIAGNOSTICS])
         self.create_subscription(JointTrajectory, tp.ACTION_CHUNK, self.on_chunk, qos[tp.ACTION_CHUNK])
@@ -200,6 +201,9 @@ class SimBridge(Node):
 
     def publish_step(self, step: StepResult, reward: bool = True) -> None:
         self.joints_pub.publish(cv.joint_state_msg(self.runner.joint_names, step.qpos, step.qvel, step.stamp_ns))
+        if step.action is not None:
+            self.executed_pub.publish(cv.joint_state_msg(self.runner.action_labels, step.action, [],
+                                                         step.start_stamp_ns))
         if reward:
             self.reward_pub.publish(Float32(data=step.reward))
 

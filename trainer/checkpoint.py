@@ -66,9 +66,10 @@ def _atomic_dir_write(target: Path, files: dict[str, Any]) -> None:
         shutil.rmtree(tmp, ignore_errors=True)
 
 
-def policy_config(agent: ActorCritic, env: str, step: int, dataset_id: str | None) -> dict[str, Any]:
+def policy_config(agent: ActorCritic, env: str, step: int, dataset_id: str | None,
+                  provenance: dict | None = None) -> dict[str, Any]:
     cfg = agent.cfg
-    return {
+    return {**({"provenance": provenance} if provenance else {}),
         "format": FORMAT, "schema_version": SCHEMA_VERSION, "method": agent.method,
         "env": env, "obs_dim": agent.obs_dim, "action_dim": agent.action_dim, "horizon": cfg.horizon,
         "action_low": agent.action_low, "action_high": agent.action_high,
@@ -79,10 +80,10 @@ def policy_config(agent: ActorCritic, env: str, step: int, dataset_id: str | Non
 
 
 def save_checkpoint(path: str | Path, agent: ActorCritic, env: str, step: int, dataset_id: str | None = None,
-                    train_state: dict[str, Any] | None = None) -> Path:
+                    train_state: dict[str, Any] | None = None, provenance: dict | None = None) -> Path:
     """Write a checkpoint directory atomically. `train_state` = {'tensors': {...}, 'meta': {...}}."""
     files: dict[str, Any] = {"model.safetensors": dict(agent.state_dict()),
-                             "config.json": policy_config(agent, env, step, dataset_id)}
+                             "config.json": policy_config(agent, env, step, dataset_id, provenance)}
     if train_state is not None:
         files["train_state.safetensors"] = train_state["tensors"]
         files["train_state.json"] = train_state["meta"]

@@ -67,12 +67,23 @@ def cmd_train(args, extra: list[str]) -> dict:
     from trainer.agents import METHODS
 
     overrides = {**METHODS[args.method], **_parse_overrides(extra)} if args.method else _parse_overrides(extra)
+    env = args.env
+    if args.checkpoint:  # fine-tune: the checkpoint's own agent config and task, under the user's overrides
+        from trainer.checkpoint import read_config
+
+        ckpt = read_config(args.checkpoint)
+        overrides = {**{f"agent.{k}": v for k, v in ckpt["agent"].items()}, "init_checkpoint": args.checkpoint,
+                     **overrides}
+        env = env or ckpt["env"]
+    for key in ("bags", "bags_incomplete", "bags_skip_bad", "bags_any_checkpoint"):
+        if getattr(args, key):
+            overrides[key] = getattr(args, key) if key == "bags" else True
     for key in ("dataset_path", "dataset_dir", "out", "steps", "seed", "online_steps"):
         if getattr(args, key) is not None:
             overrides[key] = str(getattr(args, key))
     if args.precision is not None:
         overrides["agent.precision"] = args.precision
-    cfg = build_config(args.env, args.config, overrides)
+    cfg = build_config(env, args.config, overrides)
     summary = train(cfg, resume=args.resume, progress=not args.no_progress)
     print(json.dumps(summary, indent=2))
     return summary
@@ -131,6 +142,14 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--precision", default=None, choices=PRECISIONS,
                    help="compute precision of hidden layers (default fp32; bf16 needs AMX/AVX512-BF16 or a GPU; "
                         "auto picks bf16 where supported). Weights, losses and output layers stay fp32")
+    t.add_argument("--checkpoint", default=None,
+                   help="start from this checkpoint's weights and config (fine-tuning; e.g. with --bags)")
+    t.add_argument("--bags", default=None, help="episode bags (a directory or one .mcap) to fine-tune on, in union "
+                                                "with --dataset-path when given")
+    t.add_argument("--bags-incomplete", action="store_true", help="also use crashed episodes (.incomplete.mcap)")
+    t.add_argument("--bags-skip-bad", action="store_true", help="skip unusable bags (listed in bags.json)")
+    t.add_argument("--bags-any-checkpoint", action="store_true",
+                   help="keep episodes recorded by a checkpoint of another family (method, sizes, horizon)")
     t.add_argument("--resume", action="store_true", help="continue from <out>/checkpoint")
     t.add_argument("--no-progress", action="store_true")
     t.add_argument("--json", help="write the run summary here")

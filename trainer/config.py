@@ -93,6 +93,11 @@ class TrainConfig:
     snapshot_interval: int = 0        # also keep a policy-only copy every N steps in snapshots/ (0 = never),
                                       # so a checkpoint can be chosen afterwards on validation seeds
     threads: int = 0                  # torch intra-op threads (0 = torch default)
+    init_checkpoint: str | None = None  # start from this checkpoint's weights and agent config (fine-tune)
+    bags: str | None = None           # episode bags (file or directory) to fine-tune on (preflow_ros.bag_dataset)
+    bags_incomplete: bool = False     # also use crashed episodes (.incomplete.mcap, .mcap.partial)
+    bags_skip_bad: bool = False       # skip unusable bags (counted in bags.json) instead of stopping
+    bags_any_checkpoint: bool = False  # keep episodes recorded by a checkpoint of another family
     agent: AgentConfig = field(default_factory=AgentConfig)
 
 

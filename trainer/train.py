@@ -83,6 +83,7 @@ class Run:
     evals: CsvLog | None = None
     tb: object = None
     eval_env: object = None
+    provenance: dict = field(default_factory=dict)  # recorded into the checkpoint (bags it learned from)
 
     def log(self, info: dict, phase: str, extra: dict | None = None) -> dict:
         row = {"step": self.step, "phase": phase, "env_steps": self.env_steps,
@@ -117,12 +118,12 @@ class Run:
             tensors[f"replay.{k}"] = v
         meta.update(step=self.step, env_steps=self.env_steps, phase=phase)
         save_checkpoint(self.run_dir / "checkpoint", self.agent, self.cfg.env, self.step, self.dataset_id,
-                        {"tensors": tensors, "meta": meta})
+                        {"tensors": tensors, "meta": meta}, provenance=self.provenance)
 
     def snapshot(self) -> None:
         """A policy-only copy (no optimizer or replay), kept beside the rolling resumable checkpoint."""
         save_checkpoint(self.run_dir / "snapshots" / f"step_{self.step:07d}", self.agent, self.cfg.env, self.step,
-                        self.dataset_id)
+                        self.dataset_id, provenance=self.provenance)
 
 
 def _tensorboard(run_dir: Path):
@@ -149,6 +150,40 @@ def _restore(run: Run) -> None:
     run.step, run.env_steps = int(state["meta"]["step"]), int(state["meta"].get("env_steps", 0))
 
 
+STRUCTURAL_FIELDS = ("method", "hidden", "num_critics", "flow_steps", "horizon", "refinement", "activation",
+                     "edit_scale", "auto_tau")
+
+
+def _check_same_networks(run_cfg, ckpt_cfg, path) -> None:
+    diff = {k: (getattr(run_cfg, k), getattr(ckpt_cfg, k)) for k in STRUCTURAL_FIELDS
+            if getattr(run_cfg, k) != getattr(ckpt_cfg, k)}
+    if diff:
+        raise ValueError(f"fine-tuning {path}: the run config changes the networks ("
+                         + ", ".join(f"{k} {r!r} vs the checkpoint's {c!r}" for k, (r, c) in diff.items())
+                         + "); drop those overrides")
+
+
+def _bag_replay(cfg: TrainConfig, agent: ActorCritic, offline, val):
+    """The recorded episodes as chunk transitions, in union with the offline data when given (the
+    online phase's rule). Returns (replay, val sampler, dataset id part, provenance for the checkpoint)."""
+    from preflow_ros.bag_dataset import FAMILY_KEYS, Expectation, load_bag_transitions
+    from trainer.checkpoint import policy_config
+    from trainer.data.episodes import DecisionBuffer, UnionSampler
+
+    if cfg.online_steps:
+        raise ValueError("--bags fine-tunes offline on recorded episodes; it does not combine with --online-steps")
+    family = {k: v for k, v in policy_config(agent, cfg.env, 0, None).items() if k in FAMILY_KEYS}
+    expect = Expectation(cfg.env, agent.obs_dim, agent.action_dim, family, cfg.bags_any_checkpoint)
+    arrays, report = load_bag_transitions(cfg.bags, expect, agent.cfg.horizon, agent.cfg.discount,
+                                          cfg.bags_incomplete, cfg.bags_skip_bad)
+    recorded = DecisionBuffer(arrays)
+    provenance = {"bags": {"paths": cfg.bags.split(","), "content_sha256": report.content_hash,
+                           "transitions": report.transitions, "used": report.used, "skipped": report.skipped},
+                  "init_checkpoint": cfg.init_checkpoint}
+    return (UnionSampler(offline, recorded), val or recorded, f"bags-{report.content_hash[:12]}:{report.transitions}",
+            provenance)
+
+
 def _setup(cfg: TrainConfig, resume: bool) -> Run:
     # 'auto' becomes what this machine runs, so config.yaml and the checkpoint record the real precision
     cfg = dataclasses.replace(cfg, agent=dataclasses.replace(cfg.agent,
@@ -158,15 +193,29 @@ def _setup(cfg: TrainConfig, resume: bool) -> Run:
     torch.manual_seed(cfg.seed)
     np.random.seed(cfg.seed)
     # Data first: a missing or bad dataset must not leave an empty run directory behind.
-    train_data, val_data = load_task_datasets(cfg.env, cfg.dataset_path, cfg.dataset_dir)
+    a = cfg.agent
+    offline, val, dataset_id = None, None, None
+    if cfg.dataset_path or not cfg.bags:
+        train_data, val_data = load_task_datasets(cfg.env, cfg.dataset_path, cfg.dataset_dir)
+        offline = ChunkSampler.from_arrays(train_data, a.horizon, a.discount, extra_capacity=cfg.online_steps)
+        val = ChunkSampler.from_arrays(val_data, a.horizon, a.discount)
+        dataset_id = f"{Path(cfg.dataset_path).name if cfg.dataset_path else 'ogbench'}:{offline.size}"
+    if cfg.init_checkpoint:
+        agent = load_checkpoint(cfg.init_checkpoint)[0]
+        _check_same_networks(a, agent.cfg, cfg.init_checkpoint)
+        agent.cfg = a  # the checkpoint's agent config with this run's overrides (lr, precision, ...)
+    else:
+        agent = make_agent(train_data["observations"].shape[1], train_data["actions"].shape[1], a)
+    replay, provenance = offline, {}
+    if cfg.bags:
+        replay, val, bags_id, provenance = _bag_replay(cfg, agent, offline, val)
+        dataset_id = "+".join(x for x in (dataset_id, bags_id) if x)
     run_dir = Path(cfg.out)
     run_dir.mkdir(parents=True, exist_ok=True)
-    a = cfg.agent
-    replay = ChunkSampler.from_arrays(train_data, a.horizon, a.discount, extra_capacity=cfg.online_steps)
-    agent = make_agent(train_data["observations"].shape[1], train_data["actions"].shape[1], a)
-    dataset_id = f"{Path(cfg.dataset_path).name if cfg.dataset_path else 'ogbench'}:{replay.size}"
-    run = Run(cfg, agent, make_optimizer(agent), replay, ChunkSampler.from_arrays(val_data, a.horizon, a.discount),
-              replay.size, dataset_id, run_dir, torch.Generator().manual_seed(cfg.seed))
+    if provenance:
+        (run_dir / "bags.json").write_text(json.dumps(provenance, indent=2))
+    run = Run(cfg, agent, make_optimizer(agent), replay, val, offline.size if offline is not None else replay.size,
+              dataset_id, run_dir, torch.Generator().manual_seed(cfg.seed), provenance=provenance)
     if resume:
         _restore(run)
     (run_dir / "config.yaml").write_text(yaml.safe_dump(to_dict(cfg), sort_keys=False))
