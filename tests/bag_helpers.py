@@ -68,6 +68,8 @@ def record_inprocess(rec, runtime, runner, max_steps: int | None = None) -> Path
         for topic, msg in answer.trace.items():
             rec.write(topic, msg, now)
         for step in runner.execute(cv.chunk_from_msg(answer.chunk, runner.action_dim, 64)[1]):
+            rec.write("executed_action", cv.joint_state_msg(runner.action_labels, step.action, [],
+                                                            step.start_stamp_ns), time.time_ns())
             rec.write("reward", scalar_msg(step.reward), time.time_ns())
             rec.write("joint_states", cv.joint_state_msg(runner.joint_names, step.qpos, step.qvel, step.stamp_ns),
                       time.time_ns())

@@ -53,6 +53,7 @@ def step_actions(ep: RecordedEpisode, steps: np.ndarray) -> tuple[np.ndarray, st
     bounds = list(steps) + [L]
     for i, chunk in enumerate(ep.chunks):
         n = max(0, min(bounds[i + 1], L) - bounds[i])
+        n = min(n, len(chunk))  # past its last point the bridge holds the zero action
         actions[bounds[i]:bounds[i] + n] = chunk[:n]
     return actions, "action_chunk"
 
