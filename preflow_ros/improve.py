@@ -35,6 +35,9 @@ def add_arguments(p) -> None:
     p.add_argument("--seed", type=int, default=100_000, help="base seed of the served episodes")
     p.add_argument("--eval-episodes", type=int, default=50)
     p.add_argument("--eval-seed", type=int, default=EVAL_SEED)
+    p.add_argument("--bags-share", type=float, default=0.5,
+                   help="fraction of each batch from the recorded episodes when --dataset-path is given "
+                        "(RLPD's symmetric sampling; default 0.5)")
     p.add_argument("--control", action="store_true", help="no new data: fine-tune on --dataset-path alone")
     p.add_argument("--threads", type=int, default=1, help="torch threads for fine-tuning and evaluation")
     p.add_argument("--json", help="write the summary here")
@@ -67,6 +70,8 @@ def _finetune(start: str | None, bag_dirs: list[Path], args, out: Path) -> Path:
                             bags_incomplete=False, bags_skip_bad=False, bags_any_checkpoint=False)
     extra = ["--eval_episodes", "0", "--threads", str(args.threads), "--log_interval", "100",
              "--save_interval", "500", "--snapshot_interval", "0"]
+    if bag_dirs and args.dataset_path:
+        extra += ["--bags_share", str(args.bags_share)]
     cmd_train(ns, extra)
     return ckpt
 

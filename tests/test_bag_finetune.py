@@ -167,3 +167,22 @@ def test_improve_runs_rounds_over_ros_and_resumes(tmp_path):
     assert r.returncode == 0 and bag.stat().st_mtime_ns == mtime
     final = json.loads((tmp_path / "imp" / "round_01" / "train" / "checkpoint" / "config.json").read_text())
     assert len(final["provenance"]["bags"]["used"]) == 2  # both rounds' episodes
+
+
+def test_union_sampler_uniform_or_with_a_fixed_recorded_share(tiny_dataset):
+    import torch
+
+    from trainer.data.dataset import ChunkSampler, load_task_datasets
+    from trainer.data.episodes import DecisionBuffer, UnionSampler
+
+    offline = ChunkSampler.from_arrays(load_task_datasets(ENV, str(tiny_dataset))[0], 5, 0.99)
+    t, _ = decision_transitions(episode(30, list(range(0, 30, 5)), terminated=True, h=5), 5, 0.99)
+    t = {**t, "observations": np.full((len(t["rewards"]), 28), 7.0, np.float32),
+         "next_observations": np.full((len(t["rewards"]), 28), 7.0, np.float32),
+         "actions": np.zeros((len(t["rewards"]), 25), np.float32)}  # the offline data's shapes
+    recorded = DecisionBuffer(t)
+    share = UnionSampler(offline, recorded, recorded_share=0.5).sample(400, torch.Generator().manual_seed(0))
+    assert (share["observations"][:, 0] == 7.0).sum() == 200
+    uniform = UnionSampler(offline, recorded).sample(4000, torch.Generator().manual_seed(0))
+    expected = 4000 * recorded.size / (offline.size - 4 + recorded.size)
+    assert abs(int((uniform["observations"][:, 0] == 7.0).sum()) - expected) < 5 * expected ** 0.5 + 5

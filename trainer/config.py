@@ -98,6 +98,7 @@ class TrainConfig:
     bags_incomplete: bool = False     # also use crashed episodes (.incomplete.mcap, .mcap.partial)
     bags_skip_bad: bool = False       # skip unusable bags (counted in bags.json) instead of stopping
     bags_any_checkpoint: bool = False  # keep episodes recorded by a checkpoint of another family
+    bags_share: float | None = None   # fraction of each batch from the bags (RLPD); None = uniform over the union
     agent: AgentConfig = field(default_factory=AgentConfig)
 
 
@@ -128,7 +129,7 @@ def apply_overrides(cfg: TrainConfig, overrides: dict[str, Any]) -> TrainConfig:
             agent_updates[name] = _cast(value, like) if isinstance(value, str) else value
         elif section == "" and name in top and name != "agent":
             like = getattr(cfg, name)
-            if name == "online_delta" and isinstance(value, str):
+            if name in ("online_delta", "bags_share") and isinstance(value, str):
                 like = 0.0
             top_updates[name] = _cast(value, like) if isinstance(value, str) and like is not None else value
         else:

@@ -180,7 +180,7 @@ def _bag_replay(cfg: TrainConfig, agent: ActorCritic, offline, val):
     provenance = {"bags": {"paths": cfg.bags.split(","), "content_sha256": report.content_hash,
                            "transitions": report.transitions, "used": report.used, "skipped": report.skipped},
                   "init_checkpoint": cfg.init_checkpoint}
-    return (UnionSampler(offline, recorded), val or recorded, f"bags-{report.content_hash[:12]}:{report.transitions}",
+    return (UnionSampler(offline, recorded, cfg.bags_share), val or recorded, f"bags-{report.content_hash[:12]}:{report.transitions}",
             provenance)
 
 

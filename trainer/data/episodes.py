@@ -113,16 +113,25 @@ class DecisionBuffer:
 
 
 class UnionSampler:
-    """Uniform over the union of an offline `ChunkSampler`'s chunk starts and recorded decisions: the
-    online phase's rule (new transitions appended to the offline data, sampled uniformly from all)."""
+    """Offline chunk starts and recorded decisions in one batch. By default uniform over the union: the
+    online phase's rule (new transitions appended to the offline data, sampled uniformly from all). With
+    `recorded_share` a fixed fraction of every batch comes from the recorded decisions instead, RLPD's
+    symmetric sampling (Ball et al., 2023, "Efficient Online RL with Offline Data"): a few recorded
+    episodes beside a million offline transitions would otherwise be ~0.1% of each batch."""
 
-    def __init__(self, offline, recorded: DecisionBuffer):
-        self.offline, self.recorded = offline, recorded
+    def __init__(self, offline, recorded: DecisionBuffer, recorded_share: float | None = None):
+        self.offline, self.recorded, self.recorded_share = offline, recorded, recorded_share
         self.offline_starts = 0 if offline is None else max(0, offline.size - offline.horizon + 1)
         self.size = self.offline_starts + recorded.size
 
     def sample(self, batch_size: int, generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
-        index = torch.randint(0, self.size, (batch_size,), generator=generator)
+        if self.recorded_share is not None and self.offline_starts:
+            n_rec = round(batch_size * self.recorded_share)
+            index = torch.cat([torch.randint(0, self.offline_starts, (batch_size - n_rec,), generator=generator),
+                               self.offline_starts + torch.randint(0, self.recorded.size, (n_rec,),
+                                                                   generator=generator)])
+        else:
+            index = torch.randint(0, self.size, (batch_size,), generator=generator)
         from_offline = index < self.offline_starts
         parts = []
         if from_offline.any():

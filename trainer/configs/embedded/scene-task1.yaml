@@ -1,0 +1,38 @@
+# The second shipped policy (in training): scene task1 ("open": drawer and window), a paper domain.
+# Chosen for the budget: the easiest scene task (every method in the paper's table reaches >= 93% at
+# 1M steps), so a CPU-sized run can approach it. Same recipe as cube-single-task1-1000ep.yaml with 4
+# critics (throughput) and the scene domain's tau/K (trainer/configs/scene.yaml). Rerun with:
+#   preflow data generate --domain scene --episodes 500 --seed 0 --out data/scene-500
+#   preflow train --config trainer/configs/embedded/scene-task1.yaml \
+#       --dataset-path data/scene-500/scene-play-v0.npz --out runs/scene-task1
+env: scene-play-singletask-task1-v0
+steps: 400000
+batch_size: 256
+eval_interval: 10000
+eval_episodes: 20    # validation seeds 10000+
+log_interval: 500
+save_interval: 2500
+snapshot_interval: 10000
+threads: 1
+seed: 0
+agent:
+  hidden: [256, 256, 256]
+  activation: gelu
+  precision: bf16
+  num_critics: 4
+  flow_steps: 10
+  horizon: 5
+  discount: 0.99
+  rho: 0.5
+  kappa: 0.5
+  refinement: flow
+  delta: 0.1
+  auto_tau: true
+  tau: 3.0
+  dispersion_target: 1.5
+  num_proposals: 4
+  selection: argmax
+  lr: 0.0003
+  target_ema: 0.005
+  grad_clip: 1.0
+  clip_per_module: true
