@@ -73,10 +73,10 @@ def make_run_meta(checkpoint: str | Path | None, params: dict | None = None) -> 
     """The `run_meta` a bag needs to reproduce decisions: checkpoint path, sha256 of its
     model.safetensors, its config.json, and the node parameters (K, delta, selection, seed, ...).
     `checkpoint=None` means the embedded policy."""
-    from trainer.checkpoint import read_config
+    from trainer.checkpoint import read_config, resolve_checkpoint
     from trainer.policy import EMBEDDED_POLICY
 
-    path = Path(checkpoint) if checkpoint else EMBEDDED_POLICY
+    path = resolve_checkpoint(checkpoint) if checkpoint else EMBEDDED_POLICY
     return {"checkpoint": {"path": str(path.resolve()), "embedded": checkpoint is None,
                            "sha256": sha256_file(path / "model.safetensors"), "config": read_config(path)},
             "params": dict(params or {})}

@@ -118,7 +118,9 @@ def run(args) -> dict:
     (out / "logs").mkdir(parents=True, exist_ok=True)
     env_name = args.env or _policy_env(args.checkpoint)
     rrd = None if args.no_rerun else out / "preflow.rrd"
-    policy_params = {"checkpoint": str(Path(args.checkpoint).resolve()) if args.checkpoint else "",
+    from trainer.checkpoint import resolve_checkpoint
+
+    policy_params = {"checkpoint": str(resolve_checkpoint(args.checkpoint).resolve()) if args.checkpoint else "",
                      "record_dir": str(out / "bags"), "rerun_mode": "off" if rrd is None else "file",
                      "rerun_path": str(rrd or ""), "seed": args.seed, "stats_period": 5.0}
     bridge_params = {"env": env_name, "mode": "lockstep", "seed": args.seed, "episodes": args.episodes}

@@ -108,3 +108,15 @@ def test_bad_override_key_is_named():
     from trainer.config import build_config
     with pytest.raises(ValueError, match="unknown config key 'agent.deltaa'"):
         build_config(overrides={"agent.deltaa": "0.1"})
+
+
+def test_shipped_policies_load_by_name_and_unknown_names_list_them(tmp_path):
+    from trainer.checkpoint import SHIPPED_POLICIES, CheckpointError, load_checkpoint
+
+    r = _cli("eval", "--list-policies")
+    assert r.returncode == 0 and r.stdout.split() == list(SHIPPED_POLICIES)
+    assert load_checkpoint("cube-single-task1")[1]["env"] == "cube-single-play-singletask-task1-v0"
+    r = _cli("eval", "--checkpoint", "cube-single-task9", "--episodes", "1")
+    assert r.returncode == 2 and "shipped policies: cube-single-task1" in r.stderr
+    with pytest.raises(CheckpointError, match="not a checkpoint"):
+        load_checkpoint(tmp_path)  # a path is still a path

@@ -91,8 +91,28 @@ def save_checkpoint(path: str | Path, agent: ActorCritic, env: str, step: int, d
     return Path(path)
 
 
+# Policies shipped inside the package, loadable by name wherever a checkpoint path is accepted
+# (`preflow eval --checkpoint NAME`, `policy_node -p checkpoint:=NAME`, `preflow demo --checkpoint NAME`).
+# The first is the embedded default.
+PACKAGE_DIR = Path(__file__).parent
+SHIPPED_POLICIES: dict[str, Path] = {"cube-single-task1": PACKAGE_DIR / "default_policy"}
+
+
+def resolve_checkpoint(name_or_path: str | Path) -> Path:
+    """A shipped policy's name -> its directory (names win over paths); any other value is a path.
+    A bare word that is neither a shipped name nor an existing path lists the valid names."""
+    text = str(name_or_path)
+    if text in SHIPPED_POLICIES:
+        return SHIPPED_POLICIES[text]
+    path = Path(text).expanduser()
+    if not path.exists() and "/" not in text and not text.startswith("."):
+        raise CheckpointError(f"no shipped policy named {text!r} and no such checkpoint directory; shipped "
+                              f"policies: {', '.join(SHIPPED_POLICIES)}")
+    return path
+
+
 def read_config(path: str | Path) -> dict[str, Any]:
-    path = Path(path)
+    path = resolve_checkpoint(path)
     cfg_path = path / "config.json"
     if not cfg_path.exists():
         raise CheckpointError(f"not a checkpoint: {path} has no config.json")
@@ -119,7 +139,7 @@ def _load_tensors(file: Path) -> dict[str, torch.Tensor]:
 
 def load_checkpoint(path: str | Path, device: str = "cpu") -> tuple[ActorCritic, dict[str, Any]]:
     """Rebuild the agent from config.json and load weights, validating every tensor's shape."""
-    path = Path(path)
+    path = resolve_checkpoint(path)
     cfg = read_config(path)
     try:
         agent_cfg = agent_config_from_dict(cfg["agent"])

@@ -90,9 +90,13 @@ def cmd_train(args, extra: list[str]) -> dict:
 
 
 def cmd_eval(args) -> dict:
+    from trainer.checkpoint import SHIPPED_POLICIES
     from trainer.evaluation import evaluate
     from trainer.policy import Policy
 
+    if args.list_policies:
+        print("\n".join(SHIPPED_POLICIES))
+        return {"policies": list(SHIPPED_POLICIES)}
     policy = Policy.load(args.checkpoint, num_proposals=args.num_proposals, delta=args.delta,
                          selection=args.selection, precision=args.precision)
     result = evaluate(policy, args.env or policy.env, args.episodes, args.seed, progress=not args.no_progress)
@@ -155,7 +159,10 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--json", help="write the run summary here")
 
     e = sub.add_parser("eval", help="evaluate a checkpoint (default: the embedded policy)")
-    e.add_argument("--checkpoint", default=None, help="checkpoint directory (default: embedded policy)")
+    e.add_argument("--checkpoint", default=None,
+                   help="a shipped policy's name (see --list-policies) or a checkpoint directory "
+                        "(default: the embedded policy)")
+    e.add_argument("--list-policies", action="store_true", help="print the shipped policies' names, one a line")
     e.add_argument("--env", default=None, help="env (default: the checkpoint's own task)")
     e.add_argument("--episodes", type=int, default=50)
     e.add_argument("--seed", type=int, default=0)

@@ -12,10 +12,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from trainer.checkpoint import load_checkpoint
+from trainer.checkpoint import SHIPPED_POLICIES, load_checkpoint
 from trainer.precision import compute_precision, resolve_precision
 
-EMBEDDED_POLICY = Path(__file__).parent / "default_policy"
+EMBEDDED_POLICY = next(iter(SHIPPED_POLICIES.values()))  # cube-single task1
 
 
 @dataclass
