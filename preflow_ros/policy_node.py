@@ -1,4 +1,4 @@
-"""`policy_node`: serves a PReFlow checkpoint on `observation` -> `action_chunk` (DESIGN.md).
+"""`policy_node`: serves a PReFlow checkpoint on `observation` -> `action_chunk` (docs/design.md).
 
     policy_node                                     # embedded default policy, root namespace
     policy_node --ros-args -p checkpoint:=runs/preflow/checkpoint -p num_proposals:=8 -p record_dir:=bags/run1

@@ -1,4 +1,4 @@
-"""The ROS interface in one place: topic names and QoS of DESIGN.md's interface table.
+"""The ROS interface in one place: topic names and QoS of the interface table in docs/design.md.
 
 Names are relative, so a namespace or remapping moves the whole interface. QoS objects are
 built by `qos_profiles()` and handed to the nodes by their `main` (nodes never hard-code QoS).

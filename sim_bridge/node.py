@@ -1,4 +1,4 @@
-"""`sim_bridge`: an OGBench single-task env speaking the PReFlow ROS interface (DESIGN.md).
+"""`sim_bridge`: an OGBench single-task env speaking the PReFlow ROS interface (docs/design.md).
 
     sim_bridge --ros-args --params-file config/sim_bridge.yaml -p mode:=realtime
 

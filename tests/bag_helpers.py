@@ -1,10 +1,11 @@
-"""Helpers for the bag/replay/Rerun tests, and the generator of the committed sample bag.
+"""Helpers for the bag/replay/Rerun tests.
 
 `record_inprocess` runs the real policy on the real OGBench env in this process and writes the
-same messages the policy node and sim bridge put on ROS (DESIGN.md's topic table) through
-`EpisodeRecorder`. Regenerate the sample with:
+same messages the policy node and sim bridge put on ROS (the topic table of docs/design.md) through
+`EpisodeRecorder`. The committed sample in bags/sample comes from `preflow demo` (bags/README.md
+says how; its recorded episodes are what test_replay checks). This helper writes other bags:
 
-    python tests/bag_helpers.py sample bags/sample --episodes 2
+    python tests/bag_helpers.py sample /tmp/test-bags --episodes 2
 """
 from __future__ import annotations
 

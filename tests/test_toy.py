@@ -61,7 +61,7 @@ def test_ode_log_density_of_the_closed_form_behavior_flow():
 def test_qam_lean_adjoint_is_one_vjp_through_the_reference_drift_maps():
     """For the linear reference, the step-by-step lean adjoint lambda_i equals a single autograd VJP of
     lambda(1) = -tau grad Q(x_1) through the composed maps x -> x + h (2 f_beta(x, t + h) - x / (t + h)),
-    QAM's discretisation of eq. lean-adjoint (notes §7)."""
+    QAM's discretisation of eq. lean-adjoint (docs/qam-reference.md §7)."""
     torch.manual_seed(0)
     steps, h = 8, 1.0 / 8
     seen = {}

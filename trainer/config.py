@@ -22,7 +22,7 @@ SELECTIONS = ("argmax", "softmax", "uniform")
 
 @dataclass
 class AgentConfig:
-    """PReFlow hyperparameters (paper App. hparams, Table tab:app-domain; QAM notes §8)."""
+    """PReFlow hyperparameters (paper App. hparams, Table tab:app-domain; docs/qam-reference.md §8)."""
 
     method: str = "preflow"        # preflow | qam (edit_scale > 0: QAM-E) | editor (FEdit/EXPO); see agents/
     hidden: tuple[int, ...] = (512, 512, 512, 512)  # every MLP's hidden layers (critic, both flows)
@@ -41,7 +41,7 @@ class AgentConfig:
     dispersion_target: float = 2.0  # c
     num_proposals: int = 1         # K behavior proposals at action time
     selection: str = "argmax"      # argmax | softmax (w ~ exp(tau Q)) | uniform
-    qam_inv_temp: float = 1.0      # QAM's inverse temperature (notes §8: 1 on cube-double and scene)
+    qam_inv_temp: float = 1.0      # QAM's inverse temperature (docs/qam-reference.md §8: 1 on cube-double and scene)
     edit_scale: float = 0.0        # Gaussian editor scale (QAM-E, FEdit); 0 = no editor
     lr: float = 3e-4
     target_ema: float = 0.005      # Polyak rate of the target critic

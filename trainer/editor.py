@@ -1,4 +1,4 @@
-"""The Gaussian action editor of QAM-E and FEdit/EXPO (QAM notes §7).
+"""The Gaussian action editor of QAM-E and FEdit/EXPO (docs/qam-reference.md §7).
 
 edit ~ TanhNormal(MLP(concat(s, a_base))), a = clip(a_base + edit_scale * edit), trained SAC-style:
 maximise the online critic's mean with an entropy bonus whose weight alpha is tuned toward

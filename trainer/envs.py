@@ -26,7 +26,7 @@ DOMAINS: dict[str, tuple[str, int]] = {
 DATASET_TYPES = ("play", "noisy", "navigate", "stitch")
 # Domains whose play data our generator can make with OGBench's scripted oracles.
 GENERATABLE = ("cube-single", "cube-double", "cube-triple", "cube-quadruple", "scene", "puzzle-3x3", "puzzle-4x4")
-# QAM's `--sparse` domains (notes §4): reward becomes -1 unless fully solved.
+# QAM's `--sparse` domains (docs/qam-reference.md §4): reward becomes -1 unless fully solved.
 SPARSE_DOMAINS = ("scene", "puzzle-3x3", "puzzle-4x4")
 
 _NAME = re.compile(r"^(?P<domain>.+?)-(?P<dtype>[a-z]+)-singletask-task(?P<task>[1-5])-v0$")

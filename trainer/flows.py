@@ -1,6 +1,6 @@
 """Flow math shared by every method: Euler rollouts, flow matching, the Gaussian reference.
 
-Equation labels refer to `paper/preflow-paper.tex`.
+Equation labels refer to the PReFlow paper (Proposal-Conditioned Refinement Flows).
 """
 from __future__ import annotations
 

@@ -2,7 +2,7 @@ r"""Offline training, then optional online fine-tuning, with periodic evaluation
 
     preflow train --env cube-single-play-singletask-task1-v0 --dataset-path data/cube-single-play-v0.npz \
         --steps 20000 --out runs/cs1                      # offline
-    preflow train ... --steps 20000 --online-steps 10000   # offline, then online (QAM protocol, notes §6)
+    preflow train ... --steps 20000 --online-steps 10000   # offline, then online (QAM protocol, docs/qam-reference.md §6)
 
 The run directory holds `config.yaml` (resolved), `metrics.csv` (losses), `eval.csv` (success with
 95% CI), `tensorboard/`, `checkpoint/` (the latest, atomic, with optimizer, RNG state and the

@@ -12,7 +12,7 @@ class NonFiniteBatchError(ValueError):
 
 
 def make_optimizer(agent: ActorCritic, fused: bool = True) -> torch.optim.Optimizer:
-    """One Adam over every module, as QAM (notes §1). The fused kernel does the same arithmetic in one
+    """One Adam over every module, as QAM (docs/qam-reference.md §1). The fused kernel does the same arithmetic in one
     pass over all parameters instead of a loop over tensors (`preflow bench --profile` shows its cost)."""
     params = [p for group in agent.module_groups().values() for p in group]
     return torch.optim.Adam(params, lr=agent.cfg.lr, fused=fused)

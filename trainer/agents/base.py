@@ -1,4 +1,4 @@
-"""What every method shares (QAM notes §1–§3): the critic ensemble and its target, the behavior flow,
+"""What every method shares (docs/qam-reference.md §1–§3): the critic ensemble and its target, the behavior flow,
 the TD loss with a pessimistic target, the flow-matching BC loss, and frozen critic views for actors.
 
 A method subclasses `ActorCritic` and provides `act` (its action generation) and `actor_loss`.

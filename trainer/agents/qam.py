@@ -4,7 +4,7 @@ on the behavior flow). Same critic, behavior flow and data pipeline as PReFlow (
 QAM fine-tunes a separate fast flow f_theta against the EMA behavior flow as reference: memoryless
 SDE rollout (eq. memoryless-sde), the lean adjoint solved backward with vector-Jacobian products
 through the reference drift (eq. lean-adjoint), and the AM regression (eq. adjoint matching).
-Discretisation exactly as QAM's code (notes §7).
+Discretisation exactly as QAM's code (docs/qam-reference.md §7).
 """
 from __future__ import annotations
 

@@ -1,6 +1,6 @@
 """Datasets: load OGBench .npz files (generated here or released), relabel for one task, sample chunks.
 
-Chunk sampling follows QAM's `Dataset.sample_sequence` exactly (notes §3): start indices uniform over
+Chunk sampling follows QAM's `Dataset.sample_sequence` exactly (docs/qam-reference.md §3): start indices uniform over
 [0, size - h], `valid[i] = 1 - cummax(terminals)[i-1]`, the discounted h-step reward, the min mask
 over valid steps, and the last valid next observation. All vectorised: no loop over samples.
 """
@@ -88,7 +88,7 @@ class ChunkSampler:
     """Samples (B, h)-step chunks from flat transition arrays held as torch tensors.
 
     `capacity` rows are allocated and the first `size` are filled, so the online replay buffer
-    (offline data + appended transitions, QAM notes §6) is the same object as the offline dataset.
+    (offline data + appended transitions, docs/qam-reference.md §6) is the same object as the offline dataset.
     """
 
     data: dict[str, torch.Tensor]

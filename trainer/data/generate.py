@@ -2,7 +2,7 @@
 
     preflow data generate --domain cube-single --episodes 200 --out data/
 
-Follows the semantics of OGBench's official `generate_manipspace.py` (see notes/ogbench-data.md):
+Follows the semantics of OGBench's official `generate_manipspace.py` (see docs/ogbench-data.md):
 PlanOracles with noise 0.1 and smoothing 0.5, no random actions, subtask chaining via
 `set_new_target(p_stack)`, the scene health check, 1001-step episodes, and a `-val` file with
 episodes//10 more episodes. Unlike the official script, runs are seeded and reproducible.
