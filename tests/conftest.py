@@ -8,6 +8,24 @@ import pytest
 os.environ.setdefault("MUJOCO_GL", "disable")  # no display here; nothing in the tests renders pixels
 
 TINY_ENV = "cube-single-play-singletask-task1-v0"
+
+# Test tiers (pytest.ini): modules whose tests start ROS graphs or heavy subprocesses; the rest are unit.
+ROS_MODULES = {"test_ros_fuzz", "test_ros_install", "test_ros_lockstep", "test_ros_robustness", "test_replay"}
+SLOW_MODULES = {"test_methods", "test_sweep_report", "test_training", "test_bench", "test_toy", "test_errors",
+                "test_bag_finetune", "test_data"}
+
+
+def pytest_collection_modifyitems(items):
+    import pytest
+
+    for item in items:
+        module = item.module.__name__.rpartition(".")[2]
+        if module in ROS_MODULES and not item.get_closest_marker("ros"):
+            item.add_marker(pytest.mark.ros)
+        if module in SLOW_MODULES and not item.get_closest_marker("unit") and not item.get_closest_marker("ros"):
+            item.add_marker(pytest.mark.slow)
+        if not item.get_closest_marker("ros") and not item.get_closest_marker("slow"):
+            item.add_marker(pytest.mark.unit)
 TINY_AGENT = {"agent.hidden": "32,32", "agent.num_critics": "2", "agent.flow_steps": "3"}
 
 

@@ -26,6 +26,7 @@ def episode(steps: int, decisions: list[int], terminated: bool, ended: bool = Tr
                            dt_ns=DT, executed=executed, ended=ended, terminated=terminated, length=steps)
 
 
+@pytest.mark.unit
 def test_lockstep_transitions_follow_the_online_buffer_semantics():
     ep = episode(8, [0, 3, 6], terminated=True)  # 3 + 3 + 2 steps, terminated at the last
     t, stats = decision_transitions(ep, horizon=3, discount=GAMMA)
@@ -36,12 +37,14 @@ def test_lockstep_transitions_follow_the_online_buffer_semantics():
     assert np.allclose(t["actions"][2].reshape(3, 2)[:2], ep.chunks[2][:2]) and not t["actions"][2][4:].any()
 
 
+@pytest.mark.unit
 def test_a_truncated_episode_drops_its_last_decision_and_keeps_bootstrapping():
     t, stats = decision_transitions(episode(9, [0, 3, 6], terminated=False), horizon=3, discount=GAMMA)
     assert stats.transitions == 2 and stats.no_next_observation == 1
     assert t["masks"].tolist() == [1, 1] and t["valid"].tolist() == [1, 1]
 
 
+@pytest.mark.unit
 def test_realtime_transitions_use_what_was_executed_not_what_was_proposed():
     executed = np.zeros((6, 2))
     executed[1] = [0.5, -0.5]           # a held zero at step 0, a skipped point after it
@@ -51,6 +54,7 @@ def test_realtime_transitions_use_what_was_executed_not_what_was_proposed():
     assert np.allclose(t["actions"][0].reshape(3, 2), executed[:3])
 
 
+@pytest.mark.unit
 def test_a_decision_answered_early_has_no_next_observation_and_is_dropped():
     t, stats = decision_transitions(episode(9, [0, 2, 5], terminated=False), horizon=3, discount=GAMMA)
     assert stats.no_next_observation >= 1 and stats.transitions <= 1
@@ -152,6 +156,7 @@ def test_finetune_refuses_to_change_the_networks(recorded, tmp_path):
     assert r.returncode == 2 and "changes the networks" in r.stderr and "Traceback" not in r.stderr
 
 
+@pytest.mark.ros
 def test_improve_runs_rounds_over_ros_and_resumes(tmp_path):
     ckpt = tiny_checkpoint(tmp_path / "ckpt")
     cmd = [sys.executable, "-m", "preflow_ros.cli", "improve", "--checkpoint", str(ckpt), "--rounds", "2",

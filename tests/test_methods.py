@@ -65,7 +65,9 @@ def test_online_finetuning_with_resume(tiny_dataset, tmp_path):
     state = load_train_state(tmp_path / "checkpoint")
     assert state["tensors"]["replay.observations"].shape == (120, 28)
     masks, terminals = state["tensors"]["replay.masks"], state["tensors"]["replay.terminals"]
-    assert set(masks.unique().tolist()) <= {0.0, 1.0} and terminals.sum() >= 0
+    # 120 online steps are shorter than one 200-step episode of the tiny (never-succeeding) policy: no
+    # episode ended, so nothing is terminal and every transition bootstraps.
+    assert terminals.sum() == 0 and bool((masks == 1.0).all())
     evals = (tmp_path / "eval.csv").read_text()
     assert "online" in evals and "offline" in evals
     assert json.loads((tmp_path / "summary.json").read_text())["method"] == "preflow"

@@ -219,7 +219,11 @@ def test_node_logger_file_mode(bags, tmp_path):
     text = printed.stdout + printed.stderr
     for entity in ("world/plan/proposals", "world/plan/refined", "policy/q_values", "metrics/latency", "world/scene"):
         assert entity in text, entity
-    RerunLogger("off").log_step(stamp_ns=0, obs=None, decision=None)  # off: every call is a no-op
+    off = RerunLogger("off", str(tmp_path / "off.rrd"))
+    assert not off.enabled
+    off.log_step(stamp_ns=0, obs=None, decision=None)  # off: every call is a no-op ...
+    off.close()
+    assert not (tmp_path / "off.rrd").exists()          # ... and nothing is written
 
 
 def _default_sigint() -> None:

@@ -50,7 +50,7 @@ def test_sweep_on_local_ray_then_report(netns, tiny_dataset, tmp_path):
     assert r.returncode == 0, r.stderr[-2000:]
     retry = {t["name"]: t for t in json.loads((tmp_path / "retry.json").read_text())["trials"]}
     assert retry["seed=0"].get("skipped") and retry["seed=1"]["status"] == "done"
-    assert "--resume" in (out / "seed=1" / "train.log").read_text() or (out / "seed=1" / "summary.json").exists()
+    assert retry["seed=1"]["resumed"] and (out / "seed=1" / "summary.json").exists()  # continued, not restarted
 
     r = _cli("report", str(out), "--out", str(tmp_path / "report"), "--json", str(tmp_path / "report.json"))
     assert r.returncode == 0, r.stderr[-2000:]

@@ -75,6 +75,7 @@ def run_trial(name: str, cmd: list[str], run_dir: str) -> dict:
     with open(run_dir / "train.log", "ab") as log:
         rc = subprocess.run(cmd, stdout=log, stderr=subprocess.STDOUT).returncode
     return {"name": name, "returncode": rc, "wall_time_s": time.time() - t0, "log": str(run_dir / "train.log"),
+            "resumed": "--resume" in cmd,
             "status": "done" if rc == 0 and (run_dir / "summary.json").exists() else "failed"}
 
 
