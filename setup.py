@@ -48,6 +48,7 @@ setup(
             "preflow = preflow_ros.cli:main",
             "policy_node = preflow_ros.policy_node:main",
             "sim_bridge = sim_bridge.node:main",
+            "recorder_node = preflow_ros.recorder_node:main",
         ],
     },
 )

@@ -95,27 +95,13 @@ class RecorderNode(Node):
 
 
 def main(args=None) -> int:
-    import rclpy
-    from rclpy.executors import ExternalShutdownException
-
     from preflow_ros.ros_params import ParameterError
+    from preflow_ros.spin import run_node
     from trainer.checkpoint import CheckpointError
 
-    rclpy.init(args=args)
-    node = None
-    try:
-        node = RecorderNode(recorder_qos())
-        rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except (ParameterError, CheckpointError, FileNotFoundError) as e:
-        print(f"recorder_node: error: {e}", file=sys.stderr)
-        return 2
-    finally:
-        if node is not None:
-            node.close()
-        rclpy.try_shutdown()
-    return 0
+    # run_node: a signal only sets a flag, so an episode being finalised is never interrupted mid-write
+    return run_node(lambda: RecorderNode(recorder_qos()), "recorder_node",
+                    (ParameterError, CheckpointError, FileNotFoundError), args)
 
 
 if __name__ == "__main__":

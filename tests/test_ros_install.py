@@ -72,7 +72,7 @@ def test_the_manifest_parses_as_a_ros_package():
 
 def test_ros2_run_finds_the_executables_after_a_colcon_build(colcon_prefix):
     exes = ros2_run_executables("preflow_ros", colcon_prefix)
-    assert {"policy_node", "sim_bridge"} <= set(exes)
+    assert {"policy_node", "sim_bridge", "recorder_node"} <= set(exes)
     share = colcon_prefix / "share"
     assert (share / "ament_index" / "resource_index" / "packages" / "preflow_ros").is_file()
     assert (share / "preflow_ros" / "package.xml").is_file()
