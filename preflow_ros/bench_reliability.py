@@ -6,9 +6,10 @@
    torch_threads 0 (torch's default: all cores), 1 and 2, observations published open-loop at
    `--rate` Hz, once on the machine as it is and once beside one busy process of the benchmark's own.
    Reported: the share of observations answered, and the round trip (publish -> chunk) p50/p99.
-2. Chunk flood: lockstep episodes through sim_bridge + policy_node while a flooder publishes
-   stale chunks as fast as it can; env steps per second and the bridge's re-sends, against the same
-   episodes without a flood.
+2. Chunk flood: lockstep episodes through sim_bridge + policy_node while a flooder publishes stale
+   chunks at `--flood-rate` per second; env steps per second and the bridge's re-sends, without a
+   flood, with it under the old re-send rule (always `resend_timeout`, 1 s) and under the current one
+   (`flood_resend_timeout`, 0.1 s, once chunks were rejected).
 """
 from __future__ import annotations
 
@@ -63,7 +64,7 @@ def measure_threads(threads: int, contention: bool, seconds: float, rate: float,
             "round_trip": _percentiles(rtt) if rtt else {}}
 
 
-def measure_flood(flood: bool, episodes: int, workdir: Path) -> dict:
+def measure_flood(flood_rate: float, episodes: int, workdir: Path, flood_resend_timeout: float = 0.1) -> dict:
     from std_msgs.msg import String
     from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
@@ -80,19 +81,21 @@ def measure_flood(flood: bool, episodes: int, workdir: Path) -> dict:
                                    lambda m: diag.update(cv.diagnostics_values(m)), 10)
         flood_pub = g.node.create_publisher(JointTrajectory, tp.ACTION_CHUNK, tp.qos_profiles()[tp.ACTION_CHUNK])
         g.start("policy_node", {"torch_threads": 1}, 1)
-        g.start("sim_bridge", {"episodes": episodes, "diagnostics_period": 0.5}, 1)
+        g.start("sim_bridge", {"episodes": episodes, "diagnostics_period": 0.5,
+                               "flood_resend_timeout": flood_resend_timeout}, 1)
         stale = JointTrajectory(points=[JointTrajectoryPoint(positions=[0.0] * 5) for _ in range(5)])
         stale.header.stamp = cv.ns_to_stamp(1)
-        sent = 0
+        sent, t_flood = 0, None
         deadline = time.monotonic() + 900
         while not any(e["event"] == "finished" for _, e in events):
             if time.monotonic() > deadline:
                 raise RuntimeError("episodes did not finish")
-            if flood and any(e["event"] == "start" for _, e in events):
-                for _ in range(20):
+            if flood_rate and any(e["event"] == "start" for _, e in events):
+                t_flood = t_flood or time.monotonic()
+                while sent < (time.monotonic() - t_flood) * flood_rate:  # a steady rate, not a burst
                     flood_pub.publish(stale)
-                sent += 20
-            g.executor.spin_once(timeout_sec=0.0 if flood else 0.05)
+                    sent += 1
+            g.executor.spin_once(timeout_sec=0.001 if flood_rate else 0.05)
         g.spin_until(lambda: False, 1.0)
     finally:
         g.close()
@@ -100,7 +103,7 @@ def measure_flood(flood: bool, episodes: int, workdir: Path) -> dict:
     ends = [(t, e) for t, e in events if e["event"] == "end"]
     steps = sum(e["length"] for _, e in ends)
     bridge = diag.get("sim_bridge", {})
-    return {"flood": flood, "episodes": len(ends), "steps_per_s": round(steps / (ends[-1][0] - starts[0]), 1),
+    return {"flood_rate": flood_rate, "flood_resend_timeout": flood_resend_timeout, "episodes": len(ends), "steps_per_s": round(steps / (ends[-1][0] - starts[0]), 1),
             "flood_chunks_sent": sent, "resends": int(bridge.get("resends", 0)),
             "rejected_stale": int(bridge.get("rejected_stale", 0))}
 
@@ -111,17 +114,19 @@ def main(argv=None) -> dict:
     p.add_argument("--rate", type=float, default=20.0, help="observations per second")
     p.add_argument("--threads", default="0,1,2")
     p.add_argument("--episodes", type=int, default=3, help="episodes per flood measurement")
+    p.add_argument("--flood-rate", type=float, default=1000.0, help="stale chunks per second in the flood")
+    p.add_argument("--skip-threads", action="store_true", help="only the flood measurement")
     p.add_argument("--json", default=None)
     args = p.parse_args(argv)
     os.environ.setdefault("MUJOCO_GL", "disable")
     work = Path(tempfile.mkdtemp(prefix="preflow_reliability_"))
     out = {"machine": {"cpus": os.cpu_count(), "load_avg_start": os.getloadavg()}, "threads": [], "flood": []}
-    for contention in (False, True):
+    for contention in () if args.skip_threads else (False, True):
         for threads in map(int, args.threads.split(",")):
             out["threads"].append(measure_threads(threads, contention, args.seconds, args.rate, work))
             print(json.dumps(out["threads"][-1]), flush=True)
-    for flood in (False, True):
-        out["flood"].append(measure_flood(flood, args.episodes, work))
+    for rate, resend in ((0.0, 0.1), (args.flood_rate, 1.0), (args.flood_rate, 0.1)):
+        out["flood"].append(measure_flood(rate, args.episodes, work, resend))
         print(json.dumps(out["flood"][-1]), flush=True)
     out["machine"]["load_avg_end"] = os.getloadavg()
     if args.json:

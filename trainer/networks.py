@@ -51,6 +51,8 @@ def _fused_linear_gelu(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor
 
 def linear_gelu(x: torch.Tensor, layer: nn.Linear, approximate: str = "tanh") -> torch.Tensor:
     """gelu(x W^T + b) at the compute precision (fp32, or bf16 inside an autocast region)."""
+    if torch.is_grad_enabled():  # the fused kernel has no backward; autocast casts for the plain path
+        return gelu(layer(x), approximate)
     dtype = low_precision_dtype(x) or x.dtype
     fused = _fused_linear_gelu(x.to(dtype), layer.weight.to(dtype), layer.bias.to(dtype), approximate)
     return fused if fused is not None else gelu(layer(x), approximate)
