@@ -16,6 +16,8 @@
     wait_for_policy: true
     # seconds without an answer before the observation is published again
     resend_timeout: 1.0
+    # the same, once chunks were rejected since the observation went out (a flood may have pushed the answer out of the queue)
+    flood_resend_timeout: 0.1
     # realtime: publish the next observation when this many points are left to run
     request_lead: 0
     # longest chunk accepted; longer ones are rejected

@@ -85,6 +85,7 @@ class PolicyRuntime:
         self.last: Answer | None = None
         # observation stamps answered since the last event (bounded: a robot without events never clears it)
         self.answered_since_event: deque[int] = deque(maxlen=4096)
+        self.last_start_ns: int | None = None  # stamp of the last start event
         self.labels_warned = False
         policy.decide(np.zeros(policy.obs_dim, dtype=np.float32))  # warm-up: the first torch call is slow
         policy.reset(seed)  # without episode events (a real robot) the node's seed parameter rules
@@ -98,13 +99,17 @@ class PolicyRuntime:
             self.episode, self.last = event, None
             self.dt_ns = event.get("dt_ns", self.dt_ns)
             self.counts["episodes"] += 1
-            if event.get("stamp_ns") in self.answered_since_event:
-                # Its first observation was answered before this event arrived: with the wrong seed.
+            start = event.get("stamp_ns")
+            # A start not after the previous one is a new sim clock (a restarted bridge): what was answered
+            # before it belongs to the old clock. Otherwise an observation of this episode (stamp >= its
+            # start) answered since the previous event was answered with the wrong seed.
+            new_clock = start is not None and self.last_start_ns is not None and start <= self.last_start_ns
+            if start is not None and not new_clock and any(t >= start for t in self.answered_since_event):
                 self.counts["late_episode_start"] += 1
                 self.warn(f"episode {event.get('episode')} start arrived after its first observation was "
                           "answered; that episode's decisions are not reproducible")
-        # Stamps restart with a restarted bridge, so lateness is judged only against what was answered
-        # since the previous event, never against all history.
+            self.last_start_ns = start if start is not None else self.last_start_ns
+        # Lateness is judged only against what was answered since the previous event, never all history.
         self.answered_since_event.clear()
         return event
 

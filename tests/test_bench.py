@@ -11,13 +11,16 @@ def test_bench_tiny_smoke(tmp_path):
                        capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr[-2000:]
     result = json.loads(out.read_text())
-    assert [u["method"] for u in result["updates"]] == ["preflow", "qam", "editor"]
+    # the plain fp32 reference rows first, then the measured configuration, each with its speed-up
+    assert [(u["method"], u["reference"]) for u in result["updates"]] == [
+        ("preflow", True), ("qam", True), ("editor", True), ("preflow", False), ("qam", False), ("editor", False)]
     for u in result["updates"]:
-        assert u["full_update_gflop"] > 0 and u["full_update_ms"] > 0
-    qam, preflow = result["updates"][1], result["updates"][0]
+        assert u["full_update_gflop"] > 0 and u["full_update_ms"] > 0 and u["speedup_vs_reference"] > 0
+        assert u["size"] == "tiny" and u["precision"] == "fp32"
+    qam, preflow = result["updates"][4], result["updates"][3]
     assert qam["actor_grad_gflop"] > preflow["actor_grad_gflop"]  # counted work: QAM's backward solve costs more
     assert [row["K"] for row in result["latency"]] == [1, 4, 8]
-    assert "| preflow | 3 |" in r.stdout
+    assert "| preflow | tiny | 1 | fp32 | gelu_tanh | 3 |" in r.stdout
     profile = result["updates"][0]["profile_ms"]
     assert profile["matmul"] > 0 and "outside aten ops (Python, autograd, profiler)" in profile
     assert "| matmul |" in r.stdout
@@ -29,7 +32,8 @@ def test_bench_compiled_networks_smoke():
                         "--latency-calls", "5", "--flow-steps", "2", "--threads", "1", "--methods", "preflow,qam",
                         "--compile"], capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr[-2000:]
-    assert "| preflow (compiled) | 2 |" in r.stdout and "| qam (compiled) | 2 |" in r.stdout
+    assert "| preflow (compiled) | tiny | 1 | fp32 | gelu_tanh | 2 |" in r.stdout
+    assert "| qam (compiled) | tiny | 1 | fp32 | gelu_tanh | 2 |" in r.stdout
 
 
 def test_flop_count_includes_the_fused_linear_gelu():

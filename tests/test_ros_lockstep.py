@@ -75,4 +75,5 @@ def test_ros_lockstep_matches_in_process_evaluation(tmp_path, checkpoint):
 
     assert policy_diag.get("late_episode_start", "0") == "0"
     assert int(policy_diag["chunks"]) == len(recorded.chunks)
-    assert not any(k.startswith("rejected_") for k in {**policy_diag, **bridge_diag})
+    rejected = {k: v for k, v in {**policy_diag, **bridge_diag}.items() if k.startswith("rejected_")}
+    assert not rejected, rejected

@@ -197,7 +197,9 @@ def test_runtime_reseeds_per_episode_and_answers_a_resent_observation_without_ne
     runtime_policy.reset(5)
     assert np.array_equal(runtime_policy.decide(np.full(28, 0.1)).chunk, a.decision.chunk)  # == in-process
     assert len(warnings) == 1 and "labels differ" in warnings[0]
-    rt.on_event(cv.event_msg({"event": "start", "seed": 6, "stamp_ns": 25}))  # after stamp 30 was answered
+    rt.on_event(cv.event_msg({"event": "end", "stamp_ns": 35}))
+    rt.answer(obs(40))  # the next episode's first observation, answered before its start event arrived
+    rt.on_event(cv.event_msg({"event": "start", "seed": 6, "stamp_ns": 40}))
     assert rt.counts["late_episode_start"] == 1
     label = a.trace["policy/q_values"].layout.dim[0].label
     assert label == f"proposal;selected={a.decision.selected}"
