@@ -149,6 +149,7 @@ def test_activation_option_builds_and_differs_only_slightly():
         AgentConfig(activation="relu")
 
 
+@pytest.mark.slow
 @needs_bf16
 def test_precision_round_trips_through_config_and_checkpoint(tiny_dataset, tmp_path):
     from trainer.checkpoint import load_checkpoint
@@ -171,6 +172,7 @@ def test_precision_round_trips_through_config_and_checkpoint(tiny_dataset, tmp_p
     assert Policy(agent, config, precision="bf16").precision == "bf16"
 
 
+@pytest.mark.slow
 def test_unknown_precision_is_a_one_line_error(tiny_dataset, tmp_path):
     r = subprocess.run([sys.executable, "-m", "trainer.cli", "train", "--dataset-path", str(tiny_dataset),
                         "--out", str(tmp_path / "r"), "--steps", "1", "--agent.precision", "fp8"],
@@ -192,6 +194,7 @@ def test_bf16_training_step_is_finite_and_learns_the_same_direction():
     assert losses[-1] < losses[0]
 
 
+@pytest.mark.slow
 def test_compare_runs_overlays_two_runs(tiny_dataset, tmp_path):
     from conftest import tiny_config
     from trainer.compare_runs import main as compare

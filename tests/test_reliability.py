@@ -167,6 +167,7 @@ os.kill(os.getpid(), signal.SIGKILL)  # before the first message: no schema, no 
 """
 
 
+@pytest.mark.slow
 def test_a_partial_killed_before_its_first_message_is_recoverable(tmp_path):
     from preflow_ros.bag_reader import read_episode
     from preflow_ros.bag_writer import recover_partial
@@ -197,6 +198,7 @@ def test_partials_cut_at_any_byte_are_recoverable_and_garbage_is_not(tmp_path):
         recover_partial(garbage)
 
 
+@pytest.mark.slow
 def test_training_with_a_missing_dataset_leaves_no_run_directory(tmp_path):
     out = tmp_path / "run"
     r = subprocess.run([sys.executable, "-m", "trainer.cli", "train", "--dataset-path", str(tmp_path / "no.npz"),
@@ -205,6 +207,7 @@ def test_training_with_a_missing_dataset_leaves_no_run_directory(tmp_path):
     assert not out.exists()
 
 
+@pytest.mark.slow
 def test_a_dataset_missing_an_array_is_named_not_called_corrupt(tiny_dataset, tmp_path):
     data = dict(np.load(tiny_dataset))
     del data["qvel"]
