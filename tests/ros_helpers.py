@@ -162,6 +162,10 @@ class RosGraph:
 
         for proc in self.procs.values():
             stop_node(proc)
+        # Destroy the probe's node before the context: its DDS participant (and a TRANSIENT_LOCAL event
+        # it published) must not outlive the test and reach the next graph that leases this domain id.
+        self.probe.executor.shutdown()
+        self.probe.node.destroy_node()
         rclpy.try_shutdown(context=self.context)
         for key, value in self._saved.items():
             os.environ.pop(key, None)
