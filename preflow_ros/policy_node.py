@@ -22,18 +22,19 @@ from preflow_ros import conversions as cv
 from preflow_ros import topics as tp
 from preflow_ros.policy_runtime import NonFiniteDecision
 from preflow_ros.ros_params import Param, declare
+from trainer.config import PRECISIONS, SELECTIONS
 
 PARAMS = (
     Param("checkpoint", "", "checkpoint directory; '' = the embedded default policy"),
     Param("num_proposals", 0, "K behavior proposals per decision; 0 = the checkpoint's", min=0),
     Param("delta", -1.0, "refinement scale override; negative = the checkpoint's"),
-    Param("selection", "", "proposal selection; '' = the checkpoint's", choices=("", "argmax", "softmax", "uniform")),
+    Param("selection", "", "proposal selection; '' = the checkpoint's", choices=("", *SELECTIONS)),
     Param("seed", 0, "noise seed used until an episode start event reseeds the policy"),
     Param("device", "cpu", "torch device (cpu, cuda, cuda:1, ...)"),
     Param("torch_threads", 1, "torch intra-op threads; 1 holds up on a shared machine (docs/reliability.md); "
                               "0 = torch's default (all cores)", min=0),
     Param("precision", "fp32", "compute precision of decisions (bf16 needs AMX/AVX512-BF16 or a GPU)",
-          choices=("fp32", "bf16", "auto")),
+          choices=PRECISIONS),
     Param("record_dir", "", "directory for one MCAP bag per episode; '' = no recording"),
     Param("record_flush_period", 1.0, "seconds between bag flushes: the most of an open episode a crash loses",
           min=0.01),

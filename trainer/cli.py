@@ -18,7 +18,9 @@ import json
 import sys
 from pathlib import Path
 
+from trainer.agents import METHODS
 from trainer.checkpoint import CheckpointError
+from trainer.config import SELECTIONS
 from trainer.data.dataset import DatasetError
 from trainer.envs import GENERATABLE, UnknownEnvError
 from trainer.precision import PRECISIONS
@@ -63,8 +65,6 @@ def cmd_data_generate(args) -> dict:
 def cmd_train(args, extra: list[str]) -> dict:
     from trainer.config import build_config
     from trainer.train import train
-
-    from trainer.agents import METHODS
 
     overrides = {**METHODS[args.method], **_parse_overrides(extra)} if args.method else _parse_overrides(extra)
     env = args.env
@@ -117,7 +117,8 @@ def cmd_toy(args) -> dict:
     return result
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser():
+    """(parser, its subcommand group): `main` adds the lazily imported commands to the group."""
     p = argparse.ArgumentParser(prog="preflow", description="PReFlow trainer and ROS 2 tools.")
     sub = p.add_subparsers(dest="command", required=True)
 
@@ -134,8 +135,7 @@ def build_parser() -> argparse.ArgumentParser:
                        epilog="Any config field can be overridden: --agent.delta 0.2 --eval_interval 5000.")
     t.add_argument("--env", default=None, help="OGBench single-task env (default cube-single task1)")
     t.add_argument("--config", default=None, help="YAML config file (domain YAML is applied first)")
-    t.add_argument("--method", default=None, choices=["preflow", "preflow-gaussian", "preflow-none", "qam", "qam-e",
-                                                        "editor"], help="method or ablation (default preflow)")
+    t.add_argument("--method", default=None, choices=list(METHODS), help="method or ablation (default preflow)")
     t.add_argument("--dataset-path", default=None, help="train .npz (its -val.npz must sit beside it)")
     t.add_argument("--dataset-dir", default=None, help="directory with <dataset>.npz files")
     t.add_argument("--out", default=None, help="run directory (default runs/preflow)")
@@ -168,7 +168,7 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--seed", type=int, default=0)
     e.add_argument("--num-proposals", "-K", type=int, default=None, help="override K")
     e.add_argument("--delta", type=float, default=None, help="override the refinement scale")
-    e.add_argument("--selection", default=None, choices=["argmax", "softmax", "uniform"])
+    e.add_argument("--selection", default=None, choices=SELECTIONS)
     e.add_argument("--precision", default=None, choices=PRECISIONS,
                    help="compute precision (default: the checkpoint's training precision)")
     e.add_argument("--no-progress", action="store_true")
@@ -184,7 +184,7 @@ def build_parser() -> argparse.ArgumentParser:
     y.add_argument("--paper", action="store_true", help="the paper's budget: 100K steps, its batch sizes, "
                                                         "100K KL samples (1-4 days per method on one CPU core)")
     y.add_argument("--json", help="write the summary here")
-    return p
+    return p, sub
 
 
 class LazyCommand:
@@ -210,8 +210,7 @@ def main(argv: list[str] | None = None, extra_commands: dict | None = None) -> i
     """Run `preflow`. `extra_commands` maps name -> module with `HELP`, `add_arguments(p)`, `run(args) -> dict`
     (how preflow_ros adds demo/replay without the trainer importing ROS)."""
     extra_commands = {**TRAINER_COMMANDS, **(extra_commands or {})}
-    parser = build_parser()
-    sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    parser, sub = build_parser()
     for name, module in extra_commands.items():
         module.add_arguments(sub.add_parser(name, help=module.HELP.replace("%", "%%"), description=module.load().__doc__,
                                             formatter_class=argparse.RawDescriptionHelpFormatter))

@@ -11,12 +11,11 @@ from typing import Any
 
 import yaml
 
-from trainer.precision import PRECISIONS
-
 CONFIG_DIR = Path(__file__).parent / "configs"
 REFINEMENTS = ("flow", "gaussian", "none")
 METHOD_NAMES = ("preflow", "qam", "editor")
 ACTIVATION_NAMES = ("gelu_tanh", "gelu")
+PRECISIONS = ("fp32", "bf16", "auto")  # trainer/precision.py resolves and applies them
 SELECTIONS = ("argmax", "softmax", "uniform")
 
 

@@ -16,7 +16,9 @@ import contextlib
 import torch
 from torch.nn import functional as F
 
-PRECISIONS = ("fp32", "bf16", "auto")
+from trainer.config import PRECISIONS  # the names live with the other config choices
+
+__all__ = ["PRECISIONS", "PrecisionError", "bf16_supported", "compute_precision", "resolve_precision"]
 
 
 class PrecisionError(ValueError):
