@@ -19,6 +19,7 @@ from std_msgs.msg import String
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
 from preflow_ros import conversions as cv
+from preflow_ros.bag_reader import episode_files, read_episode
 from preflow_ros.labels import observation_labels
 from ros_helpers import ENV, RosGraph, chunk_array, tiny_checkpoint
 
@@ -108,7 +109,12 @@ def test_fuzzed_events_observations_and_chunks_never_stop_a_node_or_reach_the_wi
     assert p.ends()[0]["length"] == 200  # the clean episode ran to its end
     assert sum(int(v) for k, v in bridge.items() if k.startswith("rejected_")) >= 100
     assert not any(k.endswith("_errors") for k in bridge), bridge
-    policy_chunks = [c for c in chunks if c.joint_names]  # the fuzzer's own chunks carry no joint names
-    assert len(policy_chunks) >= 40
+    # Whatever the probe saw on the wire is finite (the fuzzer's own chunks carry no joint names) ...
+    policy_chunks = [c for c in chunks if c.joint_names]
     assert all(np.isfinite(chunk_array(c)).all() for c in policy_chunks)
+    # ... and so is every chunk the node recorded as published (its bags miss nothing it sent, unlike
+    # a test subscriber on a loaded machine).
+    recorded = [read_episode(f) for f in episode_files(tmp_path / "bags")]
+    sent = np.concatenate([e.chunks for e in recorded if len(e.chunks)])
+    assert len(sent) >= 40 and np.isfinite(sent).all()
     assert "Traceback" not in logs
