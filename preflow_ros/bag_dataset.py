@@ -81,7 +81,7 @@ def recorded_episode(ep) -> RecordedEpisode:
     return RecordedEpisode(decision_obs=ep.decision_obs(), decision_stamp_ns=ep.chunk_stamp_ns, chunks=ep.chunks,
                            rewards=rewards, dt_ns=dt_ns, executed=ep.executed[order] if len(ep.executed) else None,
                            ended=ended and len(rewards) == length,
-                           terminated=ended and outcome.get("reason") == "terminated", length=length)
+                           terminated=ended and outcome.get("reason") == "terminated")
 
 
 def bag_files(paths: str | Path | list) -> list[Path]:

@@ -199,9 +199,14 @@ def main(argv=None) -> dict:
         print(json.dumps(out["latency"][-1]), flush=True)
         out["throughput"].append(measure_throughput(ckpt, k, args.episodes, args.threads, work))
         print(json.dumps(out["throughput"][-1]), flush=True)
+    return finish(out, args.json)
+
+
+def finish(out: dict, json_path: str | None) -> dict:
+    """Stamp the end-of-run load average and write the results (shared by the ROS benchmarks)."""
     out["machine"]["load_avg_end"] = os.getloadavg()
-    if args.json:
-        Path(args.json).write_text(json.dumps(out, indent=2))
+    if json_path:
+        Path(json_path).write_text(json.dumps(out, indent=2))
     return out
 
 

@@ -20,10 +20,9 @@ import tempfile
 import time
 from pathlib import Path
 
-import numpy as np
 
 from preflow_ros import conversions as cv
-from preflow_ros.bench_latency import ENV, _Graph, _percentiles, observation_pool
+from preflow_ros.bench_latency import ENV, _Graph, _percentiles, finish, observation_pool
 from trainer.bench import busy_process
 
 
@@ -128,10 +127,7 @@ def main(argv=None) -> dict:
     for rate, resend in ((0.0, 0.1), (args.flood_rate, 1.0), (args.flood_rate, 0.1)):
         out["flood"].append(measure_flood(rate, args.episodes, work, resend))
         print(json.dumps(out["flood"][-1]), flush=True)
-    out["machine"]["load_avg_end"] = os.getloadavg()
-    if args.json:
-        Path(args.json).write_text(json.dumps(out, indent=2))
-    return out
+    return finish(out, args.json)
 
 
 if __name__ == "__main__":

@@ -59,6 +59,7 @@ def _serve(checkpoint: str | None, out: Path, episodes: int, seed: int) -> list[
 
 def _finetune(start: str | None, bag_dirs: list[Path], args, out: Path) -> Path:
     from trainer.cli import cmd_train
+    from trainer.policy import EMBEDDED_POLICY
 
     ckpt = out / "checkpoint"
     if (out / "summary.json").exists():
@@ -66,7 +67,7 @@ def _finetune(start: str | None, bag_dirs: list[Path], args, out: Path) -> Path:
     ns = argparse.Namespace(method=None, env=None, config=None, dataset_path=args.dataset_path, dataset_dir=None,
                             out=str(out), steps=args.steps, seed=0, online_steps=None, resume=ckpt.exists(),
                             no_progress=True, json=None, precision=None,
-                            checkpoint=start or str(_embedded()), bags=",".join(map(str, bag_dirs)) or None,
+                            checkpoint=start or str(EMBEDDED_POLICY), bags=",".join(map(str, bag_dirs)) or None,
                             bags_incomplete=False, bags_skip_bad=False, bags_any_checkpoint=False)
     extra = ["--eval_episodes", "0", "--threads", str(args.threads), "--log_interval", "100",
              "--save_interval", "500", "--snapshot_interval", "0"]
@@ -74,12 +75,6 @@ def _finetune(start: str | None, bag_dirs: list[Path], args, out: Path) -> Path:
         extra += ["--bags_share", str(args.bags_share)]
     cmd_train(ns, extra)
     return ckpt
-
-
-def _embedded() -> Path:
-    from trainer.policy import EMBEDDED_POLICY
-
-    return EMBEDDED_POLICY
 
 
 def _evaluate(checkpoint: str | None, args, path: Path) -> dict:

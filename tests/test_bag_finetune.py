@@ -23,7 +23,7 @@ def episode(steps: int, decisions: list[int], terminated: bool, ended: bool = Tr
     return RecordedEpisode(decision_obs=rng.standard_normal((len(decisions), 4)),
                            decision_stamp_ns=np.asarray(decisions) * DT + 10 ** 9,
                            chunks=rng.uniform(-1, 1, (len(decisions), h, 2)), rewards=-np.ones(steps),
-                           dt_ns=DT, executed=executed, ended=ended, terminated=terminated, length=steps)
+                           dt_ns=DT, executed=executed, ended=ended, terminated=terminated)
 
 
 @pytest.mark.unit

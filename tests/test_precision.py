@@ -15,7 +15,8 @@ from trainer.agents import make_agent
 from trainer.bench_step import synthetic_batch
 from trainer.config import AgentConfig
 from trainer.networks import MLP, CriticEnsemble, VelocityField, linear_gelu
-from trainer.precision import PrecisionError, bf16_supported, compute_precision, resolve_precision
+from trainer.precision import (PrecisionError, bf16_supported, compute_precision, gradient_cosines,
+                               resolve_precision)
 from trainer.update import make_optimizer, update_step
 
 needs_bf16 = pytest.mark.skipif(not bf16_supported("cpu"), reason="this CPU has no bf16 matmul kernels")
@@ -80,18 +81,10 @@ def test_bf16_gradients_agree_with_fp32_per_module(method):
     cfg = AgentConfig(method=method, hidden=(64, 64), num_critics=3, flow_steps=4, horizon=2)
     torch.manual_seed(2)
     agent = make_agent(8, 3, cfg)
-    batch = synthetic_batch(8, 6, 128)
-    grads = {}
-    for precision in ("fp32", "bf16"):
-        torch.manual_seed(3)  # the same noise draws at both precisions
-        agent.zero_grad(set_to_none=True)
-        with compute_precision(precision):
-            total, _ = agent.losses(batch)
-        total.backward()
-        grads[precision] = {name: torch.cat([p.grad.flatten() for p in ps if p.grad is not None])
-                            for name, ps in agent.module_groups().items() if any(p.grad is not None for p in ps)}
-    for name, g in grads["fp32"].items():
-        assert _cosine(g, grads["bf16"][name]) > 0.98, name
+    cosines = gradient_cosines(agent, synthetic_batch(8, 6, 128), seed=3)  # same noise at both precisions
+    assert set(cosines) >= {"critic", "behavior"}
+    for name, cosine in cosines.items():
+        assert cosine > 0.98, name
 
 
 @needs_bf16

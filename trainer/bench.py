@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from trainer.precision import compute_precision
+from trainer.precision import compute_precision, gradient_cosines
 
 HELP = "time training updates (PReFlow, QAM, editor) and action generation"
 SIZES = {"paper": {"hidden": (512, 512, 512, 512), "critics": 10, "batch": 256, "obs_dim": 37},
@@ -307,18 +307,7 @@ def measure_equivalence(checkpoint: str | None, dataset_path: str, states: int =
     train, _ = load_task_datasets(config["env"], dataset_path)
     sampler = ChunkSampler.from_arrays(train, agent.cfg.horizon, agent.cfg.discount)
     batch = sampler.sample(256, torch.Generator().manual_seed(seed))
-    cosines = {}
-    grads = {}
-    for precision in ("fp32", "bf16"):
-        torch.manual_seed(seed)
-        agent.zero_grad(set_to_none=True)
-        with compute_precision(precision):
-            total, _ = agent.losses(batch)
-        total.backward()
-        grads[precision] = {name: torch.cat([p.grad.flatten() for p in ps if p.grad is not None])
-                            for name, ps in agent.module_groups().items() if any(p.grad is not None for p in ps)}
-    for name, g in grads["fp32"].items():
-        cosines[name] = float(torch.nn.functional.cosine_similarity(g, grads["bf16"][name], dim=0))
+    cosines = gradient_cosines(agent, batch, seed)
     obs = sampler.sample(states, torch.Generator().manual_seed(seed + 1))["observations"]
     obs_k = obs.repeat_interleave(proposals, dim=0)
     with torch.no_grad():

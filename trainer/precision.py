@@ -18,7 +18,8 @@ from torch.nn import functional as F
 
 from trainer.config import PRECISIONS  # the names live with the other config choices
 
-__all__ = ["PRECISIONS", "PrecisionError", "bf16_supported", "compute_precision", "resolve_precision"]
+__all__ = ["PRECISIONS", "PrecisionError", "bf16_supported", "compute_precision", "gradient_cosines",
+           "resolve_precision"]
 
 
 class PrecisionError(ValueError):
@@ -70,3 +71,18 @@ def fp32_baddbmm(bias: torch.Tensor, x: torch.Tensor, weight: torch.Tensor) -> t
     """An ensemble's output layer: at the weights' own precision (fp32)."""
     with torch.autocast(x.device.type, enabled=False):
         return torch.baddbmm(bias, x.to(weight.dtype), weight)
+
+
+def gradient_cosines(agent, batch: dict, seed: int = 0) -> dict[str, float]:
+    """Per-module cosine similarity between one update's gradients at fp32 and at bf16, the same noise
+    drawn at both (the agent's gradients are left set)."""
+    grads = {}
+    for precision in ("fp32", "bf16"):
+        torch.manual_seed(seed)
+        agent.zero_grad(set_to_none=True)
+        with compute_precision(precision, batch["observations"].device):
+            total, _ = agent.losses(batch)
+        total.backward()
+        grads[precision] = {name: torch.cat([p.grad.flatten() for p in ps if p.grad is not None])
+                            for name, ps in agent.module_groups().items() if any(p.grad is not None for p in ps)}
+    return {name: float(F.cosine_similarity(g, grads["bf16"][name], dim=0)) for name, g in grads["fp32"].items()}

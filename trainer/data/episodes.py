@@ -30,7 +30,6 @@ class RecordedEpisode:
     executed: np.ndarray | None = None  # (E, A) the action applied at each step, when recorded
     ended: bool = False             # the episode's end is in the record (not cut off by a crash)
     terminated: bool = False        # ... and it ended by termination (success), not by the time limit
-    length: int | None = None       # env steps, from the end event
 
 
 @dataclass
