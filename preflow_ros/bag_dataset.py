@@ -16,8 +16,10 @@ from pathlib import Path
 
 import numpy as np
 
+from preflow_ros import topics as tp
+from preflow_ros.bag_format import INCOMPLETE_SUFFIX, PARTIAL_SUFFIX, BagError
 from preflow_ros.bag_reader import episode_files, read_episode
-from preflow_ros.bag_writer import BagError, sha256_file
+from preflow_ros.bag_writer import sha256_file
 from trainer.data.episodes import CHUNK_KEYS, RecordedEpisode, decision_transitions
 
 FAMILY_KEYS = ("method", "obs_dim", "action_dim", "horizon")  # what makes two checkpoints' data comparable
@@ -46,7 +48,7 @@ class BagReport:
 
 
 def _is_incomplete(path: Path) -> bool:
-    return path.name.endswith((".incomplete.mcap", ".partial"))
+    return path.name.endswith((INCOMPLETE_SUFFIX, PARTIAL_SUFFIX))
 
 
 def check_episode(ep, expect: Expectation) -> None:
@@ -55,11 +57,11 @@ def check_episode(ep, expect: Expectation) -> None:
         raise BagError(f"{ep.path.name}: recorded on task {ep.env}, the checkpoint is for {expect.env}")
     if ep.obs.ndim != 2 or ep.obs.shape[1] != expect.obs_dim:
         raise BagError(f"{ep.path.name}: observations of size {ep.obs.shape[1:]} (expected {expect.obs_dim})")
-    for name, arr in (("action_chunk", ep.chunks), ("executed_action", ep.executed)):
+    for name, arr in ((tp.ACTION_CHUNK, ep.chunks), (tp.EXECUTED_ACTION, ep.executed)):
         if arr.size and arr.shape[-1] != expect.action_dim:
             raise BagError(f"{ep.path.name}: {name} of size {arr.shape[-1]} (expected {expect.action_dim})")
-    for name, arr in (("observation", ep.obs), ("action_chunk", ep.chunks), ("executed_action", ep.executed),
-                      ("reward", ep.rewards)):
+    for name, arr in ((tp.OBSERVATION, ep.obs), (tp.ACTION_CHUNK, ep.chunks), (tp.EXECUTED_ACTION, ep.executed),
+                      (tp.REWARD, ep.rewards)):
         if arr.size and not np.isfinite(arr).all():
             raise BagError(f"{ep.path.name}: {name} holds NaN/inf")
     config = ep.run.get("checkpoint", {}).get("config", {})

@@ -36,7 +36,7 @@ def _wait_for_subscribers(node, pubs: dict, timeout_s: float) -> None:
 
 def play(raw, rate: float = 1.0, topics: list[str] | None = None, wait_for_subscribers_s: float = 0.0,
          linger_s: float = 0.5, node_name: str = "preflow_replay") -> dict:
-    """Publish every message of `raw` (a `bag_reader.RawBag`); returns counts and the wall time taken."""
+    """Publish every message of `raw` (a `bag_raw.RawBag`); returns counts and the wall time taken."""
     import rclpy
 
     if rate <= 0:

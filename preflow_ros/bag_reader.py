@@ -6,116 +6,23 @@
     ep.decision_obs()                                     # the observation each chunk answered
 
 Decoding uses the bag's own `ros2msg` schemas (mcap + mcap_ros2), so it needs no ROS install.
-A `.mcap.partial` left by a killed recorder is read up to its last complete chunk and comes back
-with `complete=False`; any other damage raises `BagError` with the file name and the reason.
+Which topic fills which field is `bag_format.EPISODE_FIELDS`; the undecoded level (`read_raw`) is
+`bag_raw`. A `.mcap.partial` left by a killed recorder is read up to its last complete chunk and
+comes back with `complete=False`; any other damage raises `BagError` with the file name and the reason.
 """
 from __future__ import annotations
 
 import json
-import struct
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from preflow_ros.bag_writer import META_TOPIC, PARTIAL_SUFFIX, PROFILE, BagError
-
-
-@dataclass
-class RawMessage:
-    topic: str
-    type_name: str
-    data: bytes
-    log_time_ns: int
-    publish_time_ns: int
-    qos: list[dict]
-
-
-@dataclass
-class RawBag:
-    path: Path
-    schemas: dict[str, str]                 # type name -> ros2msg text
-    messages: list[RawMessage]              # in log-time order
-    metadata: dict[str, dict]               # record name -> its 'json' payload (or the raw map)
-    complete: bool                          # footer read (False for a truncated .partial)
-    problem: str | None = None              # why reading stopped early, for partial files
-
-
-def _read_records(path: Path):
-    """Yield MCAP records with CRC checks; the caller decides whether truncation is fatal."""
-    from mcap.stream_reader import StreamReader
-
-    with open(path, "rb") as f:
-        yield from StreamReader(f, validate_crcs=True, record_size_limit=1 << 30).records
-
-
-MCAP_MAGIC = b"\x89MCAP0\r\n"
-
-
-def _starts_like_mcap(path: Path) -> bool:
-    """True for an MCAP file, or for one cut off before its magic was complete (a kill at open)."""
-    with open(path, "rb") as f:
-        head = f.read(len(MCAP_MAGIC))
-    return MCAP_MAGIC.startswith(head)
-
-
-def read_raw(path: str | Path) -> RawBag:
-    """Every message (undecoded), schema and metadata record of one episode file."""
-    from mcap.exceptions import McapError
-    from mcap.records import Channel, Footer, Header, Message, Metadata, Schema
-    from mcap.stream_reader import CRCValidationError
-
-    path = Path(path)
-    if not path.is_file():
-        raise BagError(f"bag not found: {path}")
-    schemas, channels, messages, metadata = {}, {}, [], {}
-    complete, problem = False, None
-    try:
-        for rec in _read_records(path):
-            if isinstance(rec, Header) and rec.profile != PROFILE:
-                raise BagError(f"{path}: MCAP profile is {rec.profile!r}, not a ROS 2 bag ({PROFILE!r})")
-            elif isinstance(rec, Schema):
-                schemas[rec.id] = rec
-            elif isinstance(rec, Channel):
-                channels[rec.id] = rec
-            elif isinstance(rec, Message):
-                messages.append(rec)
-            elif isinstance(rec, Metadata):
-                metadata[rec.name] = _metadata_payload(rec.metadata)
-            elif isinstance(rec, Footer):
-                complete = True
-    except (McapError, CRCValidationError, struct.error, EOFError, ValueError, OSError) as e:
-        if isinstance(e, BagError):
-            raise
-        problem = f"{type(e).__name__}: {e}"
-        # A `.partial` may stop anywhere, even before its first message (no schema yet): whatever was
-        # read is what it holds. A finished file must be whole, and a partial must at least be MCAP.
-        if not path.name.endswith(PARTIAL_SUFFIX) or not _starts_like_mcap(path):
-            raise BagError(f"{path} is not a readable MCAP bag (corrupt or truncated: {problem})") from None
-    return RawBag(path, {s.name: s.data.decode() for s in schemas.values()},
-                  _raw_messages(messages, channels, schemas), metadata, complete, problem)
-
-
-def _metadata_payload(record: dict[str, str]) -> dict:
-    if "json" in record:
-        try:
-            return json.loads(record["json"])
-        except json.JSONDecodeError:
-            pass
-    return dict(record)
-
-
-def _raw_messages(messages, channels, schemas) -> list[RawMessage]:
-    from preflow_ros.ros2msg import parse_qos
-
-    out = []
-    for m in sorted(messages, key=lambda m: m.log_time):  # stable: file order within a timestamp
-        ch = channels.get(m.channel_id)
-        if ch is None or ch.schema_id not in schemas:
-            continue  # a channel record lost with a truncated tail; its messages cannot be decoded
-        out.append(RawMessage(ch.topic, schemas[ch.schema_id].name, bytes(m.data), m.log_time, m.publish_time,
-                              parse_qos(ch.metadata.get("offered_qos_profiles", ""))))
-    return out
+from preflow_ros import bag_format as bf
+from preflow_ros import conversions as cv
+from preflow_ros import topics as tp
+from preflow_ros.bag_format import BagError
+from preflow_ros.bag_raw import RawBag, RawMessage, read_raw
 
 
 class Decoder:
@@ -164,7 +71,7 @@ class Episode:
     proposals: np.ndarray           # (M, K, h, A)
     q_values: np.ndarray            # (M, K)
     refinement: np.ndarray          # (M, h, A)
-    selected: np.ndarray            # (M,) proposal index the chunk came from
+    selected: np.ndarray            # (M,) proposal index the chunk came from (the q_values label)
     latency: np.ndarray             # (L,) policy/latency values
     latency_log_ns: np.ndarray
     rewards: np.ndarray             # (R,)
@@ -210,16 +117,13 @@ class Episode:
                            for s, t in zip(self.chunk_stamp_ns, self.chunk_log_ns)], dtype=np.float64)
 
 
-def _stamp_ns(stamp) -> int:
-    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
-
-
 def _multiarray(msg, topic: str) -> np.ndarray:
-    dims = [int(d.size) for d in msg.layout.dim]
-    data = np.asarray(msg.data, dtype=np.float32)[int(msg.layout.data_offset):]
-    if int(np.prod(dims)) != data.size:
-        raise BagError(f"{topic}: layout {dims} does not match {data.size} values")
-    return data.reshape(dims)
+    """`conversions.array_from_multiarray`, with a layout that does not fit its data as a BagError."""
+    try:
+        return cv.array_from_multiarray(msg)[0]
+    except ValueError:  # numpy's reshape: the dims' sizes do not multiply to the number of values
+        dims, n = [int(d.size) for d in msg.layout.dim], len(msg.data[int(msg.layout.data_offset):])
+        raise BagError(f"{topic}: layout {dims} does not match {n} values") from None
 
 
 def _find(topics: dict[str, list[RawMessage]], rel: str) -> list[RawMessage]:
@@ -239,35 +143,16 @@ def _stack(arrays: list[np.ndarray], tail: tuple[int, ...], topic: str) -> np.nd
     return np.stack(arrays)
 
 
-def _selected_from_labels(q_msgs) -> np.ndarray | None:
-    """The policy node labels the q_values dim `proposal;selected=<k>` (the arrays alone do not say)."""
-    out = []
-    for msg in q_msgs:
-        label = msg.layout.dim[0].label if msg.layout.dim else ""
-        _, sep, value = label.partition("selected=")
-        if not sep or not value.strip().isdigit():
-            return None
-        out.append(int(value))
-    return np.asarray(out, dtype=np.int64)
-
-
-def _infer_selected(proposals: np.ndarray, refinement: np.ndarray, chunks: np.ndarray, low: float, high: float):
-    """The chunk is clip(proposal[k] + refinement): pick the k that reproduces it best."""
-    if not len(chunks) or proposals.shape[0] != chunks.shape[0]:
-        return np.zeros((0,), dtype=np.int64)
-    recon = np.clip(proposals + refinement[:, None], low, high)
-    return np.abs(recon - chunks[:, None]).reshape(len(chunks), proposals.shape[1], -1).max(-1).argmin(1)
-
-
 def _ns(values) -> np.ndarray:
     return np.asarray(list(values), dtype=np.int64)
 
 
 def _observation_fields(decode, msgs) -> dict:
     pairs = [(decode(m), m.log_time_ns) for m in msgs]
-    return {"obs": _stack([np.asarray(o.position, dtype=np.float64) for o, _ in pairs], (0,), "observation"),
+    return {"obs": _stack([np.asarray(o.position, dtype=np.float64) for o, _ in pairs], (0,), tp.OBSERVATION),
             "obs_names": list(pairs[0][0].name) if pairs else [],
-            "obs_stamp_ns": _ns(_stamp_ns(o.header.stamp) for o, _ in pairs), "obs_log_ns": _ns(t for _, t in pairs)}
+            "obs_stamp_ns": _ns(cv.stamp_to_ns(o.header.stamp) for o, _ in pairs),
+            "obs_log_ns": _ns(t for _, t in pairs)}
 
 
 def _chunk_fields(decode, msgs) -> dict:
@@ -277,46 +162,64 @@ def _chunk_fields(decode, msgs) -> dict:
         t1 = pairs[0][0].points[1].time_from_start
         dt = t1.sec + t1.nanosec * 1e-9
     return {"chunks": _stack([np.asarray([p.positions for p in c.points], dtype=np.float64) for c, _ in pairs],
-                             (0, 0), "action_chunk"),
+                             (0, 0), tp.ACTION_CHUNK),
             "action_names": list(pairs[0][0].joint_names) if pairs else [], "chunk_dt": dt,
-            "chunk_stamp_ns": _ns(_stamp_ns(c.header.stamp) for c, _ in pairs),
+            "chunk_stamp_ns": _ns(cv.stamp_to_ns(c.header.stamp) for c, _ in pairs),
             "chunk_log_ns": _ns(t for _, t in pairs)}
 
 
-def _trace_fields(decode, by_topic, chunks: np.ndarray, config: dict) -> dict:
-    """proposals, q_values, refinement, and which proposal each chunk came from."""
-    q_msgs = [decode(m) for m in _find(by_topic, "policy/q_values")]
-    out = {"proposals": _stack([_multiarray(decode(m), m.topic) for m in _find(by_topic, "policy/proposals")],
-                               (0, 0, 0), "policy/proposals"),
-           "q_values": _stack([_multiarray(q, "policy/q_values") for q in q_msgs], (0,), "policy/q_values"),
-           "refinement": _stack([_multiarray(decode(m), m.topic) for m in _find(by_topic, "policy/refinement")],
-                                (0, 0), "policy/refinement")}
-    explicit = _find(by_topic, "policy/selected")
-    selected = np.asarray([decode(m).data for m in explicit], dtype=np.int64) if explicit else \
-        (_selected_from_labels(q_msgs) if q_msgs else None)
-    if selected is None:
-        selected = _infer_selected(out["proposals"], out["refinement"], chunks, config.get("action_low", -1.0),
-                                   config.get("action_high", 1.0))
-    latency = _find(by_topic, "policy/latency")
-    return {**out, "selected": selected, "latency": np.asarray([float(decode(m).data) for m in latency]),
-            "latency_log_ns": _ns(m.log_time_ns for m in latency)}
+def _proposal_fields(decode, msgs) -> dict:
+    return {"proposals": _stack([_multiarray(decode(m), m.topic) for m in msgs], (0, 0, 0), tp.PROPOSALS)}
 
 
-def _step_fields(decode, by_topic) -> dict:
-    rewards = _find(by_topic, "reward")
-    joints = [(decode(m), m.log_time_ns) for m in _find(by_topic, "joint_states")]
-    executed = [decode(m) for m in _find(by_topic, "executed_action")]
-    return {"rewards": np.asarray([float(decode(m).data) for m in rewards], dtype=np.float64),
-            "reward_log_ns": _ns(m.log_time_ns for m in rewards),
-            "joint_names": list(joints[0][0].name) if joints else [],
+def _labelled_selected(q_msgs) -> np.ndarray | None:
+    """Each q_values message's `topics.selected_label` index; None if there are none or one lacks it."""
+    out = []
+    for q in q_msgs:
+        k = tp.selected_from_label(q.layout.dim[0].label if q.layout.dim else "")
+        if k is None:
+            return None
+        out.append(k)
+    return np.asarray(out, dtype=np.int64) if out else None
+
+
+def _q_value_fields(decode, msgs) -> dict:
+    """q_values and the proposal each chunk came from (None here when unlabelled: see `_legacy_selected`)."""
+    q_msgs = [decode(m) for m in msgs]
+    return {"q_values": _stack([_multiarray(q, tp.Q_VALUES) for q in q_msgs], (0,), tp.Q_VALUES),
+            "selected": _labelled_selected(q_msgs)}
+
+
+def _refinement_fields(decode, msgs) -> dict:
+    return {"refinement": _stack([_multiarray(decode(m), m.topic) for m in msgs], (0, 0), tp.REFINEMENT)}
+
+
+def _latency_fields(decode, msgs) -> dict:
+    return {"latency": np.asarray([float(decode(m).data) for m in msgs]),
+            "latency_log_ns": _ns(m.log_time_ns for m in msgs)}
+
+
+def _reward_fields(decode, msgs) -> dict:
+    return {"rewards": np.asarray([float(decode(m).data) for m in msgs], dtype=np.float64),
+            "reward_log_ns": _ns(m.log_time_ns for m in msgs)}
+
+
+def _joint_fields(decode, msgs) -> dict:
+    joints = [(decode(m), m.log_time_ns) for m in msgs]
+    return {"joint_names": list(joints[0][0].name) if joints else [],
             "joint_positions": _stack([np.asarray(j.position, dtype=np.float64) for j, _ in joints], (0,),
-                                      "joint_states"),
-            "joint_log_ns": _ns(t for _, t in joints),
-            "executed": _stack([np.asarray(e.position, dtype=np.float64) for e in executed], (0,), "executed_action"),
-            "executed_stamp_ns": _ns(_stamp_ns(e.header.stamp) for e in executed)}
+                                      tp.JOINT_STATES),
+            "joint_log_ns": _ns(t for _, t in joints)}
 
 
-def _events(decode, msgs) -> list[dict]:
+def _executed_fields(decode, msgs) -> dict:
+    executed = [decode(m) for m in msgs]
+    return {"executed": _stack([np.asarray(e.position, dtype=np.float64) for e in executed], (0,),
+                               tp.EXECUTED_ACTION),
+            "executed_stamp_ns": _ns(cv.stamp_to_ns(e.header.stamp) for e in executed)}
+
+
+def _event_fields(decode, msgs) -> dict:
     events = []
     for m in msgs:
         text = decode(m).data
@@ -325,18 +228,36 @@ def _events(decode, msgs) -> list[dict]:
         except json.JSONDecodeError:
             event = None
         events.append({**(event if isinstance(event, dict) else {"text": text}), "log_ns": m.log_time_ns})
-    return events
+    return {"events": events}
+
+
+# How each topic of `bag_format.EPISODE_FIELDS` is decoded: (decode, its messages) -> exactly its fields.
+TOPIC_READERS = {tp.OBSERVATION: _observation_fields, tp.ACTION_CHUNK: _chunk_fields, tp.PROPOSALS: _proposal_fields,
+                 tp.Q_VALUES: _q_value_fields, tp.REFINEMENT: _refinement_fields, tp.LATENCY: _latency_fields,
+                 tp.REWARD: _reward_fields, tp.JOINT_STATES: _joint_fields, tp.EXECUTED_ACTION: _executed_fields,
+                 tp.EPISODE_EVENT: _event_fields}
+
+
+def _legacy_selected(fields: dict, config: dict) -> np.ndarray:
+    """LEGACY FALLBACK, only for bags whose q_values carry no `topics.selected_label` (written by other
+    tools, or without a trace): the chunk is clip(proposal[k] + refinement), so take the k that
+    reproduces it best. Every policy node bag has the label; nothing new should rely on this."""
+    proposals, refinement, chunks = fields["proposals"], fields["refinement"], fields["chunks"]
+    if not len(chunks) or proposals.shape[0] != chunks.shape[0]:
+        return np.zeros((0,), dtype=np.int64)
+    recon = np.clip(proposals + refinement[:, None], config.get("action_low", -1.0), config.get("action_high", 1.0))
+    return np.abs(recon - chunks[:, None]).reshape(len(chunks), proposals.shape[1], -1).max(-1).argmin(1)
 
 
 def _metadata_fields(raw: RawBag) -> dict:
     rosbag2 = {}
-    if "serialized_metadata" in raw.metadata.get("rosbag2", {}):
+    if bf.ROSBAG2_KEY in raw.metadata.get(bf.ROSBAG2_RECORD, {}):
         import yaml
 
-        rosbag2 = yaml.safe_load(raw.metadata["rosbag2"]["serialized_metadata"]) or {}
-    outcome = raw.metadata.get("preflow/outcome", {"complete": False, "reason": raw.problem or "no outcome record"})
+        rosbag2 = yaml.safe_load(raw.metadata[bf.ROSBAG2_RECORD][bf.ROSBAG2_KEY]) or {}
+    outcome = raw.metadata.get(bf.OUTCOME_RECORD, {"complete": False, "reason": raw.problem or "no outcome record"})
     return {"complete": raw.complete and bool(outcome.get("complete", False)), "outcome": outcome,
-            "run": raw.metadata.get("preflow/run", {}), "episode": raw.metadata.get("preflow/episode", {}),
+            "run": raw.metadata.get(bf.RUN_RECORD, {}), "episode": raw.metadata.get(bf.EPISODE_RECORD, {}),
             "rosbag2": rosbag2}
 
 
@@ -348,26 +269,27 @@ def read_episode(path: str | Path) -> Episode:
     for m in raw.messages:
         by_topic.setdefault(m.topic, []).append(m)
     meta = _metadata_fields(raw)
-    chunks = _chunk_fields(decode, _find(by_topic, "action_chunk"))
-    config = meta["run"].get("checkpoint", {}).get("config", {})
+    fields = {}
+    for topic, read in TOPIC_READERS.items():
+        fields.update(read(decode, _find(by_topic, topic)))
+    if fields["selected"] is None:
+        fields["selected"] = _legacy_selected(fields, meta["run"].get("checkpoint", {}).get("config", {}))
     topics = {t: TopicInfo(ms[0].type_name, len(ms), ms[0].qos) for t, ms in by_topic.items()}
-    events = _events(decode, _find(by_topic, "episode/event"))
-    return Episode(path=raw.path, topics=topics, events=events, **meta, **chunks,
-                   **_observation_fields(decode, _find(by_topic, "observation")),
-                   **_trace_fields(decode, by_topic, chunks["chunks"], config), **_step_fields(decode, by_topic))
+    return Episode(path=raw.path, topics=topics, **meta, **fields)
 
 
 def episode_files(path: str | Path) -> list[Path]:
     """A bag file, or every episode bag in a directory, sorted."""
     path = Path(path)
     if path.is_dir():
-        files = sorted(p for p in path.iterdir() if p.name.endswith((".mcap", ".mcap" + PARTIAL_SUFFIX)))
+        files = sorted(p for p in path.iterdir() if p.name.endswith((bf.SUFFIX, bf.SUFFIX + bf.PARTIAL_SUFFIX)))
         if not files:
-            raise BagError(f"no episode bags (*.mcap) in {path}")
+            raise BagError(f"no episode bags (*{bf.SUFFIX}) in {path}")
         return files
     if not path.exists():
         raise BagError(f"bag not found: {path}")
     return [path]
 
 
-__all__ = ["Episode", "RawBag", "RawMessage", "read_episode", "read_raw", "episode_files", "META_TOPIC"]
+# read_raw, RawBag, RawMessage live in bag_raw; named here too as the reading API's undecoded level.
+__all__ = ["Episode", "RawBag", "RawMessage", "read_episode", "read_raw", "episode_files", "TOPIC_READERS"]

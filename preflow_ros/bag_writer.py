@@ -13,7 +13,8 @@ by absolute topic with `offered_qos_profiles` and `topic_type_hash`; `cdr` messa
 with CRCs; statistics, chunk and message indexes in the summary; a `rosbag2` metadata record
 (`serialized_metadata`, bag metadata version 9). PReFlow's own records: `preflow/run` (checkpoint
 identity + config + node params), `preflow/episode` (seed, task, ...), `preflow/outcome`, each with
-the whole dict under key `json`, mirrored on the `episode/meta` String topic.
+the whole dict under key `json`, mirrored on the `episode/meta` String topic. Every name of this
+layout (suffixes, records, topics, the fields they read back into) is in `bag_format`.
 
 Crash safety: an episode is written to `episode_NNNN.mcap.partial` and renamed to
 `episode_NNNN.mcap` only after its summary and footer are on disk (fsync, rename, fsync dir), so
@@ -32,15 +33,14 @@ import threading
 import time
 from pathlib import Path
 
+from preflow_ros import bag_format as bf
 from preflow_ros import ros2msg
+from preflow_ros.bag_format import BagError, metadata_record
+from preflow_ros.bag_raw import read_raw
 
-PROFILE = "ros2"
 LIBRARY = "preflow_ros.bag_writer (rosbag2-compatible MCAP)"
 ROSBAG2_VERSION = 9  # bag metadata version of Jazzy's rosbag2
 ROS_DISTRO = "jazzy"
-PARTIAL_SUFFIX = ".partial"
-INCOMPLETE_SUFFIX = ".incomplete.mcap"
-META_TOPIC = "episode/meta"
 
 # Offered QoS per relative topic: what the publishers of preflow_ros.topics offer (all RELIABLE; the
 # event stream TRANSIENT_LOCAL), so `ros2 bag play` and `preflow replay --publish` offer the same.
@@ -49,16 +49,12 @@ def _topic_qos() -> dict[str, dict]:
 
     qos = {name: ros2msg.qos_dict(depth=depth) for name, depth in tp.DEPTH.items()}
     qos[tp.EPISODE_EVENT] = ros2msg.qos_dict(depth=tp.EVENT_PUBLISHER_DEPTH, durability="transient_local")
-    qos[META_TOPIC] = ros2msg.qos_dict(depth=1, durability="transient_local")
+    qos[bf.META_TOPIC] = ros2msg.qos_dict(depth=1, durability="transient_local")
     return qos
 
 
 TOPIC_QOS = _topic_qos()
 DEFAULT_QOS = ros2msg.qos_dict(depth=10)
-
-
-class BagError(ValueError):
-    """A bag that cannot be written or read: missing, corrupt, not rosbag2 MCAP, or misused recorder."""
 
 
 def sha256_file(path: str | Path) -> str:
@@ -88,12 +84,6 @@ def _absolute(topic: str, namespace: str) -> str:
     return "/" + "/".join(p for p in (namespace.strip("/"), topic) if p)
 
 
-def _metadata_record(payload: dict) -> dict[str, str]:
-    """MCAP metadata maps str->str: the whole dict as JSON, plus scalar fields for humans/tools."""
-    flat = {k: str(v) for k, v in payload.items() if isinstance(v, (str, int, float, bool)) and k != "json"}
-    return {"json": json.dumps(payload, sort_keys=True), **flat}
-
-
 def _fsync_dir(path: Path) -> None:
     fd = os.open(path, os.O_RDONLY)
     try:
@@ -112,7 +102,7 @@ class _McapEpisodeFile:
         self.stream = open(path, "wb")
         kind = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
         self.writer = Writer(self.stream, chunk_size=chunk_size, compression=kind[compression])
-        self.writer.start(profile=PROFILE, library=LIBRARY)
+        self.writer.start(profile=bf.PROFILE, library=LIBRARY)
         self.schemas: dict[str, int] = {}
         self.channels: dict[str, tuple[int, str, dict]] = {}  # topic -> (id, type, qos)
         self.counts: dict[str, int] = {}
@@ -212,13 +202,13 @@ class EpisodeRecorder:
             if self._file is not None:
                 raise BagError("start_episode called while an episode is open; call end_episode first")
             self._meta = json.loads(json.dumps(meta))
-            self._final = self.out_dir / f"episode_{self._next_index:04d}.mcap"
+            self._final = self.out_dir / f"episode_{self._next_index:04d}{bf.SUFFIX}"
             self._next_index += 1
-            self._file = _McapEpisodeFile(self._final.with_name(self._final.name + PARTIAL_SUFFIX),
+            self._file = _McapEpisodeFile(self._final.with_name(self._final.name + bf.PARTIAL_SUFFIX),
                                           self.compression, self.chunk_size)
             # In the data section from the start, so a crashed episode still says what it was.
-            self._file.writer.add_metadata("preflow/run", _metadata_record(self.run_meta))
-            self._file.writer.add_metadata("preflow/episode", _metadata_record(self._meta))
+            self._file.writer.add_metadata(bf.RUN_RECORD, metadata_record(self.run_meta))
+            self._file.writer.add_metadata(bf.EPISODE_RECORD, metadata_record(self._meta))
             self._file.flush()
             self._meta_pending, self._last_flush = True, time.monotonic()
             return self._final
@@ -246,7 +236,7 @@ class EpisodeRecorder:
         from std_msgs.msg import String
 
         data = ros2msg.serialize(String(data=json.dumps(payload, sort_keys=True)))
-        self._add(META_TOPIC, "std_msgs/msg/String", data, stamp_ns)
+        self._add(bf.META_TOPIC, "std_msgs/msg/String", data, stamp_ns)
 
     def end_episode(self, outcome: dict) -> Path:
         """Write the outcome and summary, then atomically publish `episode_NNNN.mcap`."""
@@ -271,7 +261,7 @@ class EpisodeRecorder:
         with self._lock:
             if self._file is None:
                 return None
-            final = self._final.with_name(self._final.name[: -len(".mcap")] + INCOMPLETE_SUFFIX)
+            final = self._final.with_name(self._final.name[: -len(bf.SUFFIX)] + bf.INCOMPLETE_SUFFIX)
             return self._finalise({"complete": False, "reason": "recorder closed before the episode ended"}, final)
 
     def __enter__(self) -> "EpisodeRecorder":
@@ -282,34 +272,32 @@ class EpisodeRecorder:
 
 
 def _write_closing_records(f: _McapEpisodeFile, run: dict, episode: dict, outcome: dict, final_name: str) -> None:
-    f.writer.add_metadata("preflow/outcome", _metadata_record(outcome))
-    custom = {"preflow.episode": json.dumps(episode, sort_keys=True),
-              "preflow.outcome": json.dumps(outcome, sort_keys=True),
-              "preflow.checkpoint_sha256": str(run.get("checkpoint", {}).get("sha256", ""))}
-    f.writer.add_metadata("rosbag2", {"serialized_metadata": f.rosbag2_metadata(final_name, custom)})
+    f.writer.add_metadata(bf.OUTCOME_RECORD, metadata_record(outcome))
+    custom = {bf.CUSTOM_EPISODE: json.dumps(episode, sort_keys=True),
+              bf.CUSTOM_OUTCOME: json.dumps(outcome, sort_keys=True),
+              bf.CUSTOM_SHA256: str(run.get("checkpoint", {}).get("sha256", ""))}
+    f.writer.add_metadata(bf.ROSBAG2_RECORD, {bf.ROSBAG2_KEY: f.rosbag2_metadata(final_name, custom)})
 
 
 def recover_partial(partial: str | Path) -> Path:
     """Rewrite a crashed `episode_NNNN.mcap.partial` into a valid `episode_NNNN.incomplete.mcap`:
     every message in a complete chunk is kept, the outcome says `complete: false`."""
-    from preflow_ros.bag_reader import read_raw
-
     partial = Path(partial)
     raw = read_raw(partial)
-    stem = partial.name[: -len(PARTIAL_SUFFIX)] if partial.name.endswith(PARTIAL_SUFFIX) else partial.name
-    if raw.complete and raw.metadata.get("preflow/outcome", {}).get("complete"):
+    stem = partial.name[: -len(bf.PARTIAL_SUFFIX)] if partial.name.endswith(bf.PARTIAL_SUFFIX) else partial.name
+    if raw.complete and raw.metadata.get(bf.OUTCOME_RECORD, {}).get("complete"):
         # Killed between writing the footer and the rename: the episode is whole, just publish it.
         final = partial.with_name(stem)
         os.replace(partial, final)
         return final
-    base = stem[: -len(".mcap")] if stem.endswith(".mcap") else stem
-    final = partial.with_name(base + INCOMPLETE_SUFFIX)
-    tmp = final.with_name(final.name + PARTIAL_SUFFIX)
+    base = stem[: -len(bf.SUFFIX)] if stem.endswith(bf.SUFFIX) else stem
+    final = partial.with_name(base + bf.INCOMPLETE_SUFFIX)
+    tmp = final.with_name(final.name + bf.PARTIAL_SUFFIX)
     f = _McapEpisodeFile(tmp, "zstd", 256 * 1024)
-    run = raw.metadata.get("preflow/run", {})
-    episode = raw.metadata.get("preflow/episode", {})
-    f.writer.add_metadata("preflow/run", _metadata_record(run))
-    f.writer.add_metadata("preflow/episode", _metadata_record(episode))
+    run = raw.metadata.get(bf.RUN_RECORD, {})
+    episode = raw.metadata.get(bf.EPISODE_RECORD, {})
+    f.writer.add_metadata(bf.RUN_RECORD, metadata_record(run))
+    f.writer.add_metadata(bf.EPISODE_RECORD, metadata_record(episode))
     for m in raw.messages:
         qos = (m.qos or [DEFAULT_QOS])[0]
         f.add(m.topic, m.type_name, qos, m.data, m.log_time_ns)
@@ -323,4 +311,4 @@ def recover_partial(partial: str | Path) -> Path:
     return final
 
 
-__all__ = ["EpisodeRecorder", "BagError", "make_run_meta", "recover_partial", "sha256_file", "TOPIC_QOS"]
+__all__ = ["EpisodeRecorder", "make_run_meta", "recover_partial", "sha256_file", "TOPIC_QOS"]

@@ -5,14 +5,18 @@ drawing never touches the simulation's own data: OGBench reads `site_xpos` when 
 next action, and refreshing it mid-episode would change the episode.
 
 `resimulate` rebuilds an episode's states from its seed and recorded chunks, stepping exactly as
-`sim_bridge.episode.EpisodeRunner` does (float32 actions, clipped, chunk points in order, stop at
-terminated/truncated); lockstep episodes are deterministic, so this is the episode's real motion.
+`sim_bridge.episode.EpisodeRunner` does (trainer/rollout.py with `clip=True`: float32 actions,
+clipped, chunk points in order, stop at terminated/truncated); lockstep episodes are deterministic,
+so this is the episode's real motion.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass, field
 
 import numpy as np
+
+from trainer.envs import mujoco_model_data
+from trainer.rollout import chunk_steps
 
 VISIBLE_GROUPS = (0, 1, 2)    # MuJoCo's viewer default: group 3+ are collision-only geoms here
 EFFECTOR_SITES = ("ur5e/robotiq/pinch",)
@@ -166,25 +170,20 @@ def planned_path(start: np.ndarray, chunk: np.ndarray, scale: np.ndarray) -> np.
 
 def resimulate(env, seed: int, chunks: np.ndarray) -> Resim:
     """Replay `chunks` from `env.reset(seed=seed)`; returns every state along the way."""
-    u = env.unwrapped
-    data = u._data if hasattr(u, "_data") else u.data
+    data = mujoco_model_data(env)[1]
     ob, _ = env.reset(seed=int(seed))
     qpos, obs, rewards, success, decision_steps = [data.qpos.copy()], [ob], [], [], []
-    low, high, dtype = env.action_space.low, env.action_space.high, env.action_space.dtype
     done = False
     for chunk in chunks:
         if done:
             break
         decision_steps.append(len(rewards))
-        for a in chunk:
-            ob, r, term, trunc, info = env.step(np.clip(np.asarray(a, dtype=dtype), low, high))
+        for step in chunk_steps(env, chunk, clip=True):
             qpos.append(data.qpos.copy())
-            obs.append(ob)
-            rewards.append(float(r))
-            success.append(bool(info.get("success", False)))
-            if term or trunc:
-                done = True
-                break
+            obs.append(step.obs)
+            rewards.append(step.reward)
+            success.append(step.success)
+            done = step.done
     notes = [] if len(decision_steps) == len(chunks) else \
         [f"episode ended after {len(decision_steps)} of {len(chunks)} recorded chunks"]
     return Resim(np.asarray(qpos), np.asarray(rewards), np.asarray(success, dtype=bool), np.asarray(obs),

@@ -64,7 +64,7 @@ class Answer:
 
 def selected_label(selected: int) -> str:
     """The q_values dim label; it carries the chosen proposal, which the three arrays alone do not."""
-    return f"proposal;selected={selected}"
+    return tp.selected_label(selected)
 
 
 def trace_messages(decision) -> dict:

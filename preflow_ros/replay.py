@@ -17,6 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
+from preflow_ros.bag_format import PARTIAL_SUFFIX, SUFFIX, BagError
+
 HELP = "re-check, re-publish (like ros2 bag play) or export to Rerun a recorded episode bag"
 
 
@@ -39,7 +41,7 @@ def add_arguments(p) -> None:
 
 def _replay_policy(ep, checkpoint: str | None):
     """Load the checkpoint to re-run with the node's recorded overrides (K, delta, selection)."""
-    from preflow_ros.bag_writer import BagError, sha256_file
+    from preflow_ros.bag_writer import sha256_file
     from trainer.policy import EMBEDDED_POLICY, Policy
 
     recorded = ep.run.get("checkpoint", {})
@@ -73,8 +75,6 @@ def _max_diff(a: np.ndarray, b: np.ndarray) -> float:
 
 def reproduce(ep, checkpoint: str | None = None, seed: int | None = None) -> dict:
     """Re-run the policy on the recorded observations; per decision, how far its outputs are from the bag's."""
-    from preflow_ros.bag_writer import BagError
-
     policy, used = _replay_policy(ep, checkpoint)
     seed = ep.policy_seed if seed is None else seed
     if seed is None:
@@ -108,13 +108,14 @@ def reproduce(ep, checkpoint: str | None = None, seed: int | None = None) -> dic
 def _rrd_path(out: str, bag: Path, many: bool) -> Path:
     if not many and out.endswith(".rrd"):
         return Path(out)
-    name = bag.name.replace(".mcap.partial", "").replace(".mcap", "")
+    name = bag.name.replace(SUFFIX + PARTIAL_SUFFIX, "").replace(SUFFIX, "")
     return Path(out) / f"{name}.rrd"
 
 
 def _replay_one(path: Path, args, many: bool) -> dict:
-    from preflow_ros.bag_reader import read_episode, read_raw
-    from preflow_ros.bag_writer import PARTIAL_SUFFIX, recover_partial
+    from preflow_ros.bag_raw import read_raw
+    from preflow_ros.bag_reader import read_episode
+    from preflow_ros.bag_writer import recover_partial
 
     if args.recover and path.name.endswith(PARTIAL_SUFFIX):
         path = recover_partial(path)
@@ -149,8 +150,6 @@ def run(args) -> dict:
     from preflow_ros.bag_reader import episode_files
 
     torch.set_num_threads(max(1, min(2, torch.get_num_threads())))
-    from preflow_ros.bag_writer import BagError
-
     files = episode_files(args.bag)
     if len(files) == 1:
         episodes = [_replay_one(files[0], args, False)]

@@ -1,4 +1,5 @@
-"""The ROS interface in one place: topic names and QoS of the interface table in docs/design.md.
+"""The ROS interface in one place: topic names, QoS and the q_values label of the interface table in
+docs/design.md.
 
 Names are relative, so a namespace or remapping moves the whole interface. QoS objects are
 built by `qos_profiles()` and handed to the nodes by their `main` (nodes never hard-code QoS).
@@ -34,6 +35,22 @@ EVENT_PUBLISHER_DEPTH = 1
 # A recorder must keep every step while the policy's decisions hold its executor (a few per chunk
 # pile up); an episode's worth of queue means nothing is dropped between two drains.
 RECORD_DEPTH = 1000
+
+
+# The chosen proposal travels in the label of q_values' one dim, `proposal;selected=<k>` (docs/design.md's
+# table): the three trace arrays alone do not say which proposal the chunk came from. The policy node
+# writes it (policy_runtime.trace_messages), bags keep it verbatim, bag_reader reads it back.
+SELECTED_KEY = "selected="
+
+
+def selected_label(selected: int) -> str:
+    return f"proposal;{SELECTED_KEY}{selected}"
+
+
+def selected_from_label(label: str) -> int | None:
+    """The index in a `selected_label`; None for a label without one."""
+    _, sep, value = label.partition(SELECTED_KEY)
+    return int(value) if sep and value.strip().isdigit() else None
 
 
 def qos_profiles() -> dict[str, object]:

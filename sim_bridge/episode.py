@@ -1,22 +1,25 @@
 """The simulation side without ROS: seeded OGBench episodes, chunk execution, the sim clock.
 
-`EpisodeRunner` does exactly what `trainer.evaluation.run_episode` does to the env (episode i of
-base seed S resets with seed S + i, a chunk's actions are stepped in order, the episode ends at
-terminated/truncated, success = the last step's info['success']), so ROS lockstep evaluation
-and in-process evaluation step the env identically.
+`EpisodeRunner` does to the env what `trainer.evaluation.run_episode` does (episode i of base seed
+S resets with seed S + i, chunks are stepped by trainer/rollout.py, the episode ends at
+terminated/truncated, success = the last step's info['success']), only with `clip=True`: actions
+off the wire are cast to the env's dtype and clipped, the identity on the policy's own chunks. So
+ROS lockstep evaluation and in-process evaluation step the env identically.
 
 Sim clock: `stamp_ns` = MuJoCo time of the state plus an offset that carries over from episode to
 episode, so stamps never repeat and a chunk answering an old episode's state is always stale.
 """
 from __future__ import annotations
 
+from collections.abc import Iterable
 from dataclasses import dataclass
 
 import numpy as np
 
 from preflow_ros.conversions import NS
 from preflow_ros.labels import action_labels, observation_labels
-from trainer.envs import make_env, parse_env_name
+from trainer.envs import make_env, mujoco_model_data, parse_env_name
+from trainer.rollout import chunk_steps
 
 
 @dataclass
@@ -45,14 +48,6 @@ class EpisodeOutcome:
                 "return": self.ret, "length": self.length, "reason": self.reason, "stamp_ns": stamp_ns}
 
 
-def _mujoco(env):
-    """(model, data) of an OGBench env: manipspace keeps them as _model/_data, locomotion as model/data."""
-    u = env.unwrapped
-    model = getattr(u, "_model", None) or getattr(u, "model", None)
-    data = getattr(u, "_data", None) or getattr(u, "data", None)
-    return model, data
-
-
 def _robot_joints(model) -> list[tuple[str, int, int]]:
     """(name, qpos address, dof address) of every hinge/slide joint: the robot's real joints.
     Free joints are the objects (cubes), not the robot."""
@@ -70,12 +65,11 @@ class EpisodeRunner:
         self.base_seed = base_seed
         self.obs_dim = int(self.env.observation_space.shape[0])
         self.action_dim = int(self.env.action_space.shape[0])
-        self.action_dtype = self.env.action_space.dtype
         self.dt_ns = round(float(getattr(self.env.unwrapped, "_control_timestep", None)
                                  or self.env.unwrapped.dt) * NS)
         self.labels = observation_labels(self.task, self.obs_dim)
         self.action_labels = action_labels(self.task, self.action_dim)
-        self._model, self._data = _mujoco(self.env)
+        self._model, self._data = mujoco_model_data(self.env)
         self._joints = _robot_joints(self._model) if self._model is not None else []
         self.episode = -1          # index of the current episode; -1 before the first
         self.seed = None
@@ -111,29 +105,24 @@ class EpisodeRunner:
                 "stamp_ns": self.stamp_ns, "dt_ns": self.dt_ns}
 
     def step(self, action: np.ndarray) -> StepResult:
-        # The env's own action dtype (float32): float64 arithmetic inside the env would round
-        # differently from in-process evaluation, which passes the policy's float32 actions.
-        action = np.asarray(action, dtype=self.action_dtype)
-        low, high = self.env.action_space.low, self.env.action_space.high
-        applied, start_ns = np.clip(action, low, high), self.stamp_ns
-        self.obs, reward, terminated, truncated, info = self.env.step(applied)
-        self._steps += 1
-        self.length += 1
-        self.ret += float(reward)
-        self.success = bool(info.get("success", False))
-        done = bool(terminated or truncated)
-        if done:
-            self.active = False
-            self.end_reason = "terminated" if terminated else "truncated"
-        return StepResult(self.stamp_ns, self.obs, float(reward), done, *self.joint_state(), applied, start_ns)
+        """One action (the realtime bridge's tick)."""
+        return self.execute([action])[0]
 
-    def execute(self, actions: np.ndarray) -> list[StepResult]:
+    def execute(self, actions: Iterable[np.ndarray]) -> list[StepResult]:
         """Step the chunk's actions in order; stops at the end of the episode (the rest is dropped)."""
-        results = []
-        for action in actions:
-            results.append(self.step(action))
-            if results[-1].done:
-                break
+        results, start_ns = [], self.stamp_ns
+        for step in chunk_steps(self.env, actions, clip=True):
+            self.obs = step.obs
+            self._steps += 1
+            self.length += 1
+            self.ret += step.reward
+            self.success = step.success
+            if step.done:
+                self.active = False
+                self.end_reason = "terminated" if step.terminated else "truncated"
+            results.append(StepResult(self.stamp_ns, step.obs, step.reward, step.done, *self.joint_state(),
+                                      step.action, start_ns))
+            start_ns = self.stamp_ns
         return results
 
     def outcome(self, reason: str | None = None) -> EpisodeOutcome:

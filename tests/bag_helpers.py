@@ -49,8 +49,10 @@ def scalar_msg(x: float):
 
 def record_inprocess(rec, runtime, runner, max_steps: int | None = None) -> Path:
     """One episode through the same code the nodes run (sim_bridge.episode.EpisodeRunner for the env,
-    preflow_ros.policy_runtime.PolicyRuntime for decisions), every message recorded like the node does:
-    log time = this process's clock, header stamps = sim time."""
+    stepping with trainer/rollout.py as the bridge does; preflow_ros.policy_runtime.PolicyRuntime for
+    decisions), every message recorded like the node does: log time = this process's clock, header
+    stamps = sim time. `max_steps` ends the episode at the first chunk boundary at or past it, as a
+    reset (the bridge's reset service), so a chunk is never cut."""
     from preflow_ros import conversions as cv
 
     start = runner.start()

@@ -98,7 +98,8 @@ def test_real_bags_become_transitions_from_the_executed_actions(recorded):
 
 def test_unfit_bags_are_refused_by_name_or_skipped_when_asked(recorded, tmp_path):
     from preflow_ros.bag_dataset import load_bag_transitions
-    from preflow_ros.bag_writer import BagError, EpisodeRecorder
+    from preflow_ros.bag_format import BagError
+    from preflow_ros.bag_writer import EpisodeRecorder
     from bag_helpers import observation_msg, scalar_msg
 
     ckpt, bags = recorded

@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 import yaml
 
-from preflow_ros.bag_writer import BagError, EpisodeRecorder
+from preflow_ros.bag_format import BagError
+from preflow_ros.bag_writer import EpisodeRecorder
 import bag_helpers as bh
 
 K, H, A, D = 3, 4, 5, 7
@@ -138,3 +139,84 @@ def test_misuse_and_numbering(tmp_path):
 
     ep = read_episode(left)
     assert not ep.complete and ep.outcome["complete"] is False
+
+
+def _imported_modules(module: str) -> set[str]:
+    """Every module a source file imports, at the top or inside a function."""
+    import ast
+
+    import preflow_ros
+
+    tree = ast.parse((Path(preflow_ros.__file__).parent / f"{module}.py").read_text())
+    names = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            names |= {a.name for a in node.names}
+        elif isinstance(node, ast.ImportFrom) and node.module:
+            names |= {node.module} | {f"{node.module}.{a.name}" for a in node.names}
+    return names
+
+
+@pytest.mark.unit
+def test_bag_modules_import_no_cycle():
+    """bag_format owns the layout and imports neither side; writer and reader share bag_raw, not each other."""
+    import subprocess
+    import sys
+
+    bag = {f"preflow_ros.{m}" for m in ("bag_format", "bag_raw", "bag_reader", "bag_writer")}
+    assert not _imported_modules("bag_format") & bag
+    assert not _imported_modules("bag_raw") & (bag - {"preflow_ros.bag_format"})
+    assert "preflow_ros.bag_reader" not in _imported_modules("bag_writer")
+    assert "preflow_ros.bag_writer" not in _imported_modules("bag_reader")
+    code = ("import sys, preflow_ros.bag_format; "
+            "print(sorted(m for m in sys.modules if m.startswith('preflow_ros.bag_')))")
+    alone = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True)
+    assert alone.stdout.strip() == "['preflow_ros.bag_format']"
+
+
+@pytest.mark.unit
+def test_episode_fields_table_matches_reader():
+    """bag_format.EPISODE_FIELDS is what the reader does: one reader per topic, giving exactly its fields."""
+    import dataclasses
+
+    from preflow_ros import bag_format as bf
+    from preflow_ros.bag_reader import TOPIC_READERS, Episode
+
+    assert TOPIC_READERS.keys() == bf.EPISODE_FIELDS.keys()
+    for topic, read in TOPIC_READERS.items():
+        assert set(read(None, [])) == set(bf.EPISODE_FIELDS[topic]), topic  # an absent topic: empty fields
+    table = [f for fields in bf.EPISODE_FIELDS.values() for f in fields] + list(bf.RECORD_FIELDS) + ["path", "topics"]
+    assert sorted(table) == sorted(f.name for f in dataclasses.fields(Episode))
+
+
+@pytest.mark.unit
+def test_selected_index_round_trips_through_the_q_values_label(tmp_path):
+    """The one way the chosen proposal is stored: the q_values dim label the policy node writes
+    (policy_runtime.trace_messages); equal proposals make the arrays alone ambiguous. Bags without the
+    label fall back to the legacy reconstruction, which needs distinct proposals."""
+    from types import SimpleNamespace
+
+    from preflow_ros import topics as tp
+    from preflow_ros.bag_reader import read_episode
+    from preflow_ros.policy_runtime import trace_messages
+
+    rng = np.random.default_rng(1)
+    chosen = [2, 0, 1, 1, 2]
+    for labelled in (True, False):
+        rec = EpisodeRecorder(tmp_path / str(labelled), RUN_META)
+        path = rec.start_episode({"episode": 0, "seed": 0})
+        for i, k in enumerate(chosen):
+            proposals = rng.uniform(-1, 1, size=(1 if labelled else K, H, A)).repeat(K if labelled else 1, 0)
+            proposals = proposals.astype(np.float32)
+            refinement = (0.1 * rng.normal(size=(H, A))).astype(np.float32)
+            decision = SimpleNamespace(proposals=proposals, q_values=rng.normal(size=K).astype(np.float32),
+                                       selected=k, refinement=refinement)
+            rec.write(tp.ACTION_CHUNK, bh.chunk_msg(np.clip(proposals[k] + refinement, -1, 1), i), i)
+            for topic, msg in trace_messages(decision).items():
+                if topic == tp.Q_VALUES and not labelled:  # as from a recorder that keeps no label
+                    msg = bh.multiarray_msg(decision.q_values, ["proposal"])
+                rec.write(topic, msg, i)
+        rec.end_episode({"success": False})
+        ep = read_episode(path)
+        assert ep.selected.dtype == np.int64 and ep.selected.tolist() == chosen
+    assert tp.selected_from_label(tp.selected_label(7)) == 7 and tp.selected_from_label("proposal") is None

@@ -181,7 +181,8 @@ def test_a_partial_killed_before_its_first_message_is_recoverable(tmp_path):
 
 
 def test_partials_cut_at_any_byte_are_recoverable_and_garbage_is_not(tmp_path):
-    from preflow_ros.bag_writer import BagError, EpisodeRecorder, recover_partial
+    from preflow_ros.bag_format import BagError
+    from preflow_ros.bag_writer import EpisodeRecorder, recover_partial
 
     rec = EpisodeRecorder(tmp_path / "src", {"params": {}})
     rec.start_episode({"episode": 0, "seed": 1})

@@ -96,3 +96,51 @@ def test_refinement_flow_learns_at_a_small_budget():
     _, history = train_toy(cfg, log=lambda *_: None)
     assert history[0]["kl"] > 5.0
     assert history[-1]["kl"] < 0.2 * history[0]["kl"]
+
+
+# --- the mode-collapse study (trainer/toy_study.py) ------------------------------------------------
+@pytest.mark.unit
+def test_exact_target_samples_have_the_target_mode_fractions():
+    from trainer.toy import mode_fractions, sample_target, target_mode_fractions
+
+    fractions = mode_fractions(sample_target(200_000, generator=torch.Generator().manual_seed(0)))
+    assert np.allclose(fractions, target_mode_fractions(), atol=0.005)
+
+
+@pytest.mark.unit
+def test_importance_weights_recover_the_target_from_reference_and_from_the_flow():
+    """Self-normalised weights q*/q turn reference (or initial-flow) samples into the target's mode fractions;
+    at initialisation the flow is the identity map, so its Euler density is rho's and both weights agree."""
+    from trainer.toy import MEANS, MODE_RADIUS, target_mode_fractions
+    from trainer.toy_study import StudyFlow, draw_endpoints, refined
+
+    torch.manual_seed(0)
+    y1, log_w = draw_endpoints("reference-weighted", StudyFlow(False), 400_000, TAU)
+    near = torch.cdist(refined(y1).double(), MEANS) < MODE_RADIUS
+    weighted = (torch.softmax(log_w, 0)[:, None] * near).sum(0).tolist()
+    assert np.allclose(weighted, target_mode_fractions(), atol=0.03)
+
+    y1f, log_wf = draw_endpoints("flow-weighted", StudyFlow(False), 2000, TAU)
+    assert torch.allclose(log_wf, TAU * critic_from(y1f), atol=1e-4)
+
+
+def critic_from(y):
+    from trainer.toy import critic
+    from trainer.toy_study import refined
+    return critic(refined(y))
+
+
+@pytest.mark.unit
+def test_toy_study_command_writes_rows_summary_and_plots(tmp_path):
+    out = tmp_path / "study"
+    rc = main(["toy-study", "--variants", "paper,replay,flow-weighted,reference-weighted", "--seeds", "0",
+               "--steps", "2", "--jobs", "1", "--eval-samples", "300", "--out", str(out)])
+    assert rc == 0
+    with open(out / "study.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert {r["variant"] for r in rows} == {"paper", "replay", "flow-weighted", "reference-weighted"}
+    assert all(math.isfinite(float(r["kl_euler"])) for r in rows)
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["paper"]["target_fractions"] == pytest.approx([0.219, 0.219, 0.561], abs=0.001)
+    assert (out / "modes.png").read_bytes()[:4] == b"\x89PNG" and (out / "kl.png").stat().st_size > 0
+    assert main(["toy-study", "--variants", "nope", "--out", str(out)]) == 2

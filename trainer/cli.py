@@ -6,6 +6,8 @@
     preflow eval                     # the embedded default policy on its own task, 50 episodes
     preflow eval --checkpoint runs/preflow/checkpoint --episodes 50 --seed 0 --json out.json
     preflow toy --method flow|gaussian|qam --steps 2000 --seed 0 --out runs/toy/flow   # App. toy-edit-family
+    preflow toy-study --variants paper,flow-weighted --seeds 0,1,2   # why the toy flow loses modes (docs/toy.md)
+    preflow diagnose --checkpoint runs/cs1 --all-snapshots   # does the critic rank proposals like their returns?
 
 Errors the user can fix (unknown env, missing/corrupt dataset, bad checkpoint) print one clear
 line and exit 2, never a traceback from inside torch.
@@ -203,7 +205,8 @@ class LazyCommand:
 
 
 TRAINER_COMMANDS = {"report": LazyCommand("trainer.report"), "sweep": LazyCommand("trainer.sweep"),
-                    "bench": LazyCommand("trainer.bench")}
+                    "bench": LazyCommand("trainer.bench"), "toy-study": LazyCommand("trainer.toy_study"),
+                    "diagnose": LazyCommand("trainer.diagnose")}
 
 
 def main(argv: list[str] | None = None, extra_commands: dict | None = None) -> int:

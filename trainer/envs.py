@@ -1,4 +1,5 @@
-"""OGBench single-task environment names: parsing, validation and construction.
+"""OGBench single-task environment names: parsing, validation and construction; the MuJoCo
+model and data inside a made env.
 
 A full name is ``<domain>-<dataset type>-singletask-task<N>-v0`` as in QAM/OGBench, e.g.
 ``cube-single-play-singletask-task1-v0``. Bad names fail here with the list of valid ones,
@@ -84,3 +85,13 @@ def make_env(name: str, **kwargs):
 
     spec = parse_env_name(name)
     return ogbench.make_env_and_datasets(spec.name, env_only=True, **kwargs)
+
+
+def mujoco_model_data(env):
+    """(MjModel, MjData) of an OGBench env, (None, None) without MuJoCo. Manipspace envs keep them as
+    _model/_data, locomotion (gymnasium's MujocoEnv) as model/data. The data is the simulation's own:
+    read it, never write it (preflow_ros/mujoco_scene.py says why)."""
+    u = env.unwrapped
+    model = getattr(u, "_model", None) or getattr(u, "model", None)
+    data = getattr(u, "_data", None) or getattr(u, "data", None)
+    return model, data

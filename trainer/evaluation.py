@@ -1,8 +1,9 @@
 """Evaluation in the OGBench single-task env: chunks executed open-loop, episodes seeded.
 
 Episode i of a run with seed S resets the env with seed S + i and the policy's noise with seed S + i,
-so in-process and ROS evaluation of the same checkpoint produce identical actions.
-Success is the final step's `info['success']` (QAM/OGBench protocol).
+so in-process and ROS evaluation of the same checkpoint produce identical actions. Chunks are
+stepped by trainer/rollout.py (unclipped: the policy's chunks are already in bounds); an episode
+ends at terminated/truncated and its success is the final step's `info['success']` (QAM/OGBench).
 """
 from __future__ import annotations
 
@@ -13,6 +14,7 @@ import numpy as np
 from tqdm import tqdm
 
 from trainer.envs import make_env
+from trainer.rollout import chunk_steps
 
 
 @dataclass
@@ -42,19 +44,14 @@ def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, flo
 
 
 def run_episode(env, policy, seed: int) -> tuple[bool, int, float]:
-    """One episode; returns (success, length, return)."""
-    obs, info = env.reset(seed=seed)
+    """One episode; returns (success, length, return), the return summed step by step in order."""
+    obs, _ = env.reset(seed=seed)
     policy.reset(seed)
-    length, ret, done = 0, 0.0, False
-    while not done:
-        for action in policy.decide(obs).chunk:
-            obs, reward, terminated, truncated, info = env.step(action)
-            length += 1
-            ret += float(reward)
-            done = terminated or truncated
-            if done:
-                break
-    return bool(info.get("success", False)), length, ret
+    length, ret, step = 0, 0.0, None
+    while step is None or not step.done:
+        for step in chunk_steps(env, policy.decide(obs).chunk):
+            length, ret, obs = length + 1, ret + step.reward, step.obs
+    return step.success, length, ret
 
 
 def evaluate(policy, env_name: str | None = None, episodes: int = 50, seed: int = 0,

@@ -103,9 +103,9 @@ def gaussian_log_prob(x: torch.Tensor, mean: torch.Tensor | float = 0.0, std: to
     return torch.distributions.Normal(mean, std).log_prob(x).sum(-1)
 
 
-def _log_target_unnormalised(actions: torch.Tensor) -> torch.Tensor:
+def _log_target_unnormalised(actions: torch.Tensor, tau: float = TAU) -> torch.Tensor:
     """log N(a~; a, delta^2 I) + tau Q(a~): the Gibbs target of eq. gibbs-policy with pi_beta = N(a, delta^2 I)."""
-    return gaussian_log_prob(actions, PROPOSAL.to(actions), DELTA) + TAU * critic(actions)
+    return gaussian_log_prob(actions, PROPOSAL.to(actions), DELTA) + tau * critic(actions)
 
 
 def _grid(half_width: float = 6 * DELTA, n: int = 1201):
@@ -115,16 +115,25 @@ def _grid(half_width: float = 6 * DELTA, n: int = 1201):
     return torch.stack([gx.reshape(-1), gy.reshape(-1)], -1), (axis[1] - axis[0]).item() ** 2
 
 
-@functools.lru_cache(maxsize=1)
-def log_normaliser() -> float:
+@functools.lru_cache(maxsize=None)
+def log_normaliser(tau: float = TAU) -> float:
     """log Z of the target by quadrature: the peaks are 0.2 wide, the grid spacing 0.005."""
     points, area = _grid()
-    return (torch.logsumexp(_log_target_unnormalised(points), 0) + math.log(area)).item()
+    return (torch.logsumexp(_log_target_unnormalised(points, tau), 0) + math.log(area)).item()
 
 
-def log_target(actions: torch.Tensor) -> torch.Tensor:
+def log_target(actions: torch.Tensor, tau: float = TAU) -> torch.Tensor:
     """log q*(a~), normalised."""
-    return _log_target_unnormalised(actions.double()) - log_normaliser()
+    return _log_target_unnormalised(actions.double(), tau) - log_normaliser(tau)
+
+
+def sample_target(n: int, tau: float = TAU, generator: torch.Generator | None = None) -> torch.Tensor:
+    """n exact samples of q*(a~): a grid cell drawn by its quadrature mass, then a uniform point inside it."""
+    points, area = _grid()
+    cells = torch.multinomial(torch.softmax(_log_target_unnormalised(points, tau), 0), n, replacement=True,
+                              generator=generator)
+    jitter = (torch.rand(n, ACT_DIM, dtype=points.dtype, generator=generator) - 0.5) * math.sqrt(area)
+    return points[cells] + jitter
 
 
 def mode_fractions(actions: torch.Tensor) -> list[float]:
@@ -133,11 +142,11 @@ def mode_fractions(actions: torch.Tensor) -> list[float]:
     return (dist < MODE_RADIUS).double().mean(0).tolist()
 
 
-@functools.lru_cache(maxsize=1)
-def target_mode_fractions() -> list[float]:
+@functools.lru_cache(maxsize=None)
+def target_mode_fractions(tau: float = TAU) -> list[float]:
     """The same fractions under q* itself, by quadrature."""
     points, _ = _grid()
-    p = torch.softmax(_log_target_unnormalised(points), 0)
+    p = torch.softmax(_log_target_unnormalised(points, tau), 0)
     return [(p * (torch.cdist(points, MEANS)[:, i] < MODE_RADIUS)).sum().item() for i in range(3)]
 
 
@@ -286,10 +295,10 @@ def eval_steps(steps: int, points: int) -> list[int]:
 
 
 @torch.no_grad()
-def estimate_kl(method: nn.Module, n: int) -> dict:
+def estimate_kl(method: nn.Module, n: int, tau: float = TAU) -> dict:
     """KL(q || q*) = E_{a~ ~ q}[log q(a~) - log q*(a~)] from n samples of q."""
     actions, log_q, log_q_euler = method.sample(n)
-    log_p = log_target(actions)
+    log_p = log_target(actions, tau)
     gap = log_q.double() - log_p
     return {"kl": gap.mean().item(), "stderr": (gap.std() / math.sqrt(n)).item(),
             "kl_euler": (log_q_euler.double() - log_p).mean().item(), "actions": actions}

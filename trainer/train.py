@@ -14,6 +14,7 @@ import csv
 import dataclasses
 import json
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -32,6 +33,7 @@ from trainer.envs import make_env, parse_env_name
 from trainer.evaluation import evaluate
 from trainer.policy import Policy
 from trainer.precision import compute_precision, resolve_precision
+from trainer.rollout import Step, chunk_steps
 from trainer.update import make_optimizer, update_step
 
 
@@ -246,6 +248,18 @@ def offline_phase(run: Run, progress: bool) -> None:
             run.snapshot()
 
 
+def _open_loop(env, policy, obs) -> Iterator[tuple[np.ndarray, Step]]:
+    """Endless (observation, step) pairs: each chunk decided at the current observation and stepped
+    open-loop (trainer/rollout.py, unclipped as in evaluation). An ended episode drops the rest of its
+    chunk and resets the env unseeded (its own RNG goes on); the policy's noise stream goes on too."""
+    while True:
+        for step in chunk_steps(env, policy.decide(obs).chunk):
+            yield obs, step
+            obs = step.obs
+        if step.done:
+            obs, _ = env.reset()
+
+
 def online_phase(run: Run, progress: bool) -> None:
     """QAM's online loop: one env step per iteration, chunks open-loop, UTD updates after the warm-up,
     online transitions appended to the offline data and sampled uniformly from the union."""
@@ -256,24 +270,16 @@ def online_phase(run: Run, progress: bool) -> None:
     policy = Policy(run.agent, {"env": cfg.env})
     obs, _ = env.reset(seed=cfg.seed * 100_000 + run.env_steps)  # a resumed run starts a fresh episode
     policy.reset(cfg.seed * 100_000 + run.env_steps)
-    queue: list[np.ndarray] = []
     t0, start = time.time(), run.env_steps
     bar = tqdm(range(run.env_steps + 1, cfg.online_steps + 1), initial=run.env_steps, total=cfg.online_steps,
                desc="online", unit="env step", disable=not progress, dynamic_ncols=True)
     info: dict = {}
-    for env_step in bar:
+    # zip takes the bar's next step first, so the env is never stepped past cfg.online_steps.
+    for env_step, (obs, step) in zip(bar, _open_loop(env, policy, obs)):
         run.env_steps = env_step
-        if not queue:
-            queue = list(policy.decide(obs).chunk)
-        action = queue.pop(0)
-        next_obs, reward, terminated, truncated, _ = env.step(action)
-        reward = -float(reward != 0) if sparse else float(reward)
-        run.replay.add({"observations": obs, "actions": action, "rewards": reward, "masks": 1.0 - terminated,
-                        "terminals": float(terminated or truncated), "next_observations": next_obs})
-        obs = next_obs
-        if terminated or truncated:
-            obs, _ = env.reset()
-            queue = []
+        reward = -float(step.reward != 0) if sparse else step.reward
+        run.replay.add({"observations": obs, "actions": step.action, "rewards": reward,
+                        "masks": 1.0 - step.terminated, "terminals": float(step.done), "next_observations": step.obs})
         if env_step > cfg.online_warmup:
             for _ in range(cfg.utd):
                 run.step += 1
