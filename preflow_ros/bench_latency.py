@@ -24,8 +24,10 @@ from pathlib import Path
 import numpy as np
 
 from preflow_ros import conversions as cv
+from preflow_ros.private_graph import PrivateGraph
 
 ENV = "cube-single-play-singletask-task1-v0"
+DRIVER = "bench_driver"  # the benchmark's own node: it drives the graph and times what comes back
 
 
 def paper_checkpoint(path: Path, seed: int = 0) -> Path:
@@ -60,47 +62,6 @@ def _percentiles(ms) -> dict:
             "mean_ms": round(float(ms.mean()), 2), "n": int(ms.size)}
 
 
-class _Graph:
-    """A leased localhost domain, the nodes as processes, and an in-process driver node."""
-
-    def __init__(self, workdir: Path):
-        import rclpy
-        from rclpy.executors import SingleThreadedExecutor
-
-        from preflow_ros.processes import DomainLease, localhost_env, use_localhost_graph
-
-        self.workdir, self.lease, self.procs = workdir, DomainLease(), []
-        use_localhost_graph(self.lease.domain_id)
-        self.env = localhost_env(self.lease.domain_id)
-        self.context = rclpy.Context()
-        rclpy.init(context=self.context, domain_id=self.lease.domain_id)
-        self.node = rclpy.create_node("bench_driver", context=self.context)
-        self.executor = SingleThreadedExecutor(context=self.context)
-        self.executor.add_node(self.node)
-
-    def start(self, name: str, params: dict, threads: int):
-        from preflow_ros.processes import start_node
-
-        proc = start_node(name, params, self.lease.domain_id, self.workdir, self.workdir / f"{name}.log", threads)
-        self.procs.append(proc)
-        return proc
-
-    def spin_until(self, predicate, timeout: float) -> bool:
-        from preflow_ros.spin import spin_until
-
-        return spin_until(self.executor, predicate, timeout, period=0.01)
-
-    def close(self) -> None:
-        import rclpy
-
-        from preflow_ros.processes import stop_node
-
-        for proc in self.procs:
-            stop_node(proc)
-        rclpy.try_shutdown(context=self.context)
-        self.lease.close()
-
-
 def measure_latency(ckpt: Path, k: int, chunks: int, warmup: int, threads: int, workdir: Path) -> dict:
     from sensor_msgs.msg import JointState
     from std_msgs.msg import Float32
@@ -109,53 +70,44 @@ def measure_latency(ckpt: Path, k: int, chunks: int, warmup: int, threads: int, 
     from preflow_ros import topics as tp
     from preflow_ros.labels import observation_labels
 
-    g = _Graph(workdir)
-    try:
+    with PrivateGraph(workdir, node_name=DRIVER) as g:
+        d = g.observer
         g.start("policy_node", {"checkpoint": str(ckpt), "num_proposals": k, "torch_threads": threads,
                                 "stats_period": 600.0}, threads)
-        qos = tp.qos_profiles()
-        pub = g.node.create_publisher(JointState, tp.OBSERVATION, qos[tp.OBSERVATION])
+        pub = d.publisher(tp.OBSERVATION, JointState)
         got, node_ms = {}, []
-        g.node.create_subscription(JointTrajectory, tp.ACTION_CHUNK,
-                                   lambda m: got.setdefault(cv.stamp_to_ns(m.header.stamp), time.perf_counter()), 100)
-        g.node.create_subscription(Float32, tp.LATENCY, lambda m: node_ms.append(m.data), 10_000)
-        assert g.spin_until(lambda: pub.get_subscription_count() > 0 and g.node.count_publishers(tp.ACTION_CHUNK),
+        d.subscribe(tp.ACTION_CHUNK, JointTrajectory,
+                    lambda m: got.setdefault(cv.stamp_to_ns(m.header.stamp), time.perf_counter()), 100)
+        d.subscribe(tp.LATENCY, Float32, lambda m: node_ms.append(m.data), 10_000)
+        assert d.spin_until(lambda: pub.get_subscription_count() > 0 and d.node.count_publishers(tp.ACTION_CHUNK),
                             120), "policy_node did not come up"
-        g.spin_until(lambda: False, 1.0)  # let both directions of discovery settle
+        d.spin_for(1.0)  # let both directions of discovery settle
         pool, labels, rtt = observation_pool(), observation_labels(ENV, 28), []
         for i in range(warmup + chunks):
             stamp = (i + 1) * 50_000_000
             sent = time.perf_counter()
             pub.publish(cv.observation_msg(pool[i % len(pool)], labels, stamp))
-            if not g.spin_until(lambda: stamp in got, 10.0):
+            if not d.spin_until(lambda: stamp in got, 10.0):
                 raise RuntimeError(f"no chunk for observation {i} (see {workdir}/policy_node.log)")
             if i >= warmup:
                 rtt.append((got[stamp] - sent) * 1e3)
-        g.spin_until(lambda: len(node_ms) >= warmup + chunks, 5.0)
-    finally:
-        g.close()
+        d.spin_until(lambda: len(node_ms) >= warmup + chunks, 5.0)
     return {"K": k, "node": _percentiles(node_ms[warmup:]), "round_trip": _percentiles(rtt)}
 
 
 def measure_throughput(ckpt: Path, k: int, episodes: int, threads: int, workdir: Path) -> dict:
     import torch
-    from std_msgs.msg import String
 
-    from preflow_ros import topics as tp
     from trainer.envs import make_env
     from trainer.evaluation import evaluate
     from trainer.policy import Policy
 
-    g = _Graph(workdir)
-    try:
-        events = []
-        g.node.create_subscription(String, tp.EPISODE_EVENT, lambda m: events.append((time.perf_counter(),
-                                   json.loads(m.data))), tp.qos_profiles()[tp.EPISODE_EVENT])
+    events = []  # (receipt time, event)
+    with PrivateGraph(workdir, node_name=DRIVER) as g:
+        g.observer.follow_events(lambda e: events.append((time.perf_counter(), e)))
         g.start("policy_node", {"checkpoint": str(ckpt), "num_proposals": k, "torch_threads": threads}, threads)
         g.start("sim_bridge", {"episodes": episodes}, threads)
-        assert g.spin_until(lambda: any(e["event"] == "finished" for _, e in events), 600), "episodes did not finish"
-    finally:
-        g.close()
+        assert g.observer.spin_until(g.observer.finished, 600), "episodes did not finish"
     starts = [t for t, e in events if e["event"] == "start"]
     ends = [(t, e) for t, e in events if e["event"] == "end"]
     ros_steps = sum(e["length"] for _, e in ends)

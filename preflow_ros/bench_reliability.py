@@ -20,9 +20,9 @@ import tempfile
 import time
 from pathlib import Path
 
-
 from preflow_ros import conversions as cv
-from preflow_ros.bench_latency import ENV, _Graph, _percentiles, finish, observation_pool
+from preflow_ros.bench_latency import DRIVER, ENV, _percentiles, finish, observation_pool
+from preflow_ros.private_graph import PrivateGraph
 from trainer.bench import busy_process
 
 
@@ -33,30 +33,31 @@ def measure_threads(threads: int, contention: bool, seconds: float, rate: float,
     from preflow_ros import topics as tp
     from preflow_ros.labels import observation_labels
 
-    g, busy = _Graph(workdir), None
-    try:
-        g.start("policy_node", {"num_proposals": 8, "torch_threads": threads, "stats_period": 600.0}, threads)
-        pub = g.node.create_publisher(JointState, tp.OBSERVATION, tp.qos_profiles()[tp.OBSERVATION])
-        got: dict[int, float] = {}
-        g.node.create_subscription(JointTrajectory, tp.ACTION_CHUNK,
-                                   lambda m: got.setdefault(cv.stamp_to_ns(m.header.stamp), time.perf_counter()), 100)
-        assert g.spin_until(lambda: pub.get_subscription_count() > 0 and g.node.count_publishers(tp.ACTION_CHUNK),
-                            120), "policy_node did not come up"
-        g.spin_until(lambda: False, 1.0)
-        busy = busy_process() if contention else None
-        pool, labels, sent = observation_pool(), observation_labels(ENV, 28), {}
-        period, start = 1.0 / rate, time.perf_counter()
-        for i in range(int(seconds * rate)):
-            stamp = (i + 1) * 50_000_000
-            sent[stamp] = time.perf_counter()
-            pub.publish(cv.observation_msg(pool[i % len(pool)], labels, stamp))
-            g.spin_until(lambda: time.perf_counter() >= start + (i + 1) * period, period + 1.0)
-        g.spin_until(lambda: False, 1.0)
-    finally:
-        if busy is not None:
-            busy.kill()
-            busy.wait()
-        g.close()
+    busy = None
+    with PrivateGraph(workdir, node_name=DRIVER) as g:
+        d = g.observer
+        try:
+            g.start("policy_node", {"num_proposals": 8, "torch_threads": threads, "stats_period": 600.0}, threads)
+            pub = d.publisher(tp.OBSERVATION, JointState)
+            got: dict[int, float] = {}
+            d.subscribe(tp.ACTION_CHUNK, JointTrajectory,
+                        lambda m: got.setdefault(cv.stamp_to_ns(m.header.stamp), time.perf_counter()), 100)
+            assert d.spin_until(lambda: pub.get_subscription_count() > 0 and d.node.count_publishers(tp.ACTION_CHUNK),
+                                120), "policy_node did not come up"
+            d.spin_for(1.0)
+            busy = busy_process() if contention else None
+            pool, labels, sent = observation_pool(), observation_labels(ENV, 28), {}
+            period, start = 1.0 / rate, time.perf_counter()
+            for i in range(int(seconds * rate)):
+                stamp = (i + 1) * 50_000_000
+                sent[stamp] = time.perf_counter()
+                pub.publish(cv.observation_msg(pool[i % len(pool)], labels, stamp))
+                d.spin_until(lambda: time.perf_counter() >= start + (i + 1) * period, period + 1.0)
+            d.spin_for(1.0)
+        finally:
+            if busy is not None:
+                busy.kill()
+                busy.wait()
     rtt = [(got[s] - t) * 1e3 for s, t in sent.items() if s in got]
     return {"torch_threads": threads, "contention": contention, "rate_hz": rate, "sent": len(sent),
             "answered": len(rtt), "answered_share": round(len(rtt) / len(sent), 4),
@@ -64,21 +65,16 @@ def measure_threads(threads: int, contention: bool, seconds: float, rate: float,
 
 
 def measure_flood(flood_rate: float, episodes: int, workdir: Path, flood_resend_timeout: float = 0.1) -> dict:
-    from std_msgs.msg import String
     from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
     from preflow_ros import topics as tp
 
-    g, events = _Graph(workdir), []
-    diag: dict = {}
-    try:
-        from diagnostic_msgs.msg import DiagnosticArray
-
-        g.node.create_subscription(String, tp.EPISODE_EVENT, lambda m: events.append((time.perf_counter(),
-                                   json.loads(m.data))), tp.qos_profiles()[tp.EPISODE_EVENT])
-        g.node.create_subscription(DiagnosticArray, tp.DIAGNOSTICS,
-                                   lambda m: diag.update(cv.diagnostics_values(m)), 10)
-        flood_pub = g.node.create_publisher(JointTrajectory, tp.ACTION_CHUNK, tp.qos_profiles()[tp.ACTION_CHUNK])
+    events = []  # (receipt time, event)
+    with PrivateGraph(workdir, node_name=DRIVER) as g:
+        d = g.observer
+        d.follow_events(lambda e: events.append((time.perf_counter(), e)))
+        diag = d.follow_diagnostics()
+        flood_pub = d.publisher(tp.ACTION_CHUNK, JointTrajectory)
         g.start("policy_node", {"torch_threads": 1}, 1)
         g.start("sim_bridge", {"episodes": episodes, "diagnostics_period": 0.5,
                                "flood_resend_timeout": flood_resend_timeout}, 1)
@@ -86,7 +82,7 @@ def measure_flood(flood_rate: float, episodes: int, workdir: Path, flood_resend_
         stale.header.stamp = cv.ns_to_stamp(1)
         sent, t_flood = 0, None
         deadline = time.monotonic() + 900
-        while not any(e["event"] == "finished" for _, e in events):
+        while not d.finished():
             if time.monotonic() > deadline:
                 raise RuntimeError("episodes did not finish")
             if flood_rate and any(e["event"] == "start" for _, e in events):
@@ -94,10 +90,8 @@ def measure_flood(flood_rate: float, episodes: int, workdir: Path, flood_resend_
                 while sent < (time.monotonic() - t_flood) * flood_rate:  # a steady rate, not a burst
                     flood_pub.publish(stale)
                     sent += 1
-            g.executor.spin_once(timeout_sec=0.001 if flood_rate else 0.05)
-        g.spin_until(lambda: False, 1.0)
-    finally:
-        g.close()
+            d.spin_once(0.001 if flood_rate else 0.05)
+        d.spin_for(1.0)
     starts = [t for t, e in events if e["event"] == "start"]
     ends = [(t, e) for t, e in events if e["event"] == "end"]
     steps = sum(e["length"] for _, e in ends)

@@ -9,7 +9,6 @@ prints the success rate and the policy node's obs-in -> chunk-out latency p50/p9
 """
 from __future__ import annotations
 
-import json
 import time
 from pathlib import Path
 
@@ -26,6 +25,8 @@ def add_arguments(p) -> None:
     p.add_argument("--out", default="preflow_demo", help="output directory (default ./preflow_demo)")
     p.add_argument("--seed", type=int, default=0, help="base seed: episode i uses seed + i (default 0)")
     p.add_argument("--checkpoint", default=None, help="checkpoint directory (default: the embedded policy)")
+    p.add_argument("--num-proposals", type=int, default=0, metavar="K",
+                   help="K behavior proposals per decision (default 0: the checkpoint's)")
     p.add_argument("--env", default=None, help="env (default: the checkpoint's own task)")
     p.add_argument("--no-rerun", action="store_true", help="do not write the .rrd")
     p.add_argument("--timeout", type=float, default=600.0, help="give up after this many seconds")
@@ -43,55 +44,26 @@ def _log_tail(path: Path, lines: int = 15) -> str:
     return "\n".join(path.read_text(errors="replace").splitlines()[-lines:]) if path.exists() else "(no log)"
 
 
-class _Monitor:
-    """An in-process rclpy node that follows episode events and the nodes' diagnostics."""
-
-    def __init__(self, context):
-        import rclpy
-        from diagnostic_msgs.msg import DiagnosticArray
-        from std_msgs.msg import String
-
-        from preflow_ros import conversions as cv
-        from preflow_ros import topics as tp
-
-        self.node = rclpy.create_node("preflow_demo_monitor", context=context)
-        self.events: list[dict] = []
-        self.diagnostics: dict[str, dict] = {}
-        qos = tp.qos_profiles()
-        self.node.create_subscription(String, tp.EPISODE_EVENT, lambda m: self.events.append(json.loads(m.data)),
-                                      qos[tp.EPISODE_EVENT])
-        self.node.create_subscription(DiagnosticArray, tp.DIAGNOSTICS,
-                                      lambda m: self.diagnostics.update(cv.diagnostics_values(m)), qos[tp.DIAGNOSTICS])
-        from rclpy.executors import SingleThreadedExecutor
-
-        self.executor = SingleThreadedExecutor(context=context)
-        self.executor.add_node(self.node)
-
-    def spin(self, seconds: float) -> None:
-        self.executor.spin_once(timeout_sec=seconds)
-
-    def ends(self) -> list[dict]:
-        return [e for e in self.events if e["event"] == "end"]
-
-
-def _wait(monitor, procs, logs, until, timeout: float, what: str) -> None:
+def _wait(g, until, timeout: float, what: str) -> None:
+    """Spin the graph's observer until `until()`; a node exiting or the deadline is a DemoError."""
     deadline = time.monotonic() + timeout
     while not until():
-        for name, proc in procs.items():
+        for name, proc in g.procs.items():
             if proc.poll() is not None:
                 raise DemoError(f"{name} exited with code {proc.returncode} while {what}; "
-                                f"log {logs[name]}:\n{_log_tail(logs[name])}")
+                                f"log {g.log_path(name)}:\n{_log_tail(g.log_path(name))}")
         if time.monotonic() > deadline:
-            raise DemoError(f"timed out after {timeout:.0f} s while {what}; logs in {logs['policy_node'].parent}")
-        monitor.spin(0.1)
+            raise DemoError(f"timed out after {timeout:.0f} s while {what}; logs in {g.workdir}")
+        g.observer.spin_once(0.1)
 
 
-def _run_episodes(monitor, procs, logs, episodes: int, timeout: float) -> list[dict]:
+def _run_episodes(g, episodes: int, timeout: float) -> list[dict]:
     from tqdm import tqdm
 
+    monitor = g.observer
     bar = tqdm(total=episodes, desc="demo episodes", unit="ep")
     try:
-        _wait(monitor, procs, logs, lambda: monitor.events, STARTUP_TIMEOUT_S, "starting the nodes")
+        _wait(g, lambda: monitor.events, STARTUP_TIMEOUT_S, "starting the nodes")
         shown = 0
         def progress() -> bool:
             nonlocal shown
@@ -100,17 +72,15 @@ def _run_episodes(monitor, procs, logs, episodes: int, timeout: float) -> list[d
                           f"return {e['return']:.1f}, length {e['length']}")
                 bar.update(1)
                 shown += 1
-            return any(e["event"] == "finished" for e in monitor.events)
-        _wait(monitor, procs, logs, progress, timeout, "running episodes")
+            return monitor.finished()
+        _wait(g, progress, timeout, "running episodes")
     finally:
         bar.close()
     return monitor.ends()
 
 
 def run(args) -> dict:
-    import rclpy
-
-    from preflow_ros.processes import DomainLease, localhost_env, start_node, stop_node
+    from preflow_ros.private_graph import PrivateGraph
 
     if args.episodes < 1:
         raise ValueError("--episodes must be >= 1")
@@ -122,35 +92,23 @@ def run(args) -> dict:
 
     policy_params = {"checkpoint": str(resolve_checkpoint(args.checkpoint).resolve()) if args.checkpoint else "",
                      "record_dir": str(out / "bags"), "rerun_mode": "off" if rrd is None else "file",
-                     "rerun_path": str(rrd or ""), "seed": args.seed, "stats_period": 5.0}
+                     "rerun_path": str(rrd or ""), "seed": args.seed, "stats_period": 5.0,
+                     "num_proposals": args.num_proposals}
     bridge_params = {"env": env_name, "mode": "lockstep", "seed": args.seed, "episodes": args.episodes}
-    logs = {name: out / "logs" / f"{name}.log" for name in ("policy_node", "sim_bridge")}
-    with DomainLease() as lease:
-        procs = {name: start_node(name, params, lease.domain_id, out / "logs", logs[name])
-                 for name, params in (("policy_node", policy_params), ("sim_bridge", bridge_params))}
-        _use_private_graph(localhost_env(lease.domain_id))  # read when the context creates its participant
-        context = rclpy.Context()
-        rclpy.init(context=context, domain_id=lease.domain_id)
+    with PrivateGraph(out / "logs", node_name="preflow_demo_monitor") as g:  # logs/<node>.log
+        g.observer.follow_events()
+        g.observer.follow_diagnostics()
         try:
-            monitor = _Monitor(context)
+            for name, params in (("policy_node", policy_params), ("sim_bridge", bridge_params)):
+                g.start(name, params)
             print(f"preflow demo: {args.episodes} lockstep episodes of {env_name}, seed {args.seed}, "
-                  f"ROS_DOMAIN_ID {lease.domain_id} (localhost only)")
-            ends = _run_episodes(monitor, procs, logs, args.episodes, args.timeout)
-            monitor.spin(0.5)  # the policy node publishes its diagnostics on the last end event
-            latency = monitor.diagnostics.get("policy_node", {})
+                  f"ROS_DOMAIN_ID {g.domain_id} (localhost only)")
+            ends = _run_episodes(g, args.episodes, args.timeout)
+            g.observer.spin_once(0.5)  # the policy node publishes its diagnostics on the last end event
+            latency = g.observer.diagnostics.get("policy_node", {})
         finally:
-            codes = {name: stop_node(proc) for name, proc in procs.items()}  # SIGINT: bags and .rrd finalised
-            rclpy.try_shutdown(context=context)
+            codes = g.stop_all()  # SIGINT: bags and .rrd finalised
     return _summary(args, env_name, ends, latency, out, rrd, codes)
-
-
-def _use_private_graph(env: dict) -> None:
-    """The monitor's own participant must join the nodes' private localhost graph."""
-    import os
-
-    for key in ("ROS_AUTOMATIC_DISCOVERY_RANGE", "FASTRTPS_DEFAULT_PROFILES_FILE", "RMW_IMPLEMENTATION"):
-        os.environ[key] = env[key]
-    os.environ.pop("ROS_LOCALHOST_ONLY", None)
 
 
 def _summary(args, env_name, ends, latency, out: Path, rrd, codes) -> dict:

@@ -1,9 +1,10 @@
 """Run the ROS nodes as child processes on a private, localhost-only ROS graph.
 
-Used by `preflow demo`, the benchmarks and the tests. Each run gets its own ROS_DOMAIN_ID,
-leased with a file lock so concurrent runs on one machine never share a graph, and the Fast DDS
-profile `fastdds_localhost.xml`, which binds discovery and data to 127.0.0.1 and shared memory
-(`ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST` alone still opens sockets on every interface).
+The parts `preflow_ros/private_graph.py` is built from (the demo, the benchmarks and the ROS tests
+use that); `tests/test_replay.py` uses the lease and the environment directly. Each run gets its
+own ROS_DOMAIN_ID, leased with a file lock so concurrent runs on one machine never share a graph,
+and the Fast DDS profile `fastdds_localhost.xml`, which binds discovery and data to 127.0.0.1 and
+shared memory (`ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST` alone still opens sockets on every interface).
 """
 from __future__ import annotations
 
@@ -54,12 +55,6 @@ def localhost_env(domain_id: int, base: dict | None = None, **extra: str) -> dic
     return env
 
 
-def use_localhost_graph(domain_id: int) -> None:
-    """Point this process's own rclpy at the same private graph (call before rclpy.init)."""
-    os.environ.update(localhost_env(domain_id, base={}))
-    os.environ.pop("ROS_LOCALHOST_ONLY", None)
-
-
 def write_params(path: Path, params: dict) -> Path:
     """A ROS params file (`/**: ros__parameters:`); YAML quoting keeps 'off' a string, not a bool."""
     import yaml
@@ -68,15 +63,16 @@ def write_params(path: Path, params: dict) -> Path:
     return path
 
 
-def start_node(name: str, params: dict, domain_id: int, workdir: Path, log: Path | None = None,
-               torch_threads: int | None = None) -> subprocess.Popen:
-    """`python -m <node module> --ros-args --params-file ...`, stdout+stderr to `log` (or inherited)."""
+def start_node(name: str, params: dict, env: dict, workdir: Path, log: Path, executable: Path | None = None,
+               ros_args: tuple = ()) -> subprocess.Popen:
+    """`python -m <node module>` (or an installed `executable`, as `ros2 run` runs it)
+    `--ros-args [ros_args] --params-file ...`, stdout+stderr to `log`."""
     param_file = write_params(Path(workdir) / f"{name}.params.yaml", params)
-    env = localhost_env(domain_id, **({"OMP_NUM_THREADS": str(torch_threads)} if torch_threads else {}))
-    out = open(log, "w") if log else None
-    cmd = [sys.executable, "-m", MODULES[name], "--ros-args", "--params-file", str(param_file)]
-    return subprocess.Popen(cmd, env=env, stdout=out, stderr=subprocess.STDOUT if out else None,
-                            start_new_session=True)  # its own process group: Ctrl-C in a terminal reaches us only
+    cmd = [str(executable)] if executable else [sys.executable, "-m", MODULES[name]]
+    with open(log, "w") as out:  # the child has its own copy of the descriptor
+        return subprocess.Popen([*cmd, "--ros-args", *ros_args, "--params-file", str(param_file)], env=env,
+                                stdout=out, stderr=subprocess.STDOUT,
+                                start_new_session=True)  # its own process group: Ctrl-C in a terminal reaches us only
 
 
 def stop_node(proc: subprocess.Popen, timeout: float = 10.0) -> int:

@@ -66,6 +66,12 @@ def fuzz_chunks(rng: np.random.Generator, n: int) -> list[JointTrajectory]:
     return out
 
 
+def rejected_enough(policy: dict) -> bool:
+    """The policy node has counted the fuzzed events and observations as rejected."""
+    events = int(policy.get("rejected_bad_event", 0)) + int(policy.get("rejected_bad_json", 0))
+    return events >= 10 and int(policy.get("rejected_out_of_range", 0)) >= 1
+
+
 @pytest.fixture(scope="module")
 def checkpoint(tmp_path_factory):
     return tiny_checkpoint(tmp_path_factory.mktemp("ckpt") / "tiny")
@@ -75,7 +81,7 @@ def test_fuzzed_events_observations_and_chunks_never_stop_a_node_or_reach_the_wi
     rng, nrng = random.Random(0), np.random.default_rng(0)
     with RosGraph(tmp_path) as g:
         g.start("policy_node", checkpoint=str(checkpoint), record_dir=str(tmp_path / "bags"))
-        p = g.probe
+        p = g.observer
         chunks = p.collect("action_chunk", JointTrajectory, depth=5000)
         assert p.wait_for_subscriber("episode/event", String) and p.wait_for_subscriber("observation", JointState)
         for msg in fuzz_events(rng, 800):
@@ -84,14 +90,13 @@ def test_fuzzed_events_observations_and_chunks_never_stop_a_node_or_reach_the_wi
         for msg in fuzz_observations(nrng, 1200):
             p.publish("observation", msg)
             p.executor.spin_once(timeout_sec=0.0)
-        p.spin_for(1.0)
+        p.spin_until(lambda: rejected_enough(p.diagnostics.get("policy_node", {})), timeout=30)
         assert g.alive("policy_node"), g.log("policy_node")[-3000:]
-        policy = p.diagnostics["policy_node"]
-        assert int(policy.get("rejected_bad_event", 0)) + int(policy.get("rejected_bad_json", 0)) >= 10
-        assert int(policy.get("rejected_out_of_range", 0)) >= 1
+        assert rejected_enough(p.diagnostics["policy_node"]), p.diagnostics["policy_node"]
 
         # The node restarts and meets the last bad event again (TRANSIENT_LOCAL): it must keep serving.
         assert g.stop("policy_node") == 0
+        p.events.clear()  # the probe hears its own fuzz too (two are valid "finished"): the bridge's from here on
         p.publish("episode/event", String(data=KNOWN_KILLERS[0]))
         g.start("policy_node", checkpoint=str(checkpoint), record_dir=str(tmp_path / "bags"))
         g.start("sim_bridge", episodes=1, seed=0)
@@ -101,7 +106,7 @@ def test_fuzzed_events_observations_and_chunks_never_stop_a_node_or_reach_the_wi
             p.publish("action_chunk", msg)
             p.executor.spin_once(timeout_sec=0.0)
         assert p.spin_until(p.finished, timeout=120), g.log("sim_bridge")[-3000:]
-        p.spin_for(1.0)
+        assert p.wait_for_diagnostics("sim_bridge")  # its counts of the fuzzed chunks, after the episode
         assert g.alive("policy_node") and g.alive("sim_bridge")
         bridge = p.diagnostics["sim_bridge"]
         logs = g.log("policy_node") + g.log("sim_bridge")

@@ -96,8 +96,8 @@ def test_installed_executables_serve_an_episode(colcon_prefix, tmp_path):
         g.start_executable("policy_node", exes["policy_node"], {"checkpoint": str(ckpt), "torch_threads": 1},
                            env, ros_args=("--params-file", str(installed_yaml)))
         g.start_executable("sim_bridge", exes["sim_bridge"], {"episodes": 1}, env)
-        assert g.probe.spin_until(g.probe.finished, timeout=120), g.log("policy_node")[-2000:]
-        assert g.probe.ends()[0]["length"] == 200
+        assert g.observer.spin_until(g.observer.finished, timeout=120), g.log("policy_node")[-2000:]
+        assert g.observer.ends()[0]["length"] == 200
         assert g.stop("policy_node") == 0 and g.stop("sim_bridge") == 0
 
 

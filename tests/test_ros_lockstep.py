@@ -52,9 +52,10 @@ def test_ros_lockstep_matches_in_process_evaluation(tmp_path, checkpoint):
     with RosGraph(tmp_path) as g:
         g.start("policy_node", checkpoint=str(checkpoint), record_dir=str(tmp_path / "bags"))
         g.start("sim_bridge", episodes=EPISODES, seed=SEED)
-        assert g.probe.spin_until(g.probe.finished, timeout=120), g.log("sim_bridge")[-2000:]
-        g.probe.spin_for(1.0)  # the nodes' last diagnostics
-        policy_diag, bridge_diag = g.probe.diagnostics["policy_node"], g.probe.diagnostics["sim_bridge"]
+        assert g.observer.spin_until(g.observer.finished, timeout=120), g.log("sim_bridge")[-2000:]
+        # The counters are final once the last episode ended: take the reports published after that.
+        assert g.observer.wait_for_diagnostics("policy_node", "sim_bridge"), g.log("policy_node")[-2000:]
+        policy_diag, bridge_diag = g.observer.diagnostics["policy_node"], g.observer.diagnostics["sim_bridge"]
         assert g.stop("policy_node") == 0 and g.stop("sim_bridge") == 0
 
     expected, recorded = in_process(checkpoint)

@@ -4,6 +4,7 @@ Real time mode runs an episode at the control rate."""
 from __future__ import annotations
 
 import signal
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -69,7 +70,7 @@ def test_bad_input_on_every_topic_is_counted_and_never_stops_a_node(tmp_path, ch
     with RosGraph(tmp_path) as g:
         g.start("policy_node", checkpoint=str(checkpoint), record_dir=str(tmp_path / "bags"))
         g.start("sim_bridge", episodes=0, auto_reset=False, seed=0)
-        p = g.probe
+        p = g.observer
         assert p.spin_until(lambda: p.ends(), timeout=90), g.log("sim_bridge")[-2000:]
         for topic, kind in (("observation", JointState), ("action_chunk", JointTrajectory),
                             ("episode/event", String), ("joint_states", JointState), ("reward", Float32)):
@@ -85,7 +86,7 @@ def test_bad_input_on_every_topic_is_counted_and_never_stops_a_node(tmp_path, ch
             p.spin_for(0.15)  # depth-1 observation queue: give each message its own turn
         assert p.call_reset().success
         assert p.spin_until(lambda: len(p.ends()) >= 2, timeout=90), g.log("sim_bridge")[-2000:]
-        p.spin_for(1.0)
+        assert p.wait_for_diagnostics("policy_node", "sim_bridge")  # counted by now: the reports after it
         assert g.alive("policy_node") and g.alive("sim_bridge")
         policy, bridge = p.diagnostics["policy_node"], p.diagnostics["sim_bridge"]
         assert g.stop("policy_node") == 0 and g.stop("sim_bridge") == 0
@@ -102,17 +103,31 @@ def test_bad_input_on_every_topic_is_counted_and_never_stops_a_node(tmp_path, ch
     assert [e["length"] for e in p.ends()] == [200, 200]
 
 
+def flushed_since_seen(sizes: dict, path: Path) -> bool:
+    """`path` has grown since this first saw it: the recorder flushed messages into it. (A stat, not a
+    read: parsing a bag takes about as long as an episode lasts on this machine.)"""
+    try:
+        size = path.stat().st_size
+    except FileNotFoundError:  # not open yet, or renamed to .mcap: not the open episode
+        return False
+    return size > sizes.setdefault(path, size)
+
+
 def test_killing_the_policy_node_mid_episode_leaves_earlier_bags_readable(tmp_path, checkpoint):
     bags = tmp_path / "bags"
     with RosGraph(tmp_path) as g:
         # Flushing every 0.1 s: the killed episode has data on disk to recover (it lasts < 1 s here).
         g.start("policy_node", checkpoint=str(checkpoint), record_dir=str(bags), record_flush_period=0.1)
         g.start("sim_bridge", episodes=0, seed=0)
-        p = g.probe
+        p = g.observer
         assert p.spin_until(lambda: len(p.ends()) >= 2, timeout=90), g.log("sim_bridge")[-2000:]
         starts = lambda: [e for e in p.events if e["event"] == "start"]  # noqa: E731
         assert p.spin_until(lambda: len(starts()) > len(p.ends()), timeout=30)  # inside an episode
-        p.spin_for(0.3)
+        # Data of the episode the probe saw start is on disk (bag N is episode N: the node recorded all
+        # from the first), so the kill is mid-episode and the probe is not behind when it counts ends.
+        sizes: dict = {}
+        open_bag = lambda: bags / f"episode_{starts()[-1]['episode']:04d}.mcap.partial"  # noqa: E731
+        assert p.spin_until(lambda: flushed_since_seen(sizes, open_bag()), timeout=30)
         g.procs["policy_node"].send_signal(signal.SIGKILL)
         assert g.procs["policy_node"].wait(10) == -signal.SIGKILL
         finished = [f for f in bags.iterdir() if f.name.endswith(".mcap")]
@@ -140,10 +155,10 @@ def test_realtime_mode_runs_an_episode_at_the_control_rate(tmp_path, checkpoint)
     with RosGraph(tmp_path) as g:
         g.start("policy_node", checkpoint=str(checkpoint))
         g.start("sim_bridge", episodes=2, mode="realtime")
-        p = g.probe
+        p = g.observer
         assert p.spin_until(lambda: p.events, timeout=90)
         assert p.spin_until(p.finished, timeout=60), g.log("sim_bridge")[-2000:]
-        p.spin_for(1.0)
+        assert p.wait_for_diagnostics("sim_bridge")
         bridge = p.diagnostics["sim_bridge"]
     start, end = p.events[0], p.ends()[0]
     assert end["length"] == 200 and end["stamp_ns"] - start["stamp_ns"] == 200 * 50_000_000
