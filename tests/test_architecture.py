@@ -1,0 +1,68 @@
+"""The module graph stays a tree of owners: no import cycle anywhere in the project (function-level imports
+included), and the trainer, which owns the policy math, imports no ROS (it runs on a machine without it)."""
+import ast
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+PACKAGES = ("trainer", "preflow_ros", "sim_bridge")
+
+
+def _modules() -> dict[str, Path]:
+    mods = {}
+    for pkg in PACKAGES:
+        for path in (ROOT / pkg).rglob("*.py"):
+            parts = path.relative_to(ROOT).with_suffix("").parts
+            mods[".".join(parts[:-1] if parts[-1] == "__init__" else parts)] = path
+    return mods
+
+
+def _imports(path: Path) -> set[str]:
+    """Every absolute module name an import statement in the file names (at any depth)."""
+    names = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+            names |= {node.module} | {f"{node.module}.{a.name}" for a in node.names}
+        elif isinstance(node, ast.Import):
+            names |= {a.name for a in node.names}
+    return names
+
+
+@pytest.mark.unit
+def test_no_import_cycle_between_project_modules():
+    mods = _modules()
+    graph = {m: {d for d in _imports(p) if d in mods and d != m and d not in PACKAGES} for m, p in mods.items()}
+    done, cycles = set(), []
+
+    def visit(m, stack):
+        for d in graph[m]:
+            if d in stack:
+                cycles.append(stack[stack.index(d):] + [d])
+            elif d not in done:
+                visit(d, stack + [d])
+        done.add(m)
+
+    for m in graph:
+        if m not in done:
+            visit(m, [m])
+    assert not cycles, "import cycles: " + "; ".join(" -> ".join(c) for c in cycles)
+
+
+@pytest.mark.unit
+def test_the_trainer_runs_without_ros():
+    """The trainer may read bags (pure-Python MCAP modules of preflow_ros) but never imports rclpy or message
+    packages, so `preflow train` works on a machine without ROS."""
+    mods = _modules()
+    trainer_mods = sorted(m for m in mods if m.startswith("trainer"))
+    lazy = sorted({d for m in trainer_mods for d in _imports(mods[m]) if d in mods and not d.startswith("trainer")})
+    code = ("import importlib, sys\n"
+            f"for m in {trainer_mods + lazy!r}: importlib.import_module(m)\n"
+            "print(sorted({n.split('.')[0] for n in sys.modules} & {'rclpy', 'std_msgs', 'diagnostic_msgs', "
+            "'rosidl_runtime_py'}))")
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert lazy, "expected the trainer's lazy bag imports to be found"
+    assert out.stdout.strip() == "[]", f"importing the trainer loaded ROS: {out.stdout}"
