@@ -6,6 +6,7 @@
     preflow eval                     # the embedded default policy on its own task, 50 episodes
     preflow eval --checkpoint runs/preflow/checkpoint --episodes 50 --seed 0 --json out.json
     preflow toy --method flow|gaussian|qam --steps 2000 --seed 0 --out runs/toy/flow   # App. toy-edit-family
+    preflow ablate --checkpoint cube-single-task1 --episodes 100     # K=1/delta=0, K=1, delta=0, both (paired)
     preflow toy-study --variants paper,flow-weighted --seeds 0,1,2   # why the toy flow loses modes (docs/toy.md)
     preflow diagnose --checkpoint runs/cs1 --all-snapshots   # does the critic rank proposals like their returns?
 
@@ -206,7 +207,8 @@ class LazyCommand:
 
 TRAINER_COMMANDS = {"report": LazyCommand("trainer.report"), "sweep": LazyCommand("trainer.sweep"),
                     "bench": LazyCommand("trainer.bench"), "toy-study": LazyCommand("trainer.toy_study"),
-                    "diagnose": LazyCommand("trainer.diagnose")}
+                    "diagnose": LazyCommand("trainer.diagnose"),
+                    "ablate": LazyCommand("trainer.ablate")}
 
 
 def main(argv: list[str] | None = None, extra_commands: dict | None = None) -> int:
