@@ -52,6 +52,7 @@ class Variant:
     warmup: int = 0                   # linear learning-rate warm-up steps
     tau: float = TAU
     exact_start: int = 0              # the first N steps regress on exact samples of q* (start at the target)
+    weight_power: float = 1.0         # importance weights w^beta: beta < 1 trades the weights' bias for variance
     batch_size: int = 256
 
 
@@ -78,6 +79,9 @@ VARIANTS = {
     "flow-weighted": Variant("on-policy endpoints reweighted by q*/q_phi (the Euler map's exact density): a "
                              "restoring force on the mode weights", "importance sampling",
                              endpoints="flow-weighted"),
+    "flow-tempered": Variant("the same with tempered weights (q*/q_phi)^0.5: still q* at the fixed point, less "
+                             "variance, so the flow can sharpen", "tempered importance sampling",
+                             endpoints="flow-weighted", weight_power=0.5),
 }
 
 
@@ -140,14 +144,14 @@ class EndpointBuffer:
 
 
 def regression_loss(flow: StudyFlow, y1: torch.Tensor, log_w: torch.Tensor | None, tau: float,
-                    time_weight: bool) -> torch.Tensor:
+                    time_weight: bool, weight_power: float = 1.0) -> torch.Tensor:
     """eq. actor-loss on the bridge of eq. reference-bridge, with optional sample and time weights."""
     grad_q = critic_grad(refined(y1)).to(y1.dtype)
     t = torch.rand(len(y1), 1)
     y_t = reference_bridge(y1, t, torch.randn_like(y1))                   # eq. reference-bridge
     v_tgt = refinement_velocity_target(y_t, t, grad_q, tau, DELTA)       # eq. vtgt
     err = ((flow(y_t, t) - v_tgt) ** 2).sum(-1)
-    w = torch.ones_like(err) if log_w is None else torch.softmax(log_w.float(), 0) * len(err)  # self-normalised
+    w = torch.ones_like(err) if log_w is None else torch.softmax(weight_power * log_w.float(), 0) * len(err)
     if time_weight:
         w_t = (2 * t / (1 - t).clamp_min(1e-3)).squeeze(-1)              # eq. app-velocity-weight
         w = w * w_t / w_t.mean()
@@ -185,7 +189,8 @@ def train_variant(name: str, variant: Variant, seed: int, steps: int, eval_sampl
         kind = "target" if step < variant.exact_start else variant.endpoints
         if step % variant.regressions_per_batch == 0 or step == variant.exact_start:
             buffer.push(*draw_endpoints(kind, flow, variant.batch_size, variant.tau))
-        loss = regression_loss(flow, *buffer.sample(variant.batch_size), variant.tau, variant.time_weight)
+        loss = regression_loss(flow, *buffer.sample(variant.batch_size), variant.tau, variant.time_weight,
+                               variant.weight_power)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         nn.utils.clip_grad_norm_(flow.parameters(), 1.0)
@@ -277,6 +282,7 @@ def run_study(names: list[str], seeds: list[int], steps: int, out: Path, jobs: i
                 + " ".join(f"{final[f'near_mu{i + 1}']:.3f}" for i in range(3))
                 + f"  kl_euler {final['kl_euler']:.3f}  {final['wall_s']:.0f} s")
             rows += result
+            write_rows(rows, out)  # after every run, so a stopped study keeps what it finished (--combine reads it)
     return write_outputs(rows, out)
 
 
@@ -290,16 +296,33 @@ def read_rows(paths: list[Path]) -> list[dict]:
     return rows
 
 
-def write_outputs(rows: list[dict], out: Path) -> dict:
+def write_rows(rows: list[dict], out: Path) -> None:
     out.mkdir(parents=True, exist_ok=True)
     with open(out / "study.csv", "w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=list(rows[0]))
         writer.writeheader()
         writer.writerows(rows)
+
+
+def write_outputs(rows: list[dict], out: Path) -> dict:
+    write_rows(rows, out)
     summary = summarise(rows)
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     plot_study(rows, out)
     return summary
+
+
+def markdown_table(summary: dict) -> str:
+    """One row per variant: final near-mode fractions (mean ± sd over seeds), the largest gap, kl_euler."""
+    lines = ["| variant | hypothesis | near μ₁ | near μ₂ | near μ₃ | target | largest gap (per seed) | kl_euler |",
+             "|---|---|---|---|---|---|---|---|"]
+    for name, s in summary.items():
+        cells = [f"{m:.3f} ± {sd:.3f}" for m, sd in zip(s["fractions_mean"], s["fractions_sd"])]
+        gaps = " / ".join(f"{g:.2f}" for g in s["max_gap_per_seed"])
+        lines.append(f"| `{name}` | {s['hypothesis']} | {' | '.join(cells)} | "
+                     f"{' / '.join(f'{f:.3f}' for f in s['target_fractions'])} | {gaps} | "
+                     f"{s['kl_euler_mean']:.2f} ± {s['kl_euler_sd']:.2f} |")
+    return "\n".join(lines) + "\n"
 
 
 def add_arguments(p) -> None:
@@ -311,6 +334,7 @@ def add_arguments(p) -> None:
     p.add_argument("--out", default="runs/toy-study")
     p.add_argument("--combine", default=None, help="comma list of earlier --out folders: summarise and plot their "
                                                    "runs together into --out instead of training")
+    p.add_argument("--markdown", default=None, help="write the results table here")
     p.add_argument("--json", help="write the summary here too")
 
 
@@ -321,6 +345,8 @@ def run(args) -> dict:
         summary = write_outputs(read_rows([Path(d) for d in args.combine.split(",") if d]), Path(args.out))
     else:
         summary = run_study(names, seeds, args.steps, Path(args.out), args.jobs, args.eval_samples)
+    if args.markdown:
+        Path(args.markdown).write_text(markdown_table(summary))
     for name, s in summary.items():
         print(f"{name:<20s} near mu_1,2,3 " + " ".join(f"{m:.3f}±{sd:.3f}" for m, sd in
                                                      zip(s["fractions_mean"], s["fractions_sd"]))
