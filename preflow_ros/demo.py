@@ -93,7 +93,7 @@ def run(args) -> dict:
     policy_params = {"checkpoint": str(resolve_checkpoint(args.checkpoint).resolve()) if args.checkpoint else "",
                      "record_dir": str(out / "bags"), "rerun_mode": "off" if rrd is None else "file",
                      "rerun_path": str(rrd or ""), "seed": args.seed, "stats_period": 5.0,
-                     "num_proposals": args.num_proposals}
+                     "num_proposals": getattr(args, "num_proposals", 0)}  # improve.py builds its own args
     bridge_params = {"env": env_name, "mode": "lockstep", "seed": args.seed, "episodes": args.episodes}
     with PrivateGraph(out / "logs", node_name="preflow_demo_monitor") as g:  # logs/<node>.log
         g.observer.follow_events()

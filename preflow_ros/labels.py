@@ -25,6 +25,11 @@ def _cube_labels(num_cubes: int) -> list[str]:
     return labels
 
 
+def num_cubes(env_name: str) -> int:
+    """Cubes in the env's scene (0 outside the cube domains)."""
+    return CUBE_COUNTS.get(parse_env_name(env_name).domain, 0)
+
+
 def observation_labels(env_name: str, obs_dim: int) -> list[str]:
     domain = parse_env_name(env_name).domain
     if domain in CUBE_COUNTS:

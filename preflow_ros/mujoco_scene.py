@@ -4,6 +4,9 @@ Poses come from forward kinematics on a private `MjData` (`mj_kinematics` from a
 drawing never touches the simulation's own data: OGBench reads `site_xpos` when it applies the
 next action, and refreshing it mid-episode would change the episode.
 
+`scene_for_task(task)` is the one recipe from an env name to what a viewer needs: the MuJoCo model
+(through `trainer.envs.mujoco_model_data`), the metres per unit of action, and the cube count.
+
 `resimulate` rebuilds an episode's states from its seed and recorded chunks, stepping exactly as
 `sim_bridge.episode.EpisodeRunner` does (trainer/rollout.py with `clip=True`: float32 actions,
 clipped, chunk points in order, stop at terminated/truncated); lockstep episodes are deterministic,
@@ -15,6 +18,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from preflow_ros.labels import num_cubes
 from trainer.envs import mujoco_model_data
 from trainer.rollout import chunk_steps
 
@@ -92,6 +96,20 @@ class MujocoScene:
         self.effector_site = next((model.site(s).id for s in EFFECTOR_SITES if self._has_site(s)), None)
         self.geoms = [g for g in (self._geom(i) for i in range(model.ngeom)) if g is not None]
         self.qpos0 = model.qpos0.copy()
+        self.robot_bodies = self._subtree_of(int(model.site_bodyid[self.effector_site])) \
+            if self.effector_site is not None else set()
+
+    def _subtree_of(self, body: int) -> set[int]:
+        """Every body under the same child of the world body as `body` (the robot, for the effector)."""
+        parent = self.model.body_parentid
+
+        def top(b: int) -> int:
+            while b and parent[b] != 0:
+                b = int(parent[b])
+            return b
+
+        root = top(body)
+        return {b for b in range(1, self.model.nbody) if top(b) == root}
 
     def _has_site(self, name: str) -> bool:
         try:
@@ -151,6 +169,36 @@ class MujocoScene:
             qpos[adr:adr + 3] = obs[base:base + 3] / CUBE_XYZ_SCALE + CUBE_XYZ_CENTER
             qpos[adr + 3:adr + 7] = obs[base + 3:base + 7]
         return qpos
+
+
+@dataclass
+class TaskScene:
+    """What a viewer needs of one task: geometry and kinematics, action scale, cubes in the obs."""
+    task: str
+    scene: MujocoScene
+    action_scale: np.ndarray       # metres per unit of normalised action dims 0-2
+    num_cubes: int
+
+    def qpos_from_obs(self, obs: np.ndarray) -> np.ndarray | None:
+        """An approximate state from an observation (cube tasks only; None otherwise)."""
+        if not self.num_cubes:
+            return None
+        return self.scene.qpos_from_cube_obs(np.asarray(obs, dtype=np.float64), self.num_cubes)
+
+
+def scene_for_task(task: str, env=None) -> TaskScene:
+    """The scene of `task`, from `env` when the caller has one (else a fresh env, which takes seconds)."""
+    import os
+
+    if env is None:
+        from trainer.envs import make_env
+
+        os.environ.setdefault("MUJOCO_GL", "disable")  # geometry only: no GL context, no display needed
+        env = make_env(task)
+    model = mujoco_model_data(env)[0]
+    if model is None:
+        raise ValueError(f"{task}: not a MuJoCo env, no scene to draw")
+    return TaskScene(task, MujocoScene(model), action_position_scale(env), num_cubes(task))
 
 
 def action_position_scale(env) -> np.ndarray:

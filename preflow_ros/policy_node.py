@@ -4,7 +4,8 @@
     policy_node --ros-args -p checkpoint:=runs/preflow/checkpoint -p num_proposals:=8 -p record_dir:=bags/run1
 
 Thin adapter: decisions come from `trainer.policy.Policy` through `preflow_ros.policy_runtime`;
-episode bags through `preflow_ros.recording`; the Rerun view through `preflow_ros.rerun_viz`.
+episode bags through `preflow_ros.recording`; the Rerun view through `preflow_ros.rerun_viz.LiveView`
+(`self.viz` is None when rerun_mode is off).
 """
 from __future__ import annotations
 
@@ -59,9 +60,13 @@ class PolicyNode(Node):
         self.diag_pub = self.create_publisher(DiagnosticArray, tp.DIAGNOSTICS, qos[tp.DIAGNOSTICS])
         # The executor serves ready subscriptions in creation order and the bridge delivers (acked)
         # a start event before the episode's first observation: the seed is applied before answering.
+        # The bridge's step topics are for the bags; rewards also feed the Rerun view.
+        for topic, kind, callback in ((tp.JOINT_STATES, JointState, None), (tp.REWARD, Float32, self.on_reward),
+                                      (tp.EXECUTED_ACTION, JointState, None)):
+            if self.recording is not None or (callback is not None and self.viz is not None):
+                self.create_subscription(kind, topic, callback or (lambda m, t=topic: self.record(t, m)),
+                                         qos[f"{topic}:record"])
         if self.recording is not None:
-            for topic, kind in ((tp.JOINT_STATES, JointState), (tp.REWARD, Float32), (tp.EXECUTED_ACTION, JointState)):
-                self.create_subscription(kind, topic, lambda m, t=topic: self.record(t, m), qos[f"{topic}:record"])
             self.create_timer(0.1, lambda: self.recording.poll(self.now_ns()))
         self.create_subscription(String, tp.EPISODE_EVENT, self.on_event, qos[tp.EPISODE_EVENT])
         self.create_subscription(JointState, tp.OBSERVATION, self.on_observation, qos[tp.OBSERVATION])
@@ -101,18 +106,19 @@ class PolicyNode(Node):
         return EpisodeRecording(recorder, self.runtime.policy.env)
 
     def make_viz(self):
+        """The Rerun view (scene built now, before the first decision), or None when off or unavailable."""
         if self.p.rerun_mode == "off":
             return None
         try:
-            from preflow_ros.policy_runtime import rerun_scene_args
-            from preflow_ros.rerun_viz import RerunLogger
+            from preflow_ros.rerun_viz import open_live_view
         except ImportError as e:
             self.get_logger().error(f"rerun_mode={self.p.rerun_mode} but rerun_viz is unavailable ({e})")
             return None
-        viz = RerunLogger(self.p.rerun_mode, self.p.rerun_path or str(Path(self.p.record_dir or ".") / "preflow.rrd"))
-        # Build the scene now: built lazily it competes with the first episode's decisions for the GIL.
-        self.guard("rerun", lambda: viz.set_scene(*rerun_scene_args(self.runtime.policy.env)))
-        return viz
+        path = self.p.rerun_path or str(Path(self.p.record_dir or ".") / "preflow.rrd")
+        view = open_live_view(self.p.rerun_mode, path, task=self.runtime.policy.env)
+        if view.scene_error:
+            self.get_logger().warn(view.scene_error)
+        return view
 
     # ---- callbacks ----
     def on_event(self, msg: String) -> None:
@@ -120,6 +126,11 @@ class PolicyNode(Node):
 
     def on_observation(self, msg: JointState) -> None:
         self.guard("observation_callback", lambda: self.serve_observation(msg))
+
+    def on_reward(self, msg: Float32) -> None:
+        self.record(tp.REWARD, msg)
+        if self.viz is not None:
+            self.guard("rerun", lambda: self.viz.on_reward(msg.data))
 
     def serve_event(self, msg: String) -> None:
         try:
@@ -130,7 +141,7 @@ class PolicyNode(Node):
         if self.recording is not None:
             self.guard("recording", lambda: self.recording.on_event(event, msg, self.now_ns()))
         if self.viz is not None:
-            self.guard("rerun", lambda: self.viz.log_event(event))
+            self.guard("rerun", lambda: self.viz.on_event(event))
         if event["event"] == "end":
             self.publish_diagnostics()
 
@@ -154,8 +165,8 @@ class PolicyNode(Node):
         for topic, m in ((tp.OBSERVATION, msg), (tp.ACTION_CHUNK, answer.chunk), *trace.items()):
             self.record(topic, m)
         if self.viz is not None:
-            self.guard("rerun", lambda: self.viz.log_step(stamp_ns=answer.stamp_ns, obs=answer.obs,
-                                                         decision=answer.decision, latency_ms=latency_ns / 1e6))
+            self.guard("rerun", lambda: self.viz.on_decision(answer.stamp_ns, answer.obs, answer.decision,
+                                                            latency_ns / 1e6))
 
     # ---- helpers ----
     def now_ns(self) -> int:
@@ -194,7 +205,7 @@ class PolicyNode(Node):
     def close(self) -> None:
         if self.recording is not None:
             self.guard("recording", self.recording.close)
-        if self.viz is not None and hasattr(self.viz, "close"):
+        if self.viz is not None:
             self.guard("rerun", self.viz.close)
 
 

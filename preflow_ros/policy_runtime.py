@@ -152,13 +152,3 @@ class PolicyRuntime:
     def diagnostics(self) -> dict:
         lat = {f"latency_{k}": v for k, v in self.latency.summary().items()}
         return {"episode": (self.episode or {}).get("episode", -1), **lat, **dict(sorted(self.counts.items()))}
-
-
-def rerun_scene_args(task: str) -> tuple:
-    """(MuJoCo model, action scale, cube count) of the task, for the Rerun scene."""
-    from preflow_ros.mujoco_scene import action_position_scale
-    from preflow_ros.rerun_viz import CUBE_DOMAINS
-    from trainer.envs import make_env, parse_env_name
-
-    env = make_env(task)
-    return env.unwrapped.model, action_position_scale(env), CUBE_DOMAINS.get(parse_env_name(task).domain, 0)

@@ -1,237 +1,64 @@
-"""Rerun view of PReFlow decisions: the MuJoCo scene, K proposal paths, the refined chunk, Q-values.
+"""Rerun recordings of PReFlow decisions: the MuJoCo scene, the K proposal paths, the refined chunk, Q.
 
-    viz = RerunLogger("file", "episode.rrd")          # or "live" (a viewer at RERUN_URL), or "off"
-    viz.log_event({"event": "start", "task": "cube-single-play-singletask-task1-v0", "stamp_ns": 0,
-                   "dt_ns": 50_000_000})
-    viz.log_step(stamp_ns=..., obs=obs, decision=decision, latency_ms=3.1)   # what policy_node calls
-    viz.close()
+    export_episode(read_episode("bags/sample/episode_0000.mcap"), "episode.rrd")  # `preflow replay --rrd`
 
-    export_episode(read_episode("bags/sample/episode_0000.mcap"), "episode.rrd")  # what `preflow replay --rrd` calls
+    view = LiveView("file", "run.rrd", task="cube-single-play-singletask-task1-v0")  # the policy node's
+    view.on_event({"event": "start", "episode": 0, "seed": 0, "stamp_ns": 0, "dt_ns": 50_000_000})
+    view.on_decision(stamp_ns, obs, decision, latency_ms=3.1)      # one per chunk
+    view.on_reward(-1.0)                                           # one per env step
+    view.close()
 
-Entities: `world/scene/<body>` (MuJoCo bodies with their visual geoms as meshes/boxes/spheres,
-posed by forward kinematics), `world/effector/trail` (the path taken), `world/plan/proposals`
-(the K behavior proposals' effector paths), `world/plan/selected` (the critic's pick, orange) and
-`world/plan/refined` (selected + refinement = the chunk sent, green), `policy/q_values` (bar chart),
-`metrics/...` (reward, return, success, Q, refinement size, latency), `events` (text log).
-Timelines: `step` (env control steps since the episode start), `time` (the recorder's clock),
-`sim_time` (header stamps). The blueprint is sent with the data, so a file opens laid out.
-Live mode connects to a viewer you start on this machine (`rerun --bind 127.0.0.1`); nothing here
-listens on a port.
+The logging is a handful of functions over a `rerun.RecordingStream` and a
+`mujoco_scene.TaskScene` (`log_scene`, `log_pose`, `log_decision`, `log_step_reward`, `log_event`);
+`export_episode` drives them from a bag (the motion re-simulated from the seed), `LiveView` from the
+node's callbacks (the pose approximated from each observation). Paths, colours and the layout are
+`preflow_ros.rerun_view`; the layout travels inside the recording. Live mode connects to a viewer
+started on this machine (`rerun --bind 127.0.0.1`); nothing here listens on a port.
 """
 from __future__ import annotations
 
 import os
-import threading
+import time
 from pathlib import Path
 
 import numpy as np
 
-from preflow_ros.mujoco_scene import MujocoScene, planned_path
+from preflow_ros import rerun_view as rv
+from preflow_ros.mujoco_scene import TaskScene, planned_path, scene_for_task
 
 DEFAULT_URL = "rerun+http://127.0.0.1:9876/proxy"
-PROPOSAL_RGBA, SELECTED_RGBA, REFINED_RGBA, TRAIL_RGBA = (120, 150, 200, 160), (255, 140, 0, 255), \
-    (40, 200, 90, 255), (230, 60, 200, 255)
-CUBE_DOMAINS = {"cube-single": 1, "cube-double": 2, "cube-triple": 3, "cube-quadruple": 4}
+MODES = ("off", "live", "file")
 
 
-def blueprint():
-    import rerun.blueprint as rrb
+def open_stream(mode: str, path: str | Path | None = None, url: str | None = None,
+                recording_id: str | None = None, application_id: str = "preflow"):
+    """A recording stream that writes an .rrd (`file`) or streams to a viewer (`live`), with the layout."""
+    import rerun as rr
 
-    return rrb.Blueprint(
-        rrb.Horizontal(
-            rrb.Spatial3DView(name="scene, proposals and refinement", origin="world"),
-            rrb.Vertical(
-                rrb.BarChartView(name="Q per proposal", origin="policy/q_values"),
-                rrb.TimeSeriesView(name="reward / return / success", origin="metrics/episode"),
-                rrb.TimeSeriesView(name="Q and refinement", origin="metrics/policy"),
-                rrb.TimeSeriesView(name="latency (ms)", origin="metrics/latency"),
-                rrb.TextLogView(name="events", origin="events"),
-            ),
-            column_shares=[3, 2],
-        ),
-        collapse_panels=False,
-    )
+    if mode not in ("live", "file"):
+        raise ValueError(f"rerun mode must be live or file, got {mode!r}")
+    rec = rr.RecordingStream(application_id, recording_id=recording_id)
+    layout = rv.blueprint()
+    if mode == "file":
+        if not path:
+            raise ValueError("rerun mode 'file' needs a path for the .rrd")
+        Path(path).parent.mkdir(parents=True, exist_ok=True)
+        rec.save(str(path), default_blueprint=layout)
+    else:
+        rec.connect_grpc(url or os.environ.get("RERUN_URL", DEFAULT_URL), default_blueprint=layout)
+    return rec
 
 
+def set_time(rec, step: int, time_ns: int, sim_ns: int | None = None) -> None:
+    rec.set_time(rv.DEFAULT_TIMELINE, sequence=int(step))
+    rec.set_time("time", timestamp=np.datetime64(int(time_ns), "ns"))
+    if sim_ns is not None:
+        rec.set_time("sim_time", duration=np.timedelta64(int(sim_ns), "ns"))
+
+
+# ---- the scene ----
 def _entity(name: str) -> str:
     return "".join(c if c.isalnum() or c in "-_" else "_" for c in name) or "unnamed"
-
-
-class RerunLogger:
-    """Logs decisions and scene states to a Rerun recording; `mode='off'` makes every call a no-op."""
-
-    def __init__(self, mode: str = "off", path: str | Path | None = None, url: str | None = None,
-                 application_id: str = "preflow", recording_id: str | None = None):
-        if mode not in ("off", "live", "file"):
-            raise ValueError(f"rerun mode must be off, live or file, got {mode!r}")
-        if mode == "file" and not path:
-            raise ValueError("rerun mode 'file' needs a path for the .rrd")
-        self.mode, self.path = mode, Path(path) if path else None
-        self.scene: MujocoScene | None = None
-        self.task: str | None = None
-        self.num_cubes = 0
-        self.action_scale = np.full(3, 0.05)
-        self.episode_start_ns, self.dt_ns, self.step = 0, 50_000_000, 0
-        self.step_offset, self.episodes_started = 0, 0   # `step` keeps counting across a run's episodes
-        self.trail: list[np.ndarray] = []
-        self._scene_thread: threading.Thread | None = None
-        self.rec = None
-        if mode != "off":
-            import rerun as rr
-
-            self.rec = rr.RecordingStream(application_id, recording_id=recording_id)
-            if mode == "file":
-                self.path.parent.mkdir(parents=True, exist_ok=True)
-                self.rec.save(str(self.path), default_blueprint=blueprint())
-            else:
-                self.rec.connect_grpc(url or os.environ.get("RERUN_URL", DEFAULT_URL), default_blueprint=blueprint())
-
-    @property
-    def enabled(self) -> bool:
-        return self.rec is not None
-
-    # ---- scene ----
-    def set_scene(self, model, action_scale=None, num_cubes: int = 0) -> None:
-        """Use this MuJoCo model; its visual geoms are logged once, as static data."""
-        if not self.enabled:
-            return
-        self.scene, self.num_cubes = MujocoScene(model), num_cubes
-        if action_scale is not None:
-            self.action_scale = np.asarray(action_scale, dtype=np.float64)
-        self._log_geometry()
-
-    def _scene_for_task(self, task: str) -> None:
-        """Build the scene from the env name in the background: making an OGBench env takes seconds
-        and the policy node's callbacks must not wait for it."""
-        from trainer.envs import make_env, parse_env_name
-        from preflow_ros.mujoco_scene import action_position_scale
-
-        os.environ.setdefault("MUJOCO_GL", "disable")  # geometry only: no GL context, no display needed
-        env = make_env(task)
-        self.set_scene(env.unwrapped.model, action_position_scale(env),
-                       CUBE_DOMAINS.get(parse_env_name(task).domain, 0))
-
-    def _log_geometry(self) -> None:
-        import rerun as rr
-
-        self.rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)  # MuJoCo is z-up
-        for i, g in enumerate(self.scene.geoms):
-            path = f"world/scene/{_entity(self.scene.body_names[g.body])}/geom_{i:03d}"
-            self.rec.log(path, rr.Transform3D(translation=g.pos, quaternion=g.quat_xyzw), static=True)
-            self.rec.log(path, _shape(g), static=True)
-
-    def log_state(self, qpos: np.ndarray) -> np.ndarray | None:
-        """Pose every body for `qpos` at the current time; returns the effector position."""
-        import rerun as rr
-
-        if not self.enabled or self.scene is None:
-            return None
-        xpos, xquat, eff = self.scene.poses(qpos)
-        for b in sorted({g.body for g in self.scene.geoms}):
-            self.rec.log(f"world/scene/{_entity(self.scene.body_names[b])}",
-                         rr.Transform3D(translation=xpos[b], quaternion=xquat[b]))
-        if eff is not None:
-            self.trail.append(eff)
-            self.rec.log("world/effector/trail", rr.LineStrips3D([np.asarray(self.trail)], colors=[TRAIL_RGBA],
-                                                                radii=[0.002]))
-        return eff
-
-    # ---- time ----
-    def set_time(self, step: int, time_ns: int, sim_ns: int | None = None) -> None:
-        if not self.enabled:
-            return
-        self.step = int(step)
-        self.rec.set_time("step", sequence=self.step)
-        self.rec.set_time("time", timestamp=np.datetime64(int(time_ns), "ns"))
-        if sim_ns is not None:
-            self.rec.set_time("sim_time", duration=np.timedelta64(int(sim_ns), "ns"))
-
-    # ---- what the policy node calls ----
-    def log_event(self, event: dict) -> None:
-        import rerun as rr
-
-        if not self.enabled:
-            return
-        if event.get("event") == "start":
-            self.episode_start_ns = int(event.get("stamp_ns") or 0)
-            # One .rrd per node run holds every episode: continue the step timeline after the last
-            # one instead of restarting at 0, where the new episode would overwrite the old.
-            self.step_offset = self.step + 1 if self.episodes_started else 0
-            self.episodes_started += 1
-            self.dt_ns = int(event.get("dt_ns") or self.dt_ns)
-            self.trail = []
-            task = event.get("task")
-            if task and self.scene is None and self._scene_thread is None:
-                self._scene_thread = threading.Thread(target=self._scene_for_task, args=(task,), daemon=True)
-                self._scene_thread.start()
-        text = ", ".join(f"{k}={v}" for k, v in event.items())
-        level = "INFO" if event.get("event") != "end" or event.get("success") else "WARN"
-        self.rec.log("events", rr.TextLog(text, level=level))
-        if event.get("event") == "end":
-            for key in ("success", "return"):
-                if event.get(key) is not None:
-                    self.rec.log(f"metrics/episode/{key}", rr.Scalars(float(event[key])))
-
-    def log_step(self, stamp_ns: int, obs: np.ndarray, decision, latency_ms: float | None = None,
-                 qpos: np.ndarray | None = None, time_ns: int | None = None) -> None:
-        """One decision: pose the scene (from `qpos`, else approximated from a cube observation),
-        draw the K proposal paths, the selected one and the refined chunk, Q-values and latency."""
-        if not self.enabled:
-            return
-        import time
-
-        step = self.step_offset + max(0, round((int(stamp_ns) - self.episode_start_ns) / self.dt_ns))
-        self.set_time(step, time_ns if time_ns is not None else time.time_ns(), int(stamp_ns))
-        if qpos is None and self.scene is not None and self.num_cubes:
-            qpos = self.scene.qpos_from_cube_obs(np.asarray(obs, dtype=np.float64), self.num_cubes)
-        effector = self.log_state(qpos) if qpos is not None else None
-        self.log_decision(decision.proposals, decision.q_values, int(decision.selected), decision.refinement,
-                          decision.chunk, effector, latency_ms)
-
-    def log_decision(self, proposals, q_values, selected: int, refinement, chunk, effector=None,
-                     latency_ms: float | None = None) -> None:
-        import rerun as rr
-
-        if not self.enabled:
-            return
-        q = np.asarray(q_values, dtype=np.float64)
-        self.rec.log("policy/q_values", rr.BarChart(q.astype(np.float32)))
-        self.rec.log("metrics/policy/q_selected", rr.Scalars(float(q[selected])))
-        self.rec.log("metrics/policy/q_spread", rr.Scalars(float(q.max() - q.min())))
-        self.rec.log("metrics/policy/refinement_norm", rr.Scalars(float(np.linalg.norm(refinement))))
-        if latency_ms is not None and np.isfinite(latency_ms):
-            self.rec.log("metrics/latency/chunk_ms", rr.Scalars(float(latency_ms)))
-        if effector is None:
-            return
-        paths = [planned_path(effector, p, self.action_scale) for p in proposals]
-        labels = [f"k={k} Q={q[k]:.2f}" for k in range(len(paths))]
-        self.rec.log("world/plan/proposals", rr.LineStrips3D(paths, colors=[PROPOSAL_RGBA] * len(paths),
-                                                             radii=[0.0015] * len(paths), labels=labels))
-        self.rec.log("world/plan/selected", rr.LineStrips3D([paths[selected]], colors=[SELECTED_RGBA], radii=[0.003],
-                                                            labels=[f"selected k={selected}"]))
-        self.rec.log("world/plan/refined", rr.LineStrips3D([planned_path(effector, chunk, self.action_scale)],
-                                                           colors=[REFINED_RGBA], radii=[0.003],
-                                                           labels=["refined (sent)"]))
-
-    def log_reward(self, reward: float, ret: float, success: bool) -> None:
-        import rerun as rr
-
-        if not self.enabled:
-            return
-        self.rec.log("metrics/episode/reward", rr.Scalars(float(reward)))
-        self.rec.log("metrics/episode/return", rr.Scalars(float(ret)))
-        self.rec.log("metrics/episode/success", rr.Scalars(float(success)))
-
-    def close(self) -> Path | None:
-        """Flush and end the recording (an .rrd gets its footer); returns the file in file mode."""
-        if not self.enabled:
-            return None
-        if self._scene_thread is not None:
-            self._scene_thread.join(timeout=30)
-        self.rec.flush()
-        self.rec.disconnect()
-        self.rec = None
-        return self.path if self.mode == "file" else None
 
 
 def _shape(g):
@@ -253,6 +80,345 @@ def _shape(g):
     return rr.Cylinders3D(lengths=[2 * g.size[1]], radii=[g.size[0]], colors=color, fill_mode="solid")
 
 
+def _body_path(ts: TaskScene, body: int) -> str:
+    """world/scene/robot/<body> for the arm and gripper, world/scene/objects/<body> for the rest."""
+    group = rv.ROBOT if body in ts.scene.robot_bodies else rv.OBJECTS
+    return f"{group}/{_entity(ts.scene.body_names[body])}"
+
+
+def log_scene(rec, ts: TaskScene) -> None:
+    """The visual geoms, once, as static data (each under its body, which `log_pose` moves)."""
+    import rerun as rr
+
+    rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)  # MuJoCo is z-up
+    for i, g in enumerate(ts.scene.geoms):
+        path = f"{_body_path(ts, g.body)}/geom_{i:03d}"
+        rec.log(path, rr.Transform3D(translation=g.pos, quaternion=g.quat_xyzw), static=True)
+        rec.log(path, _shape(g), static=True)
+    rec.log(rv.EFFECTOR, rr.Points3D([[0.0, 0.0, 0.0]], radii=[-4.0], colors=[rv.EFFECTOR_RGBA]), static=True)
+
+
+def log_pose(rec, ts: TaskScene, qpos: np.ndarray) -> np.ndarray | None:
+    """Pose every body for `qpos` at the current time; returns the gripper position (or None)."""
+    import rerun as rr
+
+    xpos, xquat, eff = ts.scene.poses(qpos)
+    for b in sorted({g.body for g in ts.scene.geoms}):
+        rec.log(_body_path(ts, b), rr.Transform3D(translation=xpos[b], quaternion=xquat[b]))
+    if eff is not None:
+        rec.log(rv.EFFECTOR, rr.Transform3D(translation=eff))
+    return eff
+
+
+def log_trail(rec, points: list[np.ndarray]) -> None:
+    import rerun as rr
+
+    if len(points) > 1:
+        rec.log(rv.TRAIL, rr.LineStrips3D([np.asarray(points)], colors=[rv.TRAIL_RGBA], radii=[rv.TRAIL_RADIUS]))
+
+
+# ---- one decision ----
+def describe_decision(q: np.ndarray, selected: int, shift_mm: float, refinement_norm: float,
+                      header: str = "") -> str:
+    """The decision in words (markdown): which proposal, by how much, and what refinement changed."""
+    k = len(q)
+    order = np.argsort(-q)
+    rank = int(np.flatnonzero(order == selected)[0]) + 1
+    lines = [f"### {header}" if header else "", ""]
+    if k == 1:
+        lines.append(f"**K = 1**: one proposal, nothing to choose from. Q = {q[0]:.2f}.")
+    else:
+        best = int(order[0])
+        if selected == best:
+            runner_up = int(order[1])
+            pick = (f"The critic picked **proposal {selected}** of {k}, the best: Q = {q[selected]:.2f}, "
+                    f"ahead of proposal {runner_up} ({q[runner_up]:.2f}) by **{q[selected] - q[runner_up]:.2f}**.")
+        else:
+            pick = (f"The policy picked **proposal {selected}** of {k}, ranked {rank} by the critic: "
+                    f"Q = {q[selected]:.2f}, best was proposal {best} ({q[best]:.2f}).")
+        lines += [pick, "",
+                  f"Across the {k} proposals Q runs from {q.min():.2f} to {q.max():.2f} "
+                  f"(spread {q.max() - q.min():.2f}, mean {q.mean():.2f})."]
+    lines += ["", f"Refinement moved the chunk's end point by **{shift_mm:.1f} mm** "
+                  f"(|δ·y| = {refinement_norm:.3f} in action units).", "",
+              "Paths: each proposal light→deep blue by its Q in this decision, **orange** the pick, "
+              "**green** the refined chunk that was sent; from a bag, **magenta** where the gripper then "
+              "went; grey the path so far."]
+    return "\n".join(lines).strip() + "\n"
+
+
+def _round_up(x: float) -> float:
+    """The smallest 1, 2 or 5 times a power of ten that is >= x (0.1 for x <= 0)."""
+    if x <= 0:
+        return 0.1
+    e = 10.0 ** np.floor(np.log10(x))
+    return float(next(m * e for m in (1, 2, 5, 10) if m * e >= x * (1 - 1e-9)))
+
+
+def log_decision(rec, proposals, q_values, selected: int, refinement, chunk, action_scale, effector=None,
+                 latency_ms: float | None = None, executed=None, header: str = "") -> None:
+    """Q bars, the decision text and metrics; with the gripper position, the K paths, the pick, the
+    chunk sent and (replay) the path the gripper actually took during it."""
+    import rerun as rr
+
+    q = np.asarray(q_values, dtype=np.float64)
+    proposals, selected = np.asarray(proposals), int(selected)
+    scale = np.asarray(action_scale, dtype=np.float64)
+    colors = rv.q_colors(q)
+    for k in range(len(q)):  # a bar starts at its abscissa: k - 0.5 centres proposal k's bar on the tick k
+        rec.log(f"{rv.Q_BARS}/k{k:02d}", rr.BarChart([q[k] - q.mean()], abscissa=[k - 0.5], color=colors[k]))
+    rec.log(f"{rv.Q_BARS}/picked", rr.BarChart([q[selected] - q.mean()], abscissa=[selected - 0.5],
+                                                color=rv.SELECTED_RGBA))
+    # Two invisible bars at ±a round bound: the axis is symmetric about the mean and carries labels
+    # (a plot spanning ±0.8 would label only its 0).
+    bound = _round_up(1.05 * float(np.abs(q - q.mean()).max()))
+    rec.log(f"{rv.Q_BARS}/{rv.Q_AXIS_BARS}", rr.BarChart([bound, -bound], abscissa=[-0.5, -0.5], widths=[1e-6, 1e-6],
+                                                          color=(255, 255, 255, 0)))
+    origin = np.zeros(3)
+    shift_mm = 1000 * float(np.linalg.norm(planned_path(origin, chunk, scale)[-1] -
+                                           planned_path(origin, proposals[selected], scale)[-1]))
+    refinement_norm = float(np.linalg.norm(refinement))
+    rec.log(rv.DECISION, rr.TextDocument(describe_decision(q, selected, shift_mm, refinement_norm, header),
+                                         media_type="text/markdown"))
+    rec.log(rv.Q_PICKED, rr.Scalars(float(q[selected])))
+    rec.log(rv.Q_SPREAD, rr.Scalars(float(q.max() - q.min())))
+    rec.log(rv.REFINEMENT_NORM, rr.Scalars(refinement_norm))
+    rec.log(rv.REFINEMENT_SHIFT, rr.Scalars(shift_mm))
+    if latency_ms is not None and np.isfinite(latency_ms):
+        rec.log(rv.LATENCY, rr.Scalars(float(latency_ms)))
+    if effector is None:
+        return
+    paths = [planned_path(effector, p, scale) for p in proposals]
+    order = np.argsort(q)  # low Q first, so the better proposals are drawn on top
+    rec.log(rv.PROPOSALS, rr.LineStrips3D([paths[k] for k in order], colors=colors[order],
+                                          radii=[rv.PROPOSAL_RADIUS] * len(paths)))
+    refined = planned_path(effector, chunk, scale)
+    rec.log(rv.SELECTED, rr.LineStrips3D([paths[selected]], colors=[rv.SELECTED_RGBA], radii=[rv.SELECTED_RADIUS]))
+    rec.log(rv.REFINED, rr.LineStrips3D([refined], colors=[rv.REFINED_RGBA], radii=[rv.REFINED_RADIUS]))
+    rec.log(rv.WAYPOINTS, rr.Points3D(np.vstack([paths[selected][1:], refined[1:]]), radii=[-3.0],
+                                      colors=[rv.SELECTED_RGBA] * (len(refined) - 1) +
+                                             [rv.REFINED_RGBA] * (len(refined) - 1)))
+    if executed is not None and len(executed) > 1:
+        rec.log(rv.EXECUTED, rr.LineStrips3D([np.asarray(executed)], colors=[rv.EXECUTED_RGBA],
+                                             radii=[rv.EXECUTED_RADIUS]))
+    else:
+        rec.log(rv.EXECUTED, rr.Clear(recursive=False))
+
+
+def log_step_reward(rec, reward: float, ret: float, success: bool | None = None) -> None:
+    import rerun as rr
+
+    rec.log(rv.REWARD, rr.Scalars(float(reward)))
+    rec.log(rv.RETURN, rr.Scalars(float(ret)))
+    if success is not None:
+        rec.log(rv.SUCCESS, rr.Scalars(float(success)))
+
+
+def _series_styles(rec, success_at_end_only: bool = False) -> None:
+    """Names and colours of the plotted series (static). The live node learns success only from the
+    end event: there it is one point per episode, from a bag one value per step."""
+    import rerun as rr
+
+    styles = {rv.RETURN: ((60, 60, 60, 255), "return"), rv.REWARD: ((120, 120, 120, 255), "reward"),
+              rv.SUCCESS: ((0, 168, 60, 255), "success (1 = cube on target)"),
+              rv.Q_PICKED: (rv.SELECTED_RGBA, "Q of the pick"), rv.Q_SPREAD: ((16, 62, 158, 255), "max − min Q"),
+              rv.REFINEMENT_SHIFT: (rv.REFINED_RGBA, "end point moved (mm)"),
+              rv.REFINEMENT_NORM: (rv.REFINED_RGBA, "|δ·y|"), rv.LATENCY: ((90, 90, 90, 255), "obs → chunk (ms)")}
+    for path, (color, name) in styles.items():
+        if path == rv.SUCCESS and success_at_end_only:
+            rec.log(path, rr.SeriesPoints(colors=[color], names=["success at the end"], markers=["diamond"],
+                                          marker_sizes=[5.0]), static=True)
+        else:
+            rec.log(path, rr.SeriesLines(colors=[color], names=[name], widths=[2.0]), static=True)
+    rec.log(f"{rv.RETURN.rsplit('/', 1)[0]}/final_return",
+            rr.SeriesPoints(colors=[(200, 30, 160, 255)], names=["return at the end"], markers=["diamond"],
+                            marker_sizes=[5.0]), static=True)
+
+
+def episode_label(event: dict, outcome: dict | None = None) -> str:
+    label = f"episode {event.get('episode', '?')} · seed {event.get('seed', '?')}"
+    if outcome:
+        verdict = "success" if outcome.get("success") else "failure"
+        label += f" · {verdict} in {outcome.get('length', '?')} steps, return {outcome.get('return', '?')}"
+    return label
+
+
+def log_event(rec, event: dict) -> None:
+    """An episode event as text; an episode start opens a lane in the `episode` view; an end logs
+    the final return (the lane is relabelled with the outcome by the caller, at the start's time)."""
+    import rerun as rr
+
+    kind = event.get("event")
+    text = ", ".join(f"{k}={v}" for k, v in event.items())
+    rec.log(rv.EVENTS, rr.TextLog(text, level="WARN" if kind == "end" and not event.get("success") else "INFO"))
+    if kind == "start":
+        rec.log(rv.EPISODE, rr.StateChange(state=episode_label(event) + " · running"))
+    elif kind == "end" and event.get("return") is not None:
+        rec.log(f"{rv.RETURN.rsplit('/', 1)[0]}/final_return", rr.Scalars(float(event["return"])))
+
+
+def log_episode_break(rec) -> None:
+    """A gap in the per-step lines where a new episode starts (NaN: no line to the last episode's end)."""
+    import rerun as rr
+
+    for path in (rv.RETURN, rv.REWARD):
+        rec.log(path, rr.Scalars(float("nan")))
+
+
+def label_episode(rec, start_step: int, start: dict, end: dict) -> None:
+    """Relabel a finished episode's lane (logged at its start step, so the whole lane says it)."""
+    import rerun as rr
+
+    rec.set_time(rv.DEFAULT_TIMELINE, sequence=int(start_step))
+    rec.log(rv.EPISODE, rr.StateChange(state=episode_label(start, end)))
+
+
+# ---- the policy node's view ----
+class _Episode:
+    """One served episode on the `step` timeline: where it starts, and its rewards so far."""
+
+    def __init__(self, start: dict, start_step: int, dt_ns: int):
+        self.start, self.start_step, self.dt_ns = start, start_step, dt_ns
+        self.start_ns = int(start.get("stamp_ns") or 0)
+        self.length: int | None = None     # known from the end event
+        self.provisional = False           # opened by a decision, its start event still to come
+        self.rewards, self.ret = 0, 0.0
+
+    @property
+    def full(self) -> bool:
+        return self.length is not None and self.rewards >= self.length
+
+
+class LiveView:
+    """What the policy node calls, one method per callback; the node keeps `None` when Rerun is off.
+
+    One recording holds every episode the node serves: `step` continues after the last episode
+    (restarting at 0 would overwrite it), and each episode gets its lane in the `episode` view.
+    Rewards are unstamped and may lag behind the next episode's start (rclpy takes one message per
+    subscription per executor cycle): like the bag routing (`preflow_ros.recording`), an ended
+    episode takes rewards until it holds its `length`, later ones go to the next episode."""
+
+    def __init__(self, mode: str, path: str | Path | None = None, url: str | None = None,
+                 task: str | None = None, recording_id: str | None = None):
+        import rerun as rr
+
+        self.scene: TaskScene | None = None
+        self.scene_error = None
+        if task:
+            try:  # built before the first decision: lazily it would compete with it for the GIL
+                self.scene = scene_for_task(task)
+            except Exception as e:  # noqa: BLE001 - no scene still leaves Q, text and metrics
+                self.scene_error = f"no 3D scene for {task}: {e}"
+        self.path, self.mode = (Path(path) if path else None), mode
+        self.rec = open_stream(mode, path, url, recording_id)
+        _series_styles(self.rec, success_at_end_only=True)
+        if self.scene is not None:
+            log_scene(self.rec, self.scene)
+        if self.scene_error:
+            self.rec.log(rv.EVENTS, rr.TextLog(self.scene_error, level="WARN"))
+        self.episodes: list[_Episode] = []   # the current one last; earlier ones while rewards are due
+        self.last_step, self.last_sim_ns = -1, None
+        self.dt_ns = 50_000_000
+        self.trail: list[np.ndarray] = []
+
+    @property
+    def current(self) -> _Episode | None:
+        return self.episodes[-1] if self.episodes else None
+
+    def _at(self, step: int, sim_ns: int | None = None) -> None:
+        if step >= self.last_step:
+            self.last_step, self.last_sim_ns = step, sim_ns if sim_ns is not None else self.last_sim_ns
+        set_time(self.rec, step, time.time_ns(), sim_ns)
+
+    def on_event(self, event: dict) -> None:
+        import rerun as rr
+
+        kind, ep = event.get("event"), self.current
+        if kind == "start":
+            self.dt_ns = int(event.get("dt_ns") or self.dt_ns)
+            if ep is not None and ep.provisional:       # its decisions came first: this start names it
+                ep.start, ep.provisional = dict(event), False
+                ep.start_ns = int(event.get("stamp_ns") or ep.start_ns)
+                self._at(ep.start_step, ep.start_ns)
+            else:
+                self._open(dict(event), int(event.get("stamp_ns") or 0))
+            log_event(self.rec, event)
+            return
+        if ep is not None and kind == "end" and event.get("length") is not None:
+            ep.length = int(event["length"])
+            self._at(ep.start_step + ep.length, event.get("stamp_ns"))
+        log_event(self.rec, event)
+        if ep is not None and kind == "end":
+            if event.get("success") is not None:
+                self.rec.log(rv.SUCCESS, rr.Scalars(float(event["success"])))
+            label_episode(self.rec, ep.start_step, ep.start, event)
+
+    def _open(self, start: dict, start_ns: int, provisional: bool = False) -> _Episode:
+        """A new episode after the current one (whose rewards are then counted up to its length)."""
+        ep = self.current
+        if ep is not None and ep.length is None:   # never ended (no end event): it takes no more rewards
+            ep.length = ep.rewards
+        after = ep.start_step + ep.length if ep is not None else -1
+        new = _Episode({**start, "stamp_ns": start_ns}, max(self.last_step, after) + 1, self.dt_ns)
+        new.provisional = provisional
+        self.episodes = [e for e in self.episodes if not e.full] + [new]
+        self.trail = []
+        self._at(new.start_step, new.start_ns)
+        if new.start_step > 0:
+            log_episode_break(self.rec)
+        return new
+
+    def on_decision(self, stamp_ns: int, obs: np.ndarray, decision, latency_ms: float | None = None) -> None:
+        """One decision: pose the scene from the observation, then the decision itself. A decision
+        past the end of an ended episode opens the next one before its start event (which can
+        arrive late: the node counts `late_episode_start`); that event then names it."""
+        ep = self.current
+        if ep is not None and ep.length is not None and int(stamp_ns) > ep.start_ns + ep.length * self.dt_ns:
+            ep = self._open({"episode": "?", "seed": "?"}, int(stamp_ns), provisional=True)
+        start_step = ep.start_step if ep is not None else 0
+        start_ns = ep.start_ns if ep is not None else int(stamp_ns)
+        step = start_step + max(0, round((int(stamp_ns) - start_ns) / self.dt_ns))
+        self._at(step, stamp_ns)
+        effector = None
+        if self.scene is not None and (qpos := self.scene.qpos_from_obs(obs)) is not None:
+            effector = log_pose(self.rec, self.scene, qpos)
+            if effector is not None:
+                self.trail.append(effector)
+                log_trail(self.rec, self.trail)
+        scale = self.scene.action_scale if self.scene is not None else np.full(3, 0.05)
+        header = f"step {step - start_step} of episode {(ep.start if ep else {}).get('episode', '?')}"
+        log_decision(self.rec, decision.proposals, decision.q_values, decision.selected, decision.refinement,
+                     decision.chunk, scale, effector, latency_ms, header=header)
+
+    def on_reward(self, reward: float) -> None:
+        """One env step's reward: the k-th of an episode belongs to its step k."""
+        while len(self.episodes) > 1 and self.episodes[0].full:
+            self.episodes.pop(0)
+        if not self.episodes:
+            return
+        ep = self.episodes[0]
+        ep.rewards += 1
+        ep.ret += float(reward)
+        set_time(self.rec, ep.start_step + ep.rewards, time.time_ns(), ep.start_ns + ep.rewards * ep.dt_ns)
+        log_step_reward(self.rec, reward, ep.ret)
+        set_time(self.rec, self.last_step, time.time_ns(), self.last_sim_ns)   # back to the newest step
+
+    def close(self) -> Path | None:
+        """Flush and end the recording (an .rrd gets its footer); returns the file in file mode."""
+        self.rec.flush()
+        self.rec.disconnect()
+        return self.path if self.mode == "file" else None
+
+
+def open_live_view(mode: str, path: str | Path | None = None, url: str | None = None,
+                   task: str | None = None) -> LiveView | None:
+    """The node's view, or None for `off`."""
+    if mode not in MODES:
+        raise ValueError(f"rerun mode must be one of {MODES}, got {mode!r}")
+    return None if mode == "off" else LiveView(mode, path, url, task)
+
+
+# ---- a recorded episode ----
 def _step_times(decision_steps: np.ndarray, decision_ns: np.ndarray, n_states: int, dt_ns: int) -> np.ndarray:
     """Recorder-clock time of every env state: decisions carry their own, steps between them are
     interpolated, steps after the last decision advance by the control period."""
@@ -270,66 +436,89 @@ def export_episode(ep, out: str | Path, env=None) -> dict:
     re-simulating the episode's seed with its recorded chunks; the report says how closely the
     re-simulated observations match the recorded ones (0.0 for a lockstep episode). Without a
     recorded seed, cube scenes are posed from the observations at each decision instead."""
-    from trainer.envs import make_env, parse_env_name
-    from preflow_ros.mujoco_scene import action_position_scale, resimulate
+    from preflow_ros.mujoco_scene import resimulate
+    from trainer.envs import make_env
 
     if not ep.env:
         raise ValueError(f"{ep.path}: the bag names no env/task, cannot rebuild the scene")
     env = env or make_env(ep.env)
+    ts = scene_for_task(ep.env, env)
     seed = ep.episode.get("seed", ep.policy_seed)
-    viz = RerunLogger("file", out, recording_id=f"{Path(ep.path).name}")
-    viz.set_scene(env.unwrapped.model, action_position_scale(env), CUBE_DOMAINS.get(parse_env_name(ep.env).domain, 0))
     dt_ns = int(round((ep.chunk_dt or 0.05) * 1e9))
     start_sim = int(ep.episode.get("stamp_ns") or (ep.obs_stamp_ns[0] if len(ep.obs_stamp_ns) else 0))
     report = {"states": 0, "decisions": 0, "resim_obs_max_abs_diff": None, "notes": []}
     if seed is None:
-        report.update(_log_from_observations(viz, ep, start_sim, dt_ns))
+        effectors = None
     else:
         rs = resimulate(env, int(seed), ep.chunks)
+        effectors = [ts.scene.poses(q)[2] for q in rs.qpos]
+    rec = open_stream("file", out, recording_id=Path(ep.path).name)
+    _series_styles(rec)
+    log_scene(rec, ts)
+    if seed is None:
+        report.update(_log_from_observations(rec, ts, ep, start_sim, dt_ns))
+    else:
         steps = rs.decision_steps
         obs_dev = float(np.abs(rs.obs[steps] - ep.decision_obs()[: len(steps)]).max()) if len(steps) else 0.0
         times = _step_times(steps, ep.chunk_log_ns[: len(steps)], len(rs.qpos), dt_ns)
-        _log_episode(viz, ep, rs, times, start_sim, dt_ns)
+        _log_episode(rec, ts, ep, rs, effectors, times, start_sim, dt_ns)
         report.update(states=int(len(rs.qpos)), decisions=int(len(steps)), resim_obs_max_abs_diff=obs_dev,
                       notes=rs.notes)
-    return {"rrd": str(viz.close()), **report}
+    rec.flush()
+    rec.disconnect()
+    return {"rrd": str(out), **report}
 
 
-def _log_events(viz: RerunLogger, ep, times: np.ndarray, start_sim: int, dt_ns: int) -> None:
-    """Each episode event at the step whose recorder time it falls on."""
+def _log_events(rec, ep, times: np.ndarray, steps: np.ndarray, start_sim: int, dt_ns: int) -> None:
+    """Each episode event at the step whose recorder time it falls on; the lane says the outcome."""
     for event in ep.events:
-        t = int(min(np.searchsorted(times, event["log_ns"]), len(times) - 1))
-        viz.set_time(t, int(event["log_ns"]), start_sim + t * dt_ns)
-        viz.log_event({k: v for k, v in event.items() if k != "log_ns"})
+        i = int(min(np.searchsorted(times, event["log_ns"]), len(times) - 1))
+        set_time(rec, int(steps[i]), int(event["log_ns"]), start_sim + int(steps[i]) * dt_ns)
+        log_event(rec, {k: v for k, v in event.items() if k != "log_ns"})
+    start = next((e for e in ep.events if e.get("event") == "start"), ep.episode)
+    outcome = {**ep.outcome, **next((e for e in ep.events if e.get("event") == "end"), {})}
+    label_episode(rec, 0, start, outcome if "success" in outcome else None)
 
 
-def _log_episode(viz: RerunLogger, ep, rs, times: np.ndarray, start_sim: int, dt_ns: int) -> None:
+def _log_episode(rec, ts: TaskScene, ep, rs, effectors, times: np.ndarray, start_sim: int, dt_ns: int) -> None:
     latency = ep.decision_latency_ms()
-    decision_at = {int(s): i for i, s in enumerate(rs.decision_steps)}
-    _log_events(viz, ep, times, start_sim, dt_ns)
-    ret = 0.0
+    steps = rs.decision_steps
+    ends = list(steps[1:]) + [len(rs.qpos) - 1]
+    decision_at = {int(s): i for i, s in enumerate(steps)}
+    _log_events(rec, ep, times, np.arange(len(times)), start_sim, dt_ns)
+    ret, trail = 0.0, []
     for t, qpos in enumerate(rs.qpos):
-        viz.set_time(t, int(times[t]), start_sim + t * dt_ns)
-        effector = viz.log_state(qpos)
+        set_time(rec, t, int(times[t]), start_sim + t * dt_ns)
+        log_pose(rec, ts, qpos)
+        trail.append(effectors[t])
+        log_trail(rec, trail)
         if t > 0:
             ret += rs.rewards[t - 1]
-            viz.log_reward(rs.rewards[t - 1], ret, bool(rs.success[t - 1]))
+            log_step_reward(rec, rs.rewards[t - 1], ret, bool(rs.success[t - 1]))
         i = decision_at.get(t)
         if i is not None:
-            viz.log_decision(ep.proposals[i], ep.q_values[i], int(ep.selected[i]), ep.refinement[i], ep.chunks[i],
-                             effector, float(latency[i]) if i < len(latency) else None)
+            executed = effectors[t:int(ends[i]) + 1]
+            log_decision(rec, ep.proposals[i], ep.q_values[i], int(ep.selected[i]), ep.refinement[i], ep.chunks[i],
+                         ts.action_scale, effectors[t], float(latency[i]) if i < len(latency) else None,
+                         executed=executed, header=f"step {t} · decision {i + 1} of {len(steps)}")
 
 
-def _log_from_observations(viz: RerunLogger, ep, start_sim: int, dt_ns: int) -> dict:
+def _log_from_observations(rec, ts: TaskScene, ep, start_sim: int, dt_ns: int) -> dict:
     """No seed to re-simulate from: one approximate state per decision, from its observation."""
     latency = ep.decision_latency_ms()
     steps = np.maximum(0, np.round((ep.chunk_stamp_ns - start_sim) / dt_ns)).astype(np.int64)
-    _log_events(viz, ep, ep.chunk_log_ns if len(ep.chunk_log_ns) else np.zeros(1, np.int64), start_sim, dt_ns)
+    log_ns = ep.chunk_log_ns if len(ep.chunk_log_ns) else np.zeros(1, np.int64)
+    _log_events(rec, ep, log_ns, steps if len(steps) else np.zeros(1, np.int64), start_sim, dt_ns)
+    trail = []
     for i, (step, obs) in enumerate(zip(steps, ep.decision_obs())):
-        viz.set_time(int(step), int(ep.chunk_log_ns[i]), int(ep.chunk_stamp_ns[i]))
-        qpos = viz.scene.qpos_from_cube_obs(obs, viz.num_cubes) if viz.num_cubes else None
-        effector = viz.log_state(qpos) if qpos is not None else None
-        viz.log_decision(ep.proposals[i], ep.q_values[i], int(ep.selected[i]), ep.refinement[i], ep.chunks[i],
-                         effector, float(latency[i]) if i < len(latency) else None)
+        set_time(rec, int(step), int(ep.chunk_log_ns[i]), int(ep.chunk_stamp_ns[i]))
+        qpos = ts.qpos_from_obs(obs)
+        effector = log_pose(rec, ts, qpos) if qpos is not None else None
+        if effector is not None:
+            trail.append(effector)
+            log_trail(rec, trail)
+        log_decision(rec, ep.proposals[i], ep.q_values[i], int(ep.selected[i]), ep.refinement[i], ep.chunks[i],
+                     ts.action_scale, effector, float(latency[i]) if i < len(latency) else None,
+                     header=f"step {int(step)} · decision {i + 1} of {len(steps)}")
     note = "no seed recorded: scene posed from observations (arm joints, cubes), not re-simulated"
     return {"states": len(steps), "decisions": len(steps), "notes": [note]}

@@ -1,6 +1,6 @@
 """Episode bags end to end: real policy + env in process, two independent readers, SIGKILL crash
 safety, `preflow replay` (exact reproduction, other seed differs, republish over real DDS), and
-`.rrd` files that pass `rerun rrd verify`."""
+`.rrd` files that pass `rerun rrd verify` and hold the view (read back with Rerun's chunk reader)."""
 from __future__ import annotations
 
 import base64
@@ -18,6 +18,7 @@ import bag_helpers as bh
 
 ROOT = Path(__file__).resolve().parents[1]
 HELPERS = Path(bh.__file__)
+TINY_TASK = "cube-single-play-singletask-task1-v0"
 DECISION_TOPICS = ("/observation", "/action_chunk", "/policy/proposals", "/policy/q_values", "/policy/refinement")
 
 
@@ -104,8 +105,26 @@ def test_rrd_export_passes_rerun_verify(bags, tmp_path):
     printed = subprocess.run(["rerun", "rrd", "print", str(out)], capture_output=True, text=True, timeout=120)
     assert "Blueprint" in printed.stdout + printed.stderr  # the layout travels inside the file
 
+    from test_rerun_view import read_rrd
+
+    from preflow_ros import rerun_view as rv
     from preflow_ros.bag_reader import read_episode
     from preflow_ros.rerun_viz import export_episode
+
+    ep, rows = read_episode(bags[0]), read_rrd(out)
+    k = ep.proposals.shape[1]
+    assert k == 8 and len(rows[f"/{rv.PROPOSALS}"]) == len(ep.chunks)              # one K-path set per decision
+    assert all(len(r["LineStrips3D:strips"]) == k for r in rows[f"/{rv.PROPOSALS}"])
+    assert {p.rsplit("/", 1)[1] for p in rows if p.startswith(f"/{rv.Q_BARS}/")} == \
+        {f"k{i:02d}" for i in range(k)} | {"picked", rv.Q_AXIS_BARS}
+    picked = [r["BarChart:abscissa"][0]["buffer"][0] + 0.5 for r in rows[f"/{rv.Q_BARS}/picked"]]
+    assert picked == ep.selected.tolist()                                            # the recorded pick is marked
+    executed = rows[f"/{rv.EXECUTED}"]                                               # where the gripper went
+    assert sum(bool(r.get("LineStrips3D:strips")) for r in executed) == len(ep.chunks)
+    assert [r["step"] for r in rows[f"/{rv.DECISION}"]] == list(range(0, 5 * len(ep.chunks), 5))
+    assert len([r for r in rows[f"/{rv.RETURN}"] if "step" in r]) == len(ep.rewards)  # one return per env step
+    lane = rows[f"/{rv.EPISODE}"][-1]["StateChange:state"][0]
+    assert lane.startswith(f"episode {ep.episode['episode']} · seed {ep.policy_seed} ·")
 
     unseeded = read_episode(bags[0])  # as from a robot without episode events: nothing to re-simulate from
     unseeded.episode = {"task": unseeded.env}
@@ -191,39 +210,41 @@ def test_republish_reaches_a_plain_rclpy_subscriber(bags, tmp_path):
     assert report["wall_s"] == pytest.approx(recorded_s / 4, abs=0.5)  # recorded timing, at --rate 4
 
 
-def _node_style_logging(viz, bag: Path) -> None:
-    """What policy_node does with a RerunLogger: events and one log_step per decision."""
+def _node_style_logging(view, bag: Path) -> None:
+    """What policy_node does with its LiveView: events, one on_decision per chunk, one on_reward per step."""
     from preflow_ros.bag_reader import read_episode
     from trainer.policy import Policy
 
     ep = read_episode(bag)
-    policy = Policy.load(None)
+    policy = Policy.load(None, num_proposals=8)
     policy.reset(ep.policy_seed)
-    viz.log_event({"event": "start", "task": ep.env, "episode": 0, "seed": ep.policy_seed,
+    view.on_event({"event": "start", "task": ep.env, "episode": 0, "seed": ep.policy_seed,
                    "stamp_ns": int(ep.episode["stamp_ns"]), "dt_ns": 50_000_000})
-    viz._scene_thread.join(timeout=60)  # the scene is built in the background; wait so poses get drawn
     for stamp, obs in zip(ep.chunk_stamp_ns, ep.decision_obs()):
-        viz.log_step(stamp_ns=int(stamp), obs=obs, decision=policy.decide(obs), latency_ms=2.5)
-    viz.log_event({"event": "end", "success": False, "return": -60.0})
-    viz.close()
+        view.on_decision(int(stamp), obs, policy.decide(obs), latency_ms=2.5)
+        for _ in range(5):
+            view.on_reward(-1.0)
+    view.on_event({"event": "end", "episode": 0, "seed": ep.policy_seed, "success": False, "return": -60.0,
+                   "length": 60})
+    view.close()
 
 
-def test_node_logger_file_mode(bags, tmp_path):
-    from preflow_ros.rerun_viz import RerunLogger
+def test_node_view_file_mode(bags, tmp_path):
+    from test_rerun_view import read_rrd
+
+    from preflow_ros import rerun_view as rv
+    from preflow_ros.rerun_viz import open_live_view
 
     out = tmp_path / "node.rrd"
-    _node_style_logging(RerunLogger("file", out), bags[0])
+    _node_style_logging(open_live_view("file", out, task=TINY_TASK), bags[0])
     verify = subprocess.run(["rerun", "rrd", "verify", str(out)], capture_output=True, text=True, timeout=120)
     assert verify.returncode == 0, verify.stderr
-    printed = subprocess.run(["rerun", "rrd", "print", "-v", str(out)], capture_output=True, text=True, timeout=120)
-    text = printed.stdout + printed.stderr
-    for entity in ("world/plan/proposals", "world/plan/refined", "policy/q_values", "metrics/latency", "world/scene"):
-        assert entity in text, entity
-    off = RerunLogger("off", str(tmp_path / "off.rrd"))
-    assert not off.enabled
-    off.log_step(stamp_ns=0, obs=None, decision=None)  # off: every call is a no-op ...
-    off.close()
-    assert not (tmp_path / "off.rrd").exists()          # ... and nothing is written
+    rows = read_rrd(out)
+    for entity in (rv.PROPOSALS, rv.REFINED, f"{rv.Q_BARS}/k07", f"{rv.Q_BARS}/picked", rv.LATENCY, rv.DECISION):
+        assert rows[f"/{entity}"], entity
+    assert any(p.startswith(f"/{rv.ROBOT}/") for p in rows)
+    assert "failure in 60 steps" in rows[f"/{rv.EPISODE}"][-1]["StateChange:state"][0]
+    assert open_live_view("off", tmp_path / "off.rrd") is None and not (tmp_path / "off.rrd").exists()
 
 
 def _default_sigint() -> None:
@@ -233,10 +254,10 @@ def _default_sigint() -> None:
     signal.signal(signal.SIGINT, signal.SIG_DFL)
 
 
-def test_node_logger_live_mode_streams_to_a_localhost_viewer(bags, tmp_path):
+def test_node_view_live_mode_streams_to_a_localhost_viewer(bags, tmp_path):
     import socket
 
-    from preflow_ros.rerun_viz import RerunLogger
+    from preflow_ros.rerun_viz import open_live_view
 
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -257,7 +278,8 @@ def test_node_logger_live_mode_streams_to_a_localhost_viewer(bags, tmp_path):
             except OSError:
                 assert time.monotonic() < deadline and server.poll() is None, "rerun server did not start"
                 time.sleep(0.2)
-        _node_style_logging(RerunLogger("live", url=f"rerun+http://127.0.0.1:{port}/proxy"), bags[0])
+        _node_style_logging(open_live_view("live", url=f"rerun+http://127.0.0.1:{port}/proxy", task=TINY_TASK),
+                            bags[0])
         time.sleep(1.0)
     finally:
         server.send_signal(signal.SIGINT)

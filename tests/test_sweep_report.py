@@ -1,4 +1,5 @@
-"""A 2-trial sweep on a local Ray instance, a retry of a failed trial, and `preflow report` on it."""
+"""A 2-trial sweep on a local Ray instance, a retry of a failed trial, and `preflow report` on it;
+the report's intervals and learning-curve plots on hand-made runs (unit)."""
 import json
 import subprocess
 import sys
@@ -64,7 +65,55 @@ def test_sweep_on_local_ray_then_report(netns, tiny_dataset, tmp_path):
     assert (tmp_path / "report" / "curve_cube-single.png").read_bytes()[:4] == b"\x89PNG"
 
 
+@pytest.mark.unit
 def test_mean_ci95():
     from trainer.report import mean_ci95
     m, hw = mean_ci95([0.2, 0.4, 0.6])
     assert abs(m - 0.4) < 1e-12 and abs(hw - 4.303 * 0.2 / 3 ** 0.5) < 1e-9
+
+
+def _fake_run(root, name, method_cfg, seed, evals):
+    import csv
+
+    import yaml
+
+    run = root / name
+    run.mkdir(parents=True)
+    (run / "config.yaml").write_text(yaml.safe_dump({"env": "cube-single-play-singletask-task1-v0", "seed": seed,
+                                                     "agent": method_cfg}))
+    with open(run / "eval.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, ["step", "success", "phase"])
+        w.writeheader()
+        w.writerows({"step": s, "success": v, "phase": "offline"} for s, v in evals)
+    return run
+
+
+@pytest.mark.unit
+def test_curves_draw_every_run_and_evaluation(tmp_path):
+    """Three evaluations over two seeds (a band), a method evaluated once on one seed (a visible
+    marker, no CI): every evaluation a marker, the legend lists exactly the drawn methods, x from 0."""
+    from matplotlib.collections import PolyCollection
+
+    from trainer.report import curve_figure, find_runs, learning_curves
+
+    preflow = {"method": "preflow", "refinement": "flow", "num_proposals": 8}
+    for seed, vals in ((0, (0.1, 0.4, 0.6)), (1, (0.2, 0.5, 0.8))):
+        _fake_run(tmp_path, f"preflow-{seed}", preflow, seed, zip((1000, 2000, 3000), vals))
+    _fake_run(tmp_path, "qam-0", {"method": "qam", "edit_scale": 0}, 0, [(3000, 0.3)])
+    runs = find_runs([str(tmp_path)])
+    fig = curve_figure(runs, "cube-single")
+    ax = fig.axes[0]
+    assert [t.get_text() for t in ax.get_legend().get_texts()] == ["PReFlow (K=8), 2 seeds", "QAM, 1 seed (no CI)"]
+    lines = {line.get_label(): line for line in ax.get_lines() if not line.get_label().startswith("_")}
+    band_run = lines["PReFlow (K=8), 2 seeds"]
+    assert band_run.get_marker() == "o" and list(band_run.get_xdata()) == [1000, 2000, 3000]
+    assert list(band_run.get_ydata()) == pytest.approx([15.0, 45.0, 70.0])
+    single = next(c for c in ax.containers if c.get_label() == "QAM, 1 seed (no CI)")[0]  # the errorbar's points
+    assert single.get_marker() == "o" and list(single.get_xdata()) == [3000] and single.get_markersize() >= 6
+    bands = [c for c in ax.collections if isinstance(c, PolyCollection)]
+    assert len(bands) == 1   # the two-seed method's 95% band; the one-seed run has no interval to draw
+    lo, hi = bands[0].get_paths()[0].vertices[:, 1].min(), bands[0].get_paths()[0].vertices[:, 1].max()
+    assert lo < 15.0 and hi > 70.0
+    assert ax.get_xlim()[0] == 0 and ax.get_ylim() == (-2, 102)
+    (tmp_path / "out").mkdir()
+    assert [p.name for p in learning_curves(runs, tmp_path / "out")] == ["curve_cube-single.png"]

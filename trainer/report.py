@@ -5,7 +5,8 @@
 Reads every run directory below the given paths (a run = `config.yaml` + `eval.csv`). A run's
 offline score is its last offline evaluation, its online score its last online evaluation. Per task:
 mean over seeds with a t-interval; per domain: the per-seed mean over tasks, then the interval.
-Writes `report.md` (tables) and one learning-curve PNG per domain (mean and 95% band over seeds).
+Writes `report.md` (tables) and one learning-curve PNG per domain (a marker per evaluation, mean and
+95% band over seeds, error bars for a method evaluated once, x from 0).
 """
 from __future__ import annotations
 
@@ -132,38 +133,65 @@ def tables(runs: list[RunResult]) -> tuple[str, dict]:
     return "\n".join(lines) + "\n", data
 
 
-def learning_curves(runs: list[RunResult], out: Path) -> list[Path]:
+def _curve_stats(runs: list[RunResult]) -> tuple[list[int], list[float], list[float], int]:
+    """(steps, mean success %, 95% half-width % (0 where one seed), seeds) of one method on one domain:
+    per seed the mean over its tasks at each evaluation step, then the interval over seeds."""
+    curves = defaultdict(list)
+    for r in runs:
+        seed_curve = defaultdict(list)
+        for step, s in r.curve:
+            seed_curve[step].append(s)
+        for step, vals in seed_curve.items():
+            curves[step].append(sum(vals) / len(vals))
+    steps = sorted(curves)
+    stats = [mean_ci95(curves[s]) for s in steps]
+    return (steps, [100 * m for m, _ in stats], [0.0 if math.isnan(hw) else 100 * hw for _, hw in stats],
+            len({r.seed for r in runs}))
+
+
+def _pyplot():
     import matplotlib
 
-    matplotlib.use("Agg")
+    matplotlib.use("Agg")  # files only, no display
     import matplotlib.pyplot as plt
 
+    return plt
+
+
+def curve_figure(runs: list[RunResult], domain: str):
+    """One domain's learning curves: every evaluation a marker (a run evaluated once is still a
+    visible point), the 95% CI over seeds as a band (as error bars where a method has one
+    evaluation), x from 0; the legend lists each drawn method with its seed count."""
+    fig, ax = _pyplot().subplots(figsize=(6, 4))
+    for label in sorted({r.label for r in runs if r.domain == domain}):
+        steps, means, hws, seeds = _curve_stats([r for r in runs if r.domain == domain and r.label == label])
+        if not steps:
+            continue
+        name = f"{label}, {seeds} seed{'s' if seeds != 1 else ''}" + ("" if any(hws) else " (no CI)")
+        if len(steps) == 1:
+            bars = ax.errorbar(steps, means, yerr=hws, marker="o", markersize=6, capsize=4, linestyle="none",
+                               label=name)
+            for artist in bars.get_children():
+                artist.set_clip_on(False)   # a point on the x = 0 edge stays whole
+            continue
+        (line,) = ax.plot(steps, means, marker="o", markersize=4, label=name, clip_on=False)
+        if any(hws):
+            ax.fill_between(steps, [m - h for m, h in zip(means, hws)], [m + h for m, h in zip(means, hws)],
+                            alpha=0.18, color=line.get_color(), linewidth=0)
+    ax.set_title(f"{domain}: success over training\n(mean over seeds, 95% CI)", fontsize=10)
+    ax.set(xlabel="gradient step", ylabel="success (%)", ylim=(-2, 102))
+    ax.set_xlim(left=0)
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(fontsize=8, loc="best")
+    fig.tight_layout()
+    return fig
+
+
+def learning_curves(runs: list[RunResult], out: Path) -> list[Path]:
+    plt = _pyplot()
     paths = []
     for domain in sorted({r.domain for r in runs}):
-        fig, ax = plt.subplots(figsize=(6, 4))
-        for label in sorted({r.label for r in runs if r.domain == domain}):
-            curves = defaultdict(list)
-            for r in runs:
-                if r.domain == domain and r.label == label:
-                    seed_curve = defaultdict(list)
-                    for step, s in r.curve:
-                        seed_curve[step].append(s)
-                    for step, vals in seed_curve.items():
-                        curves[step].append(sum(vals) / len(vals))
-            steps = sorted(curves)
-            stats = [mean_ci95(curves[s]) for s in steps]
-            means = [100 * m for m, _ in stats]
-            hws = [0.0 if math.isnan(hw) else 100 * hw for _, hw in stats]
-            # markers and error bars at every evaluation: a run with one evaluation is still drawn
-            line = ax.errorbar(steps, means, yerr=hws, marker="o", markersize=4, capsize=3, label=label)
-            if len(steps) > 1:
-                ax.fill_between(steps, [m - h for m, h in zip(means, hws)], [m + h for m, h in zip(means, hws)],
-                                alpha=0.15, color=line[0].get_color())
-        ax.set(title=f"{domain}: success over training (mean, 95% CI over seeds)", xlabel="gradient step",
-               ylabel="success (%)", ylim=(-2, 102))
-        ax.set_xlim(left=0)
-        ax.legend(fontsize=8)
-        fig.tight_layout()
+        fig = curve_figure(runs, domain)
         path = out / f"curve_{domain}.png"
         fig.savefig(path, dpi=120)
         plt.close(fig)
