@@ -229,6 +229,7 @@ def plot_study(rows: list[dict], out: Path) -> None:
     fig, axes = plt.subplots(math.ceil(len(names) / cols), cols, figsize=(3.6 * cols, 2.9 * math.ceil(len(names) / cols)),
                              squeeze=False, sharey=True)
     colors = ("tab:blue", "tab:green", "tab:red")
+    last = max(r["step"] for r in rows)
     for ax, name in zip(axes.flat, names):
         for seed in sorted({r["seed"] for r in rows if r["variant"] == name}):
             run = [r for r in rows if r["variant"] == name and r["seed"] == seed]
@@ -238,7 +239,9 @@ def plot_study(rows: list[dict], out: Path) -> None:
                         label=f"near $\\mu_{i + 1}$" if seed == 0 else None)
         for i, f in enumerate(target_mode_fractions(VARIANTS[name].tau)):
             ax.axhline(f, ls="--", lw=0.8, color=colors[i])
-        ax.set(xscale="log", title=name, xlabel="step (0 drawn at 1)", ylim=(-0.02, 1.02))
+        single = all(r["step"] == last for r in rows if r["variant"] == name)
+        ax.set(xscale="log", title=name + (" (final values only)" if single else ""), xlabel="step (0 drawn at 1)",
+               ylim=(-0.02, 1.02), xlim=(0.8, last * 1.3))
         ax.grid(alpha=0.3)
     axes[0, 0].set_ylabel("fraction of samples")
     axes[0, 0].legend(fontsize=7, title="dashed: target", title_fontsize=7)
@@ -252,10 +255,10 @@ def plot_study(rows: list[dict], out: Path) -> None:
     for k, name in enumerate(names):
         for seed in sorted({r["seed"] for r in rows if r["variant"] == name}):
             run = [r for r in rows if r["variant"] == name and r["seed"] == seed]
-            ax.plot(np.maximum([r["step"] for r in run], 1), [r["kl_euler"] for r in run], lw=1, color=f"C{k}",
+            ax.plot(np.maximum([r["step"] for r in run], 1), [r["kl_euler"] for r in run], "o-", ms=2.5, lw=1, color=f"C{k}",
                     label=name if seed == run[0]["seed"] and seed == min(x["seed"] for x in rows) else None)
     ax.axhline(-math.log(target_mode_fractions()[2]), ls=":", color="k", lw=0.8, label="one-mode bound (tau=2)")
-    ax.set(xscale="log", yscale="log", xlabel="step (0 drawn at 1)", ylabel="kl_euler  KL(q || q*)")
+    ax.set(xscale="log", yscale="log", xlabel="step (0 drawn at 1)", ylabel="kl_euler  KL(q || q*)  (weak-tilt: its own q*)")
     ax.grid(alpha=0.3, which="both")
     ax.legend(fontsize=7, ncol=2)
     fig.tight_layout()
