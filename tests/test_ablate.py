@@ -27,7 +27,7 @@ def test_the_rows_really_switch_selection_and_refinement_off():
     assert both.proposals.shape[0] == 4 and np.abs(both.refinement).max() > 0
 
 
-@pytest.mark.unit
+@pytest.mark.slow  # a whole command end to end
 def test_ablate_command_writes_rows_differences_and_table(tmp_path):
     out, table = tmp_path / "ablation.json", tmp_path / "ablation.md"
     rc = main(["ablate", "--episodes", "2", "--seed", "7", "--num-proposals", "3", "--no-progress",

@@ -191,7 +191,7 @@ def test_cli_end_to_end_writes_sane_json(tmp_path):
     assert np.isnan(r["spearman"]) or -1 <= r["spearman"] <= 1
 
 
-@pytest.mark.unit
+@pytest.mark.slow  # a whole command end to end
 def test_all_snapshots_writes_a_curve(tmp_path):
     from trainer.checkpoint import SHIPPED_POLICIES
     from trainer.cli import main

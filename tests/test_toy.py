@@ -130,7 +130,7 @@ def critic_from(y):
     return critic(refined(y))
 
 
-@pytest.mark.unit
+@pytest.mark.slow  # a whole command end to end
 def test_toy_study_command_writes_rows_summary_and_plots(tmp_path):
     out = tmp_path / "study"
     rc = main(["toy-study", "--variants", "paper,replay,flow-weighted,reference-weighted", "--seeds", "0",
