@@ -15,6 +15,12 @@ log_interval: 500
 save_interval: 2500
 snapshot_interval: 10000
 threads: 1
+init_checkpoint: null
+bags: null
+bags_incomplete: false
+bags_skip_bad: false
+bags_any_checkpoint: false
+bags_share: null
 agent:
   method: preflow
   hidden:
