@@ -38,12 +38,12 @@ def paired_difference(a: list[int], b: list[int], z: float = 1.96) -> tuple[floa
 
 
 def run_ablation(checkpoint, episodes: int, seed: int, k: int | None, delta: float | None, progress: bool) -> dict:
-    base = Policy.load(checkpoint)
+    base = Policy.load(checkpoint)   # loaded once: each row sets its own K and delta on the same agent
     k = k or base.num_proposals
     delta = float(base.agent.delta) if delta is None else delta
     rows = []
     for label, row_k, row_delta in settings(k, delta):
-        policy = Policy.load(checkpoint, num_proposals=row_k, delta=row_delta)
+        policy = Policy(base.agent, base.config, num_proposals=row_k, delta=row_delta)
         result = evaluate(policy, episodes=episodes, seed=seed, progress=progress)
         rows.append({"isolates": label, "K": row_k, "delta": row_delta, "success": result.success_rate,
                      "ci95": list(result.success_ci95), "successes": result.successes})

@@ -30,8 +30,8 @@ from torch import nn
 
 from trainer.flows import euler_rollout, reference_bridge, reference_velocity, refinement_velocity_target
 from trainer.networks import VelocityField
-from trainer.toy import (ACT_DIM, DELTA, PROPOSAL, TAU, critic, critic_grad, eval_steps, gaussian_log_prob,
-                         log_target, lr_factor, mode_fractions, ode_sample_with_log_prob, sample_target,
+from trainer.toy import (ACT_DIM, DELTA, PROPOSAL, TAU, critic, critic_grad, estimate_kl, eval_steps,
+                         gaussian_log_prob, lr_factor, mode_fractions, ode_sample_with_log_prob, sample_target,
                          target_mode_fractions)
 
 HELP = "the toy's mode-collapse investigation: variants of the refinement-flow update, several seeds"
@@ -98,6 +98,11 @@ class StudyFlow(nn.Module):
         v = self.velocity(self.cond.expand(y.shape[0], -1), y, t)
         return v + reference_velocity(y, t) if self.around_reference else v
 
+    def sample(self, n: int):
+        """(a~, log q, log q_euler) as trainer/toy.py's methods return them, for its `estimate_kl`."""
+        y, *log_q_y = ode_sample_with_log_prob(self, torch.randn(n, ACT_DIM), self.flow_steps)
+        return refined(y), *(lq - ACT_DIM * math.log(DELTA) for lq in log_q_y)  # a~ = a + delta y is affine
+
 
 def refined(y: torch.Tensor) -> torch.Tensor:
     return PROPOSAL.to(y) + DELTA * y                     # a~ = a + delta y
@@ -158,14 +163,10 @@ def regression_loss(flow: StudyFlow, y1: torch.Tensor, log_w: torch.Tensor | Non
     return (w * err).mean()
 
 
-@torch.no_grad()
 def measure(flow: StudyFlow, n: int, tau: float) -> dict:
     """kl_euler (the exact density of the sampler) and the fraction of samples near each mode."""
-    y1, _, log_q = ode_sample_with_log_prob(flow, torch.randn(n, ACT_DIM), flow.flow_steps)
-    actions = refined(y1)
-    log_q_actions = log_q - ACT_DIM * math.log(DELTA)
-    return {"kl_euler": (log_q_actions.double() - log_target(actions, tau)).mean().item(),
-            "fractions": mode_fractions(actions)}
+    result = estimate_kl(flow, n, tau)
+    return {"kl_euler": result["kl_euler"], "fractions": mode_fractions(result["actions"])}
 
 
 def train_variant(name: str, variant: Variant, seed: int, steps: int, eval_samples: int = 10_000,
