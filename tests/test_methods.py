@@ -71,3 +71,24 @@ def test_online_finetuning_with_resume(tiny_dataset, tmp_path):
     evals = (tmp_path / "eval.csv").read_text()
     assert "online" in evals and "offline" in evals
     assert json.loads((tmp_path / "summary.json").read_text())["method"] == "preflow"
+
+
+def test_online_share_and_fractional_utd(tiny_dataset, tmp_path):
+    """utd 0.25 takes one update every 4 env steps after the warm-up; online_share draws that fraction of
+    each batch from the online rows, and no sampled chunk crosses the offline/online boundary."""
+    cfg = tiny_config(tiny_dataset, tmp_path, steps=4, online_steps=80, online_warmup=40, utd=0.25,
+                      online_share=0.5, eval_episodes=0, log_interval=20, save_interval=80)
+    summary = train(cfg, progress=False)
+    assert summary["steps"] == 4 + 10
+    from trainer.data.dataset import ChunkSampler
+    n, h = 30, 5
+    arrays = {k: torch.zeros(n, *((28,) if "observations" in k else (5,) if k == "actions" else ())).numpy()
+              for k in ("observations", "actions", "rewards", "masks", "terminals", "next_observations")}
+    arrays["observations"][:, 0] = range(n)
+    sampler = ChunkSampler.from_arrays(arrays, h, 0.99)
+    batch = sampler.sample_split(1000, 20, 0.25, torch.Generator().manual_seed(0))
+    first = batch["observations"][:, 0]
+    assert int((first >= 20).sum()) == 250                       # the fixed share from the online rows
+    assert bool(((first <= 20 - h) | (first >= 20)).all())       # offline chunks end before the split
+    with pytest.raises(ValueError, match="need at least"):
+        sampler.sample_split(8, 28, 0.5)

@@ -82,7 +82,9 @@ class TrainConfig:
     steps: int = 1_000_000            # offline gradient steps
     online_steps: int = 0             # online env steps after the offline phase (QAM: 500K)
     online_warmup: int = 5_000        # env steps before online updates start (QAM's start_training)
-    utd: int = 1                      # gradient updates per online env step
+    utd: float = 1.0                  # gradient updates per online env step (0.25: one update every 4 steps)
+    online_share: float | None = None  # fraction of each online batch from the online transitions (RLPD);
+                                      # None = uniform over offline + online (QAM)
     online_delta: float | None = None  # refinement scale for the online phase (paper's delta_online)
     batch_size: int = 256
     eval_interval: int = 50_000
@@ -128,7 +130,7 @@ def apply_overrides(cfg: TrainConfig, overrides: dict[str, Any]) -> TrainConfig:
             agent_updates[name] = _cast(value, like) if isinstance(value, str) else value
         elif section == "" and name in top and name != "agent":
             like = getattr(cfg, name)
-            if name in ("online_delta", "bags_share") and isinstance(value, str):
+            if name in ("online_delta", "online_share", "bags_share") and isinstance(value, str):
                 like = 0.0
             top_updates[name] = _cast(value, like) if isinstance(value, str) and like is not None else value
         else:

@@ -260,9 +260,25 @@ def _open_loop(env, policy, obs) -> Iterator[tuple[np.ndarray, Step]]:
             obs, _ = env.reset()
 
 
+def _updates_at(env_step: int, warmup: int, utd: float) -> int:
+    """Gradient updates after env step `env_step`: floor((t - warmup) * utd) in all by step t, so a
+    fractional UTD (0.25: one update every 4 env steps) spreads evenly and survives `--resume`."""
+    done = lambda t: int(max(t - warmup, 0) * utd + 1e-9)
+    return done(env_step) - done(env_step - 1)
+
+
+def _online_batch(run: Run) -> dict[str, torch.Tensor]:
+    """Uniform over offline + online (QAM), or a fixed `online_share` from the online rows (RLPD)."""
+    cfg = run.cfg
+    if cfg.online_share is None or run.replay.size - run.offline_size < cfg.agent.horizon:
+        return run.replay.sample(cfg.batch_size, run.sample_gen)
+    return run.replay.sample_split(cfg.batch_size, run.offline_size, cfg.online_share, run.sample_gen)
+
+
 def online_phase(run: Run, progress: bool) -> None:
     """QAM's online loop: one env step per iteration, chunks open-loop, UTD updates after the warm-up,
-    online transitions appended to the offline data and sampled uniformly from the union."""
+    online transitions appended to the offline data and sampled uniformly from the union (or, with
+    `online_share`, a fixed fraction of every batch from the online transitions)."""
     cfg = run.cfg
     if cfg.online_delta is not None:
         run.agent.set_delta(cfg.online_delta)  # the paper's delta_online (App. hparams, `ag`)
@@ -280,10 +296,9 @@ def online_phase(run: Run, progress: bool) -> None:
         reward = -float(step.reward != 0) if sparse else step.reward
         run.replay.add({"observations": obs, "actions": step.action, "rewards": reward,
                         "masks": 1.0 - step.terminated, "terminals": float(step.done), "next_observations": step.obs})
-        if env_step > cfg.online_warmup:
-            for _ in range(cfg.utd):
-                run.step += 1
-                info = update_step(run.agent, run.optimizer, run.replay.sample(cfg.batch_size, run.sample_gen))
+        for _ in range(_updates_at(env_step, cfg.online_warmup, cfg.utd)):
+            run.step += 1
+            info = update_step(run.agent, run.optimizer, _online_batch(run))
         if info and (env_step % cfg.log_interval == 0 or env_step == cfg.online_steps):
             rate = (env_step - start) / max(time.time() - t0, 1e-9)
             run.log(info, "online", {"time/env_steps_per_s": rate})

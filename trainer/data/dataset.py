@@ -140,6 +140,19 @@ class ChunkSampler:
         start = torch.randint(0, self.size - h + 1, (batch_size,), generator=generator)
         return self.chunks_at(start)
 
+    def sample_split(self, batch_size: int, split: int, share: float,
+                     generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
+        """A fixed `share` of the batch from the rows after `split` (the online transitions), the rest from
+        the rows before it: RLPD's symmetric sampling (Ball et al., 2023). No chunk crosses `split`."""
+        h = self.horizon
+        if split < h or self.size - split < h:
+            raise ValueError(f"both sides of row {split} need at least {h} transitions (have {split}, "
+                             f"{self.size - split})")
+        n_new = round(batch_size * share)
+        start = torch.cat([torch.randint(0, split - h + 1, (batch_size - n_new,), generator=generator),
+                           torch.randint(split, self.size - h + 1, (n_new,), generator=generator)])
+        return self.chunks_at(start)
+
     def chunks_at(self, start: torch.Tensor) -> dict[str, torch.Tensor]:
         d, h = self.data, self.horizon
         idx = start[:, None] + torch.arange(h)                                    # (B, h)
