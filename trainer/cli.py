@@ -3,9 +3,10 @@
     preflow data generate --domain cube-single --episodes 100 --out data/cube-single
     preflow train --env cube-single-play-singletask-task1-v0 --dataset-path data/cube-single/cube-single-play-v0.npz
     preflow train ... --agent.delta 0.2 --agent.num_proposals 8 --steps 50000   # any config field
-    preflow eval                     # the embedded default policy on its own task, 50 episodes
+    preflow eval                     # the embedded default policy on its own task, 100 episodes (test seeds 0+)
     preflow eval --checkpoint runs/preflow/checkpoint --episodes 50 --seed 0 --json out.json
     preflow toy --method flow|gaussian|qam --steps 2000 --seed 0 --out runs/toy/flow   # App. toy-edit-family
+    preflow select --run runs/cs1 --episodes 100        # checkpoint, then K and delta, on validation seeds
     preflow ablate --checkpoint cube-single-task1 --episodes 100     # K=1/delta=0, K=1, delta=0, both (paired)
     preflow toy-study --variants paper,flow-weighted --seeds 0,1,2   # why the toy flow loses modes (docs/toy.md)
     preflow diagnose --checkpoint runs/cs1 --all-snapshots   # does the critic rank proposals like their returns?
@@ -167,7 +168,7 @@ def build_parser():
                         "(default: the embedded policy)")
     e.add_argument("--list-policies", action="store_true", help="print the shipped policies' names, one a line")
     e.add_argument("--env", default=None, help="env (default: the checkpoint's own task)")
-    e.add_argument("--episodes", type=int, default=50)
+    e.add_argument("--episodes", type=int, default=100)
     e.add_argument("--seed", type=int, default=0)
     e.add_argument("--num-proposals", "-K", type=int, default=None, help="override K")
     e.add_argument("--delta", type=float, default=None, help="override the refinement scale")
@@ -208,7 +209,7 @@ class LazyCommand:
 TRAINER_COMMANDS = {"report": LazyCommand("trainer.report"), "sweep": LazyCommand("trainer.sweep"),
                     "bench": LazyCommand("trainer.bench"), "toy-study": LazyCommand("trainer.toy_study"),
                     "diagnose": LazyCommand("trainer.diagnose"),
-                    "ablate": LazyCommand("trainer.ablate")}
+                    "ablate": LazyCommand("trainer.ablate"), "select": LazyCommand("trainer.select")}
 
 
 def main(argv: list[str] | None = None, extra_commands: dict | None = None) -> int:

@@ -260,6 +260,9 @@ def _open_loop(env, policy, obs) -> Iterator[tuple[np.ndarray, Step]]:
             obs, _ = env.reset()
 
 
+ONLINE_SEED_OFFSET = 50_000
+
+
 def _updates_at(env_step: int, warmup: int, utd: float) -> int:
     """Gradient updates after env step `env_step`: floor((t - warmup) * utd) in all by step t, so a
     fractional UTD (0.25: one update every 4 env steps) spreads evenly and survives `--resume`."""
@@ -284,8 +287,11 @@ def online_phase(run: Run, progress: bool) -> None:
         run.agent.set_delta(cfg.online_delta)  # the paper's delta_online (App. hparams, `ag`)
     env, sparse = make_env(cfg.env), parse_env_name(cfg.env).sparse
     policy = Policy(run.agent, {"env": cfg.env})
-    obs, _ = env.reset(seed=cfg.seed * 100_000 + run.env_steps)  # a resumed run starts a fresh episode
-    policy.reset(cfg.seed * 100_000 + run.env_steps)
+    # A resumed run starts a fresh episode. The offset keeps online starts off the evaluation seeds
+    # (tests 0+, validation seed * 100000 + 10000 + i).
+    episode_seed = cfg.seed * 100_000 + ONLINE_SEED_OFFSET + run.env_steps
+    obs, _ = env.reset(seed=episode_seed)
+    policy.reset(episode_seed)
     t0, start = time.time(), run.env_steps
     bar = tqdm(range(run.env_steps + 1, cfg.online_steps + 1), initial=run.env_steps, total=cfg.online_steps,
                desc="online", unit="env step", disable=not progress, dynamic_ncols=True)
