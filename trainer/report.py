@@ -51,6 +51,7 @@ class RunResult:
     online: float | None
     wall_time_s: float | None  # from summary.json; None for an unfinished run
     curve: list[tuple[int, float]]  # (gradient step, success)
+    online_start: int | None = None  # gradient step where online fine-tuning began (None: offline only)
 
 
 def _label(cfg: dict) -> str:
@@ -82,8 +83,9 @@ def load_run(run_dir: Path) -> RunResult | None:
     curve = [(int(float(r["step"])), float(r["success"])) for r in rows]
     summary = run_dir / "summary.json"
     wall = json.loads(summary.read_text()).get("wall_time_s") if summary.exists() else None
+    online_start = int(cfg["steps"]) if cfg.get("online_steps") else None
     return RunResult(run_dir, spec.domain, spec.task, _label(cfg), int(cfg.get("seed", 0)), last("offline"),
-                     last("online"), wall, curve)
+                     last("online"), wall, curve, online_start)
 
 
 def find_runs(paths: list[str]) -> list[RunResult]:
@@ -178,6 +180,11 @@ def curve_figure(runs: list[RunResult], domain: str):
         if any(hws):
             ax.fill_between(steps, [m - h for m, h in zip(means, hws)], [m + h for m, h in zip(means, hws)],
                             alpha=0.18, color=line.get_color(), linewidth=0)
+    starts = [r.online_start for r in runs if r.domain == domain and r.online_start is not None]
+    if starts:  # updates before this line learned from the offline data alone
+        ax.axvline(min(starts), color="0.4", linestyle="--", linewidth=1)
+        ax.text(min(starts), 96, "offline  ", ha="right", va="top", fontsize=8, color="0.3")
+        ax.text(min(starts), 96, "  online", ha="left", va="top", fontsize=8, color="0.3")
     ax.set_title(f"{domain}: success over training\n(mean over seeds, 95% CI)", fontsize=10)
     ax.set(xlabel="gradient step", ylabel="success (%)", ylim=(-2, 102))
     ax.set_xlim(left=0)
