@@ -10,7 +10,7 @@ setup(
     version="0.1.0",
     packages=find_packages(include=["preflow_ros", "preflow_ros.*", "trainer", "trainer.*",
                                     "sim_bridge", "sim_bridge.*"]),
-    package_data={"trainer": ["configs/*.yaml", "configs/embedded/*.yaml", "default_policy/*"],
+    package_data={"trainer": ["configs/*.yaml", "configs/embedded/*.yaml", "policies/*/*"],
                   "preflow_ros": ["fastdds_localhost.xml"]},
     data_files=[
         ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),

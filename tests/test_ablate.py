@@ -30,12 +30,12 @@ def test_the_rows_really_switch_selection_and_refinement_off():
 @pytest.mark.slow  # a whole command end to end
 def test_ablate_command_writes_rows_differences_and_table(tmp_path):
     out, table = tmp_path / "ablation.json", tmp_path / "ablation.md"
-    rc = main(["ablate", "--episodes", "2", "--seed", "7", "--num-proposals", "3", "--no-progress",
+    rc = main(["ablate", "--episodes", "2", "--seed", "7", "--num-proposals", "3", "--also", "2:0,3:0", "--no-progress",
                "--json", str(out), "--markdown", str(table)])
     assert rc == 0
     result = json.loads(out.read_text())
-    assert [(r["K"], r["delta"]) for r in result["rows"]] == [(1, 0.0), (1, result["delta"]), (3, 0.0),
-                                                               (3, result["delta"])]
+    assert [(r["K"], r["delta"]) for r in result["rows"]] == [(1, 0.0), (1, result["delta"]), (3, 0.0), (2, 0.0),
+                                                               (3, result["delta"])]  # 3:0 is already a row
     assert all(len(r["successes"]) == 2 and 0 <= r["success"] <= 1 for r in result["rows"])
     assert len(result["paired_differences"]) == 3
-    assert "| 3 | 0 |" in table.read_text() and "--seed 7" in table.read_text()
+    assert "| 3 | 0 |" in table.read_text() and "--seed 7 --also 2:0" in table.read_text()

@@ -181,7 +181,10 @@ def test_cli_end_to_end_writes_sane_json(tmp_path):
                  "--horizon-steps", "10", "--no-progress", "--json", str(out)]) == 0
     r = json.loads(out.read_text())
     assert r["states"] == len(r["per_state"]) == 2 and r["num_proposals"] == 3 and r["discount"] == 0.99
-    assert r["env"] == ENV and r["step"] == 50000 and r["policy_num_proposals"] == 1
+    from trainer.checkpoint import read_config
+
+    shipped = read_config("cube-single-task1")
+    assert r["env"] == ENV and r["step"] == shipped["step"] and r["policy_num_proposals"] == shipped["num_proposals"]
     for s in r["per_state"]:
         q, g = np.array(s["q"]), np.array(s["returns"])
         assert q.shape == g.shape == (3,) and np.isfinite(q).all()

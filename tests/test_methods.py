@@ -68,6 +68,12 @@ def test_online_finetuning_with_resume(tiny_dataset, tmp_path):
     # 120 online steps are shorter than one 200-step episode of the tiny (never-succeeding) policy: no
     # episode ended, so nothing is terminal and every transition bootstraps.
     assert terminals.sum() == 0 and bool((masks == 1.0).all())
+    import csv
+    with open(tmp_path / "metrics.csv") as f:
+        rows = list(csv.DictReader(f))
+    online = [r for r in rows if r["phase"] == "online"]
+    assert online and all(float(r["time/env_steps_per_s"]) > 0 for r in online)  # the new column is kept
+    assert all(r["time/env_steps_per_s"] == "" for r in rows if r["phase"] == "offline")
     evals = (tmp_path / "eval.csv").read_text()
     assert "online" in evals and "offline" in evals
     assert json.loads((tmp_path / "summary.json").read_text())["method"] == "preflow"

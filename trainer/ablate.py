@@ -37,12 +37,15 @@ def paired_difference(a: list[int], b: list[int], z: float = 1.96) -> tuple[floa
     return mean, max(mean - half, -1.0), min(mean + half, 1.0)
 
 
-def run_ablation(checkpoint, episodes: int, seed: int, k: int | None, delta: float | None, progress: bool) -> dict:
+def run_ablation(checkpoint, episodes: int, seed: int, k: int | None, delta: float | None, progress: bool,
+                 also: list[tuple[int, float]] = ()) -> dict:
     base = Policy.load(checkpoint)   # loaded once: each row sets its own K and delta on the same agent
     k = k or base.num_proposals
-    delta = float(base.agent.delta) if delta is None else delta
+    delta = round(float(base.agent.delta), 6) if delta is None else delta  # a float32 buffer
     rows = []
-    for label, row_k, row_delta in settings(k, delta):
+    main = settings(k, delta)
+    extra = [("another setting", ak, ad) for ak, ad in also if (ak, ad) not in {(r[1], r[2]) for r in main}]
+    for label, row_k, row_delta in main[:-1] + extra + main[-1:]:  # the shipped setting last
         policy = Policy(base.agent, base.config, num_proposals=row_k, delta=row_delta)
         result = evaluate(policy, episodes=episodes, seed=seed, progress=progress)
         rows.append({"isolates": label, "K": row_k, "delta": row_delta, "success": result.success_rate,
@@ -50,14 +53,16 @@ def run_ablation(checkpoint, episodes: int, seed: int, k: int | None, delta: flo
     both = rows[-1]["successes"]
     comparisons = {f"shipped - {r['isolates']}": dict(zip(("mean", "low", "high"),
                                                           paired_difference(both, r["successes"])))
-                   for r in rows[:-1]}
+                   for r in rows[:-1] if r["isolates"] != "another setting"}
     return {"checkpoint": str(checkpoint), "env": base.env, "episodes": episodes, "seed": seed, "K": k,
             "delta": delta, "rows": rows, "paired_differences": comparisons}
 
 
 def markdown_table(result: dict) -> str:
+    also = ",".join(f"{r['K']}:{r['delta']:g}" for r in result["rows"] if r["isolates"] == "another setting")
     lines = [f"`preflow ablate --checkpoint {result['checkpoint']} --num-proposals {result['K']} --delta "
-             f"{result['delta']:g} --episodes {result['episodes']} --seed {result['seed']}` ({result['env']})", "",
+             f"{result['delta']:g} --episodes {result['episodes']} --seed {result['seed']}"
+             f"{f' --also {also}' if also else ''}` ({result['env']})", "",
              "| K | δ | success | 95% CI | what it isolates |", "|---|---|---|---|---|"]
     lines += [f"| {r['K']} | {r['delta']:g} | {r['success']:.2f} | {r['ci95'][0]:.2f}–{r['ci95'][1]:.2f} | "
               f"{r['isolates']} |" for r in result["rows"]]
@@ -75,14 +80,17 @@ def add_arguments(p) -> None:
                                                                            "the checkpoint's)")
     p.add_argument("--delta", type=float, default=None, help="delta of the refinement rows (default: the "
                                                              "checkpoint's)")
+    p.add_argument("--also", default="", help="more K:delta rows for the table, e.g. 8:0,32:0,8:0.05 (no paired "
+                                              "difference is computed for them)")
     p.add_argument("--markdown", default=None, help="write the table here")
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--json", help="write the result here")
 
 
 def run(args) -> dict:
+    also = [(int(k), float(d)) for k, d in (item.split(":") for item in args.also.split(",") if item)]
     result = run_ablation(args.checkpoint or EMBEDDED_POLICY, args.episodes, args.seed, args.num_proposals,
-                          args.delta, not args.no_progress)
+                          args.delta, not args.no_progress, also)
     table = markdown_table(result)
     print(table)
     if args.markdown:

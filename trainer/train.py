@@ -38,31 +38,35 @@ from trainer.update import make_optimizer, update_step
 
 
 class CsvLog:
-    """Append-only CSV whose columns are fixed by its first row; on resume rows after `keep_until` go."""
+    """Append-only CSV; on resume rows after `keep_until` go. A row with a new column (the online phase's
+    env-step rate after offline rows) rewrites the file once with the wider header, earlier rows blank there."""
 
     def __init__(self, path: Path, keep_until: int | None = None):
         self.path, self.columns = path, None
         if path.exists() and keep_until is not None:
             with open(path) as f:
                 rows = [r for r in csv.DictReader(f) if int(float(r["step"])) <= keep_until]
-            self.columns = list(rows[0].keys()) if rows else None
-            with open(path, "w", newline="") as f:
-                if self.columns:
-                    w = csv.DictWriter(f, self.columns)
-                    w.writeheader()
-                    w.writerows(rows)
+            self._rewrite(list(rows[0].keys()) if rows else None, rows)
         elif path.exists():
             path.unlink()
 
-    def write(self, row: dict) -> None:
-        new = self.columns is None
-        if new:
-            self.columns = list(row.keys())
-        with open(self.path, "a", newline="") as f:
-            w = csv.DictWriter(f, self.columns, extrasaction="ignore")
-            if new:
+    def _rewrite(self, columns: list[str] | None, rows: list[dict]) -> None:
+        self.columns = columns
+        with open(self.path, "w", newline="") as f:
+            if columns:
+                w = csv.DictWriter(f, columns)
                 w.writeheader()
-            w.writerow(row)
+                w.writerows(rows)
+
+    def write(self, row: dict) -> None:
+        if self.columns is None:
+            self._rewrite(list(row.keys()), [])
+        elif not set(row) <= set(self.columns):
+            with open(self.path) as f:
+                rows = list(csv.DictReader(f))
+            self._rewrite(self.columns + [k for k in row if k not in self.columns], rows)
+        with open(self.path, "a", newline="") as f:
+            csv.DictWriter(f, self.columns).writerow(row)
 
 
 @dataclass
