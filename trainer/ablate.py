@@ -17,7 +17,10 @@ import math
 from pathlib import Path
 
 from trainer.evaluation import evaluate
-from trainer.policy import EMBEDDED_POLICY, Policy
+from trainer.checkpoint import SHIPPED_POLICIES
+from trainer.policy import Policy
+
+EMBEDDED_POLICY_NAME = next(iter(SHIPPED_POLICIES))
 
 HELP = "ablation of selection and refinement on one checkpoint: K=1/delta=0, K=1/delta, K/delta=0, K/delta"
 
@@ -89,7 +92,7 @@ def add_arguments(p) -> None:
 
 def run(args) -> dict:
     also = [(int(k), float(d)) for k, d in (item.split(":") for item in args.also.split(",") if item)]
-    result = run_ablation(args.checkpoint or EMBEDDED_POLICY, args.episodes, args.seed, args.num_proposals,
+    result = run_ablation(args.checkpoint or EMBEDDED_POLICY_NAME, args.episodes, args.seed, args.num_proposals,
                           args.delta, not args.no_progress, also)
     table = markdown_table(result)
     print(table)

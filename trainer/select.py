@@ -68,13 +68,17 @@ def composing_setting(rows: list[dict]) -> dict | None:
     return max(ok, key=lambda r: (r["success"], -r["K"], -r["delta"]), default=None)
 
 
-def export(chosen: dict, out: str, seed: int, episodes: int) -> Path:
+def export(chosen: dict, out: str, seed: int, episodes: int, run: str) -> Path:
     """The chosen checkpoint as a policy-only checkpoint whose own K and delta are the chosen ones
-    (what `preflow eval`, policy_node and the demo then use by default)."""
+    (what `preflow eval`, policy_node and the demo then use by default). Its provenance names the
+    checkpoint by run folder name and path inside it, not by this machine's absolute path."""
     agent, config = load_checkpoint(chosen["checkpoint"])
+    source = Path(chosen["checkpoint"]).resolve()
+    root = Path(run).resolve()
+    selected_from = f"{root.name}/{source.relative_to(root)}" if source.is_relative_to(root) else str(source)
     agent.cfg = dataclasses.replace(agent.cfg, num_proposals=chosen["K"], delta=chosen["delta"])
     agent.set_delta(chosen["delta"])
-    provenance = {**config.get("provenance", {}), "selected_from": chosen["checkpoint"],
+    provenance = {**config.get("provenance", {}), "selected_from": selected_from,
                   "selected_on": {"seed": seed, "episodes": episodes, "validation_success": chosen["success"]}}
     return save_checkpoint(out, agent, config["env"], config["step"], config.get("dataset_id"), provenance=provenance)
 
@@ -129,7 +133,7 @@ def run(args) -> dict:
                                        "delta": setting["delta"], "success": setting["success"],
                                        "both_mechanisms_add": composing_setting(rows) is not None}}
     if args.export:
-        result["exported"] = str(export(result["chosen"], args.export, args.seed, args.episodes))
+        result["exported"] = str(export(result["chosen"], args.export, args.seed, args.episodes, args.run))
     table = markdown(result)
     print(table)
     if args.markdown:

@@ -1,18 +1,24 @@
-# The next embedded cube-single task1 policy, in training (issue: a shipped controller that works).
-# Versus cube-single-task1.yaml: 1000 generated episodes instead of 400, the paper's 10 critics instead
-# of 4, bf16 compute with the exact (erf) GELU for ~1.9x the gradient steps per hour (docs/bench/),
-# policy snapshots every 10k steps so the checkpoint is chosen on validation seeds. Rerun with:
+# The embedded cube-single task1 policy (trainer/policies/cube-single-task1): offline, then online.
+# Versus cube-single-task1.yaml (the 400-episode recipe it replaced): 1000 generated episodes, the paper's
+# 10 critics, bf16 compute with the exact (erf) GELU (~1.9x the gradient steps per hour, docs/bench/),
+# and online fine-tuning with half of every batch from the online transitions (RLPD's symmetric
+# sampling) at one update per two env steps. docs/trainer.md has the wall times and the learning curve.
 #   preflow data generate --domain cube-single --episodes 1000 --seed 0 --out data/cube-single-1000
 #   preflow train --config trainer/configs/embedded/cube-single-task1-1000ep.yaml \
-#       --dataset-path data/cube-single-1000/cube-single-play-v0.npz --out runs/cube-single-1000ep
+#       --dataset-path data/cube-single-1000/cube-single-play-v0.npz --out runs/cube-online
+#   preflow select --run runs/cube-online --min-step 51500 --episodes 100 --export runs/cube-online/shipped
 env: cube-single-play-singletask-task1-v0
-steps: 400000
+steps: 42500          # offline gradient steps
+online_steps: 40000   # then online env steps
+online_warmup: 2000
+utd: 0.5
+online_share: 0.5
 batch_size: 256
-eval_interval: 10000
+eval_interval: 5000   # gradient steps offline, env steps online
 eval_episodes: 20    # training evaluations use seeds 10000+ (validation); tests use other seeds
 log_interval: 500
 save_interval: 2500
-snapshot_interval: 10000
+snapshot_interval: 5000
 threads: 1  # one thread: with other work on the 2 cores, 2 OpenMP threads stall at every barrier
 seed: 0
 agent:
