@@ -2,7 +2,7 @@
 # policy_node --ros-args --params-file config/policy_node.yaml
 /**:
   ros__parameters:
-    # checkpoint directory; '' = the embedded default policy
+    # a shipped policy's name (preflow eval --list-policies) or a checkpoint directory; '' = the embedded default policy
     checkpoint: ""
     # K behavior proposals per decision; 0 = the checkpoint's
     num_proposals: 0

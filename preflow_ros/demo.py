@@ -24,7 +24,8 @@ def add_arguments(p) -> None:
     p.add_argument("--episodes", type=int, default=5, help="episodes to run (default 5)")
     p.add_argument("--out", default="preflow_demo", help="output directory (default ./preflow_demo)")
     p.add_argument("--seed", type=int, default=0, help="base seed: episode i uses seed + i (default 0)")
-    p.add_argument("--checkpoint", default=None, help="checkpoint directory (default: the embedded policy)")
+    p.add_argument("--checkpoint", default=None, help="a shipped policy's name (see preflow eval --list-policies) "
+                                                      "or a checkpoint directory (default: the embedded policy)")
     p.add_argument("--num-proposals", type=int, default=0, metavar="K",
                    help="K behavior proposals per decision (default 0: the checkpoint's)")
     p.add_argument("--env", default=None, help="env (default: the checkpoint's own task)")

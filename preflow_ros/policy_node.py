@@ -26,7 +26,8 @@ from preflow_ros.ros_params import Param, declare
 from trainer.config import PRECISIONS, SELECTIONS
 
 PARAMS = (
-    Param("checkpoint", "", "checkpoint directory; '' = the embedded default policy"),
+    Param("checkpoint", "", "a shipped policy's name (preflow eval --list-policies) or a checkpoint directory; "
+                            "'' = the embedded default policy"),
     Param("num_proposals", 0, "K behavior proposals per decision; 0 = the checkpoint's", min=0),
     Param("delta", -1.0, "refinement scale override; negative = the checkpoint's"),
     Param("selection", "", "proposal selection; '' = the checkpoint's", choices=("", *SELECTIONS)),
