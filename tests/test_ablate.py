@@ -39,3 +39,23 @@ def test_ablate_command_writes_rows_differences_and_table(tmp_path):
     assert all(len(r["successes"]) == 2 and 0 <= r["success"] <= 1 for r in result["rows"])
     assert len(result["paired_differences"]) == 3
     assert "| 3 | 0 |" in table.read_text() and "--seed 7 --also 2:0" in table.read_text()
+
+
+@pytest.mark.slow  # a tiny run's snapshots through the whole command
+def test_ablate_over_training_writes_a_row_per_snapshot_and_setting(tiny_dataset, tmp_path):
+    import csv
+
+    from conftest import tiny_config
+    from trainer.train import train
+
+    run = tmp_path / "run"
+    train(tiny_config(tiny_dataset, run, steps=4, save_interval=4, snapshot_interval=2, eval_episodes=0),
+          progress=False)
+    out = tmp_path / "curve"
+    assert main(["ablate", "--checkpoint", str(run), "--all-snapshots", "--min-step", "3", "--episodes", "1",
+                 "-K", "2", "--delta", "0.1", "--no-progress", "--out", str(out)]) == 0
+    with open(out / "ablation.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert [(r["step"], r["K"], r["delta"]) for r in rows] == [("4", "1", "0.0"), ("4", "1", "0.1"),
+                                                              ("4", "2", "0.0"), ("4", "2", "0.1")]
+    assert (out / "ablation.png").stat().st_size > 0

@@ -3,21 +3,24 @@
     preflow ablate                                     # the embedded policy at its own K and delta, 100 episodes
     preflow ablate --checkpoint runs/cs1/checkpoint --num-proposals 8 --delta 0.1 --episodes 100 --seed 4242 \
         --markdown docs/ablation.md --json ablation.json
+    preflow ablate --checkpoint runs/cs1 --all-snapshots --min-step 40000 -K 4 --delta 0.1   # over training
 
 Every row evaluates the same checkpoint on the same seeded episodes (trainer/evaluation.py: episode i resets
 the env and the policy's noise with seed + i), so the rows differ only in (K, delta) and their differences are
 paired. Each rate has a 95% Wilson interval; each difference "both - X" has a 95% interval from the paired
 per-episode differences (normal approximation; exact pairing is why it is much narrower than the two rates'
-intervals together).
+intervals together). `--all-snapshots` repeats the four rows on every snapshot of a run and writes
+ablation.csv and ablation.png (success of each row against the gradient step) into --out.
 """
 from __future__ import annotations
 
+import csv
 import json
 import math
 from pathlib import Path
 
+from trainer.checkpoint import SHIPPED_POLICIES, read_config, resolve_checkpoint, run_checkpoints
 from trainer.evaluation import evaluate
-from trainer.checkpoint import SHIPPED_POLICIES
 from trainer.policy import Policy
 
 EMBEDDED_POLICY_NAME = next(iter(SHIPPED_POLICIES))
@@ -57,7 +60,8 @@ def run_ablation(checkpoint, episodes: int, seed: int, k: int | None, delta: flo
     comparisons = {f"shipped - {r['isolates']}": dict(zip(("mean", "low", "high"),
                                                           paired_difference(both, r["successes"])))
                    for r in rows[:-1] if r["isolates"] != "another setting"}
-    return {"checkpoint": str(checkpoint), "env": base.env, "episodes": episodes, "seed": seed, "K": k,
+    return {"checkpoint": str(checkpoint), "step": int(base.config["step"]), "env": base.env, "episodes": episodes,
+            "seed": seed, "K": k,
             "delta": delta, "rows": rows, "paired_differences": comparisons}
 
 
@@ -75,6 +79,41 @@ def markdown_table(result: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+CURVE_FIELDS = ("step", "isolates", "K", "delta", "success", "ci_low", "ci_high")
+
+
+def write_curve(results: list[dict], out: Path) -> tuple[Path, Path]:
+    """ablation.csv (a row per checkpoint and setting) and ablation.png (each setting's success, 95% band)."""
+    import matplotlib
+    matplotlib.use("Agg")
+    from matplotlib import pyplot as plt
+
+    rows = [{"step": res["step"], **{k: r[k] for k in ("isolates", "K", "delta", "success")},
+             "ci_low": r["ci95"][0], "ci_high": r["ci95"][1]} for res in results for r in res["rows"]]
+    out.mkdir(parents=True, exist_ok=True)
+    with open(out / "ablation.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, CURVE_FIELDS)
+        w.writeheader()
+        w.writerows(rows)
+    fig, ax = plt.subplots(figsize=(6.4, 3.8))
+    for label in dict.fromkeys(r["isolates"] for r in rows):
+        mine = sorted((r for r in rows if r["isolates"] == label), key=lambda r: r["step"])
+        k, d = mine[0]["K"], mine[0]["delta"]
+        steps = [r["step"] for r in mine]
+        (line,) = ax.plot(steps, [100 * r["success"] for r in mine], "o-", ms=4, label=f"{label} (K={k}, δ={d:g})")
+        ax.fill_between(steps, [100 * r["ci_low"] for r in mine], [100 * r["ci_high"] for r in mine],
+                        color=line.get_color(), alpha=0.12, linewidth=0)
+    ax.set(xlabel="gradient step", ylabel="success (%)", ylim=(-2, 102),
+           title=f"{results[0]['env']}: {results[0]['episodes']} episodes per point, seeds {results[0]['seed']}+")
+    ax.title.set_fontsize(9)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, loc="lower right")
+    fig.tight_layout()
+    fig.savefig(out / "ablation.png", dpi=110)
+    plt.close(fig)
+    return out / "ablation.csv", out / "ablation.png"
+
+
 def add_arguments(p) -> None:
     p.add_argument("--checkpoint", default=None, help="shipped policy name or checkpoint dir (default: embedded)")
     p.add_argument("--episodes", type=int, default=100)
@@ -86,11 +125,33 @@ def add_arguments(p) -> None:
     p.add_argument("--also", default="", help="more K:delta rows for the table, e.g. 8:0,32:0,8:0.05 (no paired "
                                               "difference is computed for them)")
     p.add_argument("--markdown", default=None, help="write the table here")
+    p.add_argument("--all-snapshots", action="store_true", help="--checkpoint is a run: the four rows on every "
+                                                                "snapshot, to ablation.csv and ablation.png in --out")
+    p.add_argument("--min-step", type=int, default=0, help="with --all-snapshots: skip snapshots before this step")
+    p.add_argument("--out", default=None, help="with --all-snapshots: where the CSV and plot go (default RUN/ablation)")
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--json", help="write the result here")
 
 
+def run_over_training(args) -> dict:
+    paths = [p for p in run_checkpoints(args.checkpoint, all_snapshots=True) if read_config(p)["step"] >= args.min_step]
+    results = []
+    for path in paths:
+        results.append(run_ablation(path, args.episodes, args.seed, args.num_proposals, args.delta,
+                                    not args.no_progress))
+        print(f"step {results[-1]['step']}: " + ", ".join(f"{r['isolates']} {r['success']:.2f}"
+                                                            for r in results[-1]["rows"]), flush=True)
+    out = Path(args.out) if args.out else resolve_checkpoint(args.checkpoint) / "ablation"
+    csv_path, png = write_curve(results, out)
+    print(f"wrote {csv_path} and {png}")
+    return {"csv": str(csv_path), "plot": str(png), "checkpoints": results}
+
+
 def run(args) -> dict:
+    if args.all_snapshots:
+        if not args.checkpoint:
+            raise ValueError("--all-snapshots needs --checkpoint RUN (a run directory with snapshots/)")
+        return run_over_training(args)
     also = [(int(k), float(d)) for k, d in (item.split(":") for item in args.also.split(",") if item)]
     result = run_ablation(args.checkpoint or EMBEDDED_POLICY_NAME, args.episodes, args.seed, args.num_proposals,
                           args.delta, not args.no_progress, also)

@@ -189,3 +189,20 @@ def optimizer_from_tensors(opt: torch.optim.Optimizer, tensors: dict[str, torch.
         idx, key = name.split(".", 1)
         state.setdefault(int(idx), {})[key] = value
     opt.load_state_dict({"state": state, "param_groups": meta["param_groups"]})
+
+
+def run_checkpoints(name_or_path: str, all_snapshots: bool) -> list[Path]:
+    """A checkpoint (shipped name or directory) -> [it]; a run directory -> [its checkpoint], or with
+    `all_snapshots` every snapshots/step_* and the checkpoint, in step order (one per step)."""
+    path = resolve_checkpoint(name_or_path)
+    if (path / "config.json").exists():
+        if all_snapshots:
+            raise ValueError(f"--all-snapshots needs a run directory (with snapshots/), {path} is one checkpoint")
+        return [path]
+    found = sorted(path.glob("snapshots/step_*")) if all_snapshots else []
+    found += [path / "checkpoint"] if (path / "checkpoint" / "config.json").exists() else []
+    if not found:
+        raise CheckpointError(f"{path} is neither a checkpoint (no config.json) nor a run directory "
+                              f"(no checkpoint/{' or snapshots/step_*' if all_snapshots else ''})")
+    by_step = {read_config(p)["step"]: p for p in reversed(found)}  # a snapshot wins over the same-step checkpoint
+    return [by_step[k] for k in sorted(by_step)]

@@ -58,7 +58,7 @@ import torch
 from tqdm import tqdm
 
 from trainer.agents.base import pessimistic_value
-from trainer.checkpoint import CheckpointError, read_config, resolve_checkpoint
+from trainer.checkpoint import resolve_checkpoint, run_checkpoints
 from trainer.envs import make_env, parse_env_name
 from trainer.policy import EMBEDDED_POLICY, Policy
 from trainer.precision import compute_precision
@@ -237,24 +237,6 @@ def diagnose(policy: Policy, env_name: str | None = None, states: int = 20, epis
             **aggregate(per_state), "wall_s": time.time() - t0, "per_state": per_state}
 
 
-# ---- checkpoints of a run ----
-def checkpoints(name_or_path: str, all_snapshots: bool) -> list[Path]:
-    """A checkpoint (shipped name or directory) -> [it]; a run directory -> [its checkpoint], or with
-    `all_snapshots` every snapshots/step_* and the checkpoint, in step order (one per step)."""
-    path = resolve_checkpoint(name_or_path)
-    if (path / "config.json").exists():
-        if all_snapshots:
-            raise ValueError(f"--all-snapshots needs a run directory (with snapshots/), {path} is one checkpoint")
-        return [path]
-    found = sorted(path.glob("snapshots/step_*")) if all_snapshots else []
-    found += [path / "checkpoint"] if (path / "checkpoint" / "config.json").exists() else []
-    if not found:
-        raise CheckpointError(f"{path} is neither a checkpoint (no config.json) nor a run directory "
-                              f"(no checkpoint/{' or snapshots/step_*' if all_snapshots else ''})")
-    by_step = {read_config(p)["step"]: p for p in reversed(found)}  # a snapshot wins over the same-step checkpoint
-    return [by_step[k] for k in sorted(by_step)]
-
-
 CSV_FIELDS = ("step", "spearman", "spearman_se", "spearman_pessimistic", "top1", "top1_se", "regret", "return_pick",
               "return_random", "return_best", "gain_available", "gain_realized", "states", "tied_states", "wall_s",
               "checkpoint")
@@ -315,7 +297,7 @@ def _summary(r: dict) -> str:
 
 
 def run(args) -> dict:
-    paths = checkpoints(args.checkpoint or str(EMBEDDED_POLICY), args.all_snapshots)
+    paths = run_checkpoints(args.checkpoint or str(EMBEDDED_POLICY), args.all_snapshots)
     results = []
     for path in paths:
         policy = Policy.load(path, num_proposals=args.policy_proposals, delta=args.delta)

@@ -19,8 +19,7 @@ import dataclasses
 import json
 from pathlib import Path
 
-from trainer.checkpoint import load_checkpoint, save_checkpoint
-from trainer.diagnose import checkpoints
+from trainer.checkpoint import load_checkpoint, run_checkpoints, save_checkpoint
 from trainer.evaluation import evaluate
 from trainer.policy import Policy
 
@@ -36,7 +35,7 @@ def _row(policy: Policy, episodes: int, seed: int, progress: bool, **extra) -> d
 
 def best_checkpoint(run: str, episodes: int, seed: int, min_step: int, progress: bool) -> list[dict]:
     rows = []
-    for path in checkpoints(run, all_snapshots=True):
+    for path in run_checkpoints(run, all_snapshots=True):
         policy = Policy.load(path)
         step = int(policy.config["step"])
         if step < min_step:
