@@ -1,5 +1,5 @@
 """Is the critic good enough to select? At start states, K behavior-flow proposals are ranked by the critic
-and by the return that really follows each in the simulator (issue 10).
+and by the return that really follows each in the simulator.
 
     preflow diagnose                                           # the embedded policy, 20 states x 8 proposals
     preflow diagnose --checkpoint runs/cs1 --all-snapshots     # every runs/cs1/snapshots/step_* + checkpoint
@@ -64,7 +64,7 @@ from trainer.policy import EMBEDDED_POLICY, Policy
 from trainer.precision import compute_precision
 from trainer.rollout import chunk_steps
 
-HELP = "does the critic rank the behavior flow's K proposals like the returns that follow them? (issue 10)"
+HELP = "does the critic rank the behavior flow's K proposals like the returns that follow them?"
 TIE_TOL = 1e-9  # returns this close are the same outcome (the same reward sequence)
 
 
