@@ -95,7 +95,8 @@ def save_checkpoint(path: str | Path, agent: ActorCritic, env: str, step: int, d
 # (`preflow eval --checkpoint NAME`, `policy_node -p checkpoint:=NAME`, `preflow demo --checkpoint NAME`).
 # The first is the embedded default.
 PACKAGE_DIR = Path(__file__).parent
-SHIPPED_POLICIES: dict[str, Path] = {name: PACKAGE_DIR / "policies" / name for name in ("cube-single-task1",)}
+SHIPPED_POLICIES: dict[str, Path] = {name: PACKAGE_DIR / "policies" / name
+                                     for name in ("cube-single-task1", "scene-task1")}
 
 
 def resolve_checkpoint(name_or_path: str | Path) -> Path:
