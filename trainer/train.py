@@ -36,6 +36,10 @@ from trainer.precision import compute_precision, resolve_precision
 from trainer.rollout import Step, chunk_steps
 from trainer.update import make_optimizer, update_step
 
+# Online episodes start at env seed seed * 100000 + 50000 + env step: off the evaluation seeds (tests
+# 0+, validation seed * 100000 + 10000 + i), so no test or validation start state is trained on.
+ONLINE_SEED_OFFSET = 50_000
+
 
 class CsvLog:
     """Append-only CSV; on resume rows after `keep_until` go. A row with a new column (the online phase's
@@ -264,9 +268,6 @@ def _open_loop(env, policy, obs) -> Iterator[tuple[np.ndarray, Step]]:
             obs, _ = env.reset()
 
 
-ONLINE_SEED_OFFSET = 50_000
-
-
 def _updates_at(env_step: int, warmup: int, utd: float) -> int:
     """Gradient updates after env step `env_step`: floor((t - warmup) * utd) in all by step t, so a
     fractional UTD (0.25: one update every 4 env steps) spreads evenly and survives `--resume`."""
@@ -291,8 +292,7 @@ def online_phase(run: Run, progress: bool) -> None:
         run.agent.set_delta(cfg.online_delta)  # the paper's delta_online (App. hparams, `ag`)
     env, sparse = make_env(cfg.env), parse_env_name(cfg.env).sparse
     policy = Policy(run.agent, {"env": cfg.env})
-    # A resumed run starts a fresh episode. The offset keeps online starts off the evaluation seeds
-    # (tests 0+, validation seed * 100000 + 10000 + i).
+    # A resumed run starts a fresh episode, seeded off the evaluation seeds (ONLINE_SEED_OFFSET).
     episode_seed = cfg.seed * 100_000 + ONLINE_SEED_OFFSET + run.env_steps
     obs, _ = env.reset(seed=episode_seed)
     policy.reset(episode_seed)
