@@ -1,13 +1,15 @@
 """Benchmark of the ROS runtime (a measurement, not a test): README "ROS runtime" reports its output.
 
     python -m preflow_ros.bench_latency --chunks 1000 --episodes 3 --threads 1 --json bench.json
+    python -m preflow_ros.bench_latency --checkpoint cube-single-task1 --ks 1,4   # a shipped policy instead
 
 1. Latency: a random-init checkpoint at paper size (4x512 MLPs, 10 critics, 10 flow steps, obs 28,
    chunk 5x5) served by a real policy_node process with K=1 and K=8. A driver node sends
    observations one at a time and waits for each chunk; reported are the node's own
    obs-received -> chunk-published time (its `policy/latency` topic) and the driver's round trip
    (publish -> chunk received, i.e. plus DDS transport), p50/p99 over `--chunks` chunks after
-   `--warmup` discarded ones.
+   `--warmup` discarded ones. `--checkpoint` serves that checkpoint (a shipped name or a directory of a
+   cube-single policy) instead of the random-init one.
 2. Throughput: env steps per second of lockstep episodes through sim_bridge + policy_node, against
    the same episodes in one process (trainer.evaluation.evaluate) and the bare env (zero actions).
 """
@@ -139,13 +141,16 @@ def main(argv=None) -> dict:
     p.add_argument("--episodes", type=int, default=3)
     p.add_argument("--threads", type=int, default=1, help="torch threads in every process")
     p.add_argument("--ks", default="1,8")
+    p.add_argument("--checkpoint", default=None, help="a cube-single checkpoint (shipped name or directory) to "
+                                                      "serve instead of the random-init paper-size one")
     p.add_argument("--json", default=None)
     args = p.parse_args(argv)
     os.environ.setdefault("MUJOCO_GL", "disable")
     work = Path(tempfile.mkdtemp(prefix="preflow_bench_"))
-    ckpt = paper_checkpoint(work / "paper_ckpt")
+    ckpt = args.checkpoint or paper_checkpoint(work / "paper_ckpt")
     out = {"machine": {"cpus": os.cpu_count(), "load_avg_start": os.getloadavg(), "python": platform.python_version()},
-           "threads": args.threads, "latency": [], "throughput": []}
+           "threads": args.threads, "checkpoint": str(args.checkpoint or "random-init paper size"),
+           "latency": [], "throughput": []}
     for k in map(int, args.ks.split(",")):
         out["latency"].append(measure_latency(ckpt, k, args.chunks, args.warmup, args.threads, work))
         print(json.dumps(out["latency"][-1]), flush=True)

@@ -25,10 +25,12 @@ command -v chromium >/dev/null || { echo "needs chromium: apt-get install -y chr
 preflow demo --episodes 3 --seed 0 --num-proposals 8 --out "$WORK/demo" --json "$WORK/demo.json" >/dev/null
 preflow replay "$WORK/demo/bags/episode_0001.mcap" --no-check --rrd "$WORK/replay.rrd" >/dev/null
 
-# The demo's recording: episode 0 is steps 0-144, episode 1 starts at 145; step 150 is its 2nd decision,
-# the gripper still on its way to the cube (later it holds the cube, which hides the paths in the close-up).
-python scripts/rerun_screenshot.py "$WORK/demo/preflow.rrd" "$OUT/rerun_overview.png@150" \
-    "$OUT/rerun_plots.png@150:0.55,0.035,1,1"
+# The demo's recording numbers steps across episodes: episode 1 starts after episode 0's length. Its
+# 2nd decision (5 steps in) has the gripper still on its way to the cube (later it holds the cube,
+# which hides the paths in the close-up).
+STEP=$(python -c "import json, sys; print(json.load(open(sys.argv[1]))['lengths'][0] + 5)" "$WORK/demo.json")
+python scripts/rerun_screenshot.py "$WORK/demo/preflow.rrd" "$OUT/rerun_overview.png@$STEP" \
+    "$OUT/rerun_plots.png@$STEP:0.55,0.035,1,1"
 # The replayed bag (that same episode 1, steps from 0): the re-simulated arm and where it then went.
 python scripts/rerun_screenshot.py "$WORK/replay.rrd" "$OUT/rerun_scene.png@5:0,0.035,0.55,0.97"
 ls -l "$OUT"/rerun_*.png
