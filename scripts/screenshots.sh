@@ -25,9 +25,9 @@ command -v chromium >/dev/null || { echo "needs chromium: apt-get install -y chr
 preflow demo --episodes 3 --seed 0 --num-proposals 8 --out "$WORK/demo" --json "$WORK/demo.json" >/dev/null
 preflow replay "$WORK/demo/bags/episode_0001.mcap" --no-check --rrd "$WORK/replay.rrd" >/dev/null
 
-# The demo's recording numbers steps across episodes: episode 1 starts after episode 0's length. Its
-# 2nd decision (5 steps in) has the gripper still on its way to the cube (later it holds the cube,
-# which hides the paths in the close-up).
+# The demo's recording numbers steps across episodes: episode 1 starts just after episode 0's length.
+# A few steps into it the gripper is still on its way to the cube (later it holds the cube, which hides
+# the paths in the close-up).
 STEP=$(python -c "import json, sys; print(json.load(open(sys.argv[1]))['lengths'][0] + 5)" "$WORK/demo.json")
 python scripts/rerun_screenshot.py "$WORK/demo/preflow.rrd" "$OUT/rerun_overview.png@$STEP" \
     "$OUT/rerun_plots.png@$STEP:0.55,0.035,1,1"
