@@ -19,7 +19,7 @@ import dataclasses
 import json
 from pathlib import Path
 
-from trainer.checkpoint import load_checkpoint, run_checkpoints, save_checkpoint
+from trainer.checkpoint import load_checkpoint, read_config, run_checkpoints, save_checkpoint
 from trainer.evaluation import evaluate
 from trainer.policy import Policy
 
@@ -36,12 +36,10 @@ def _row(policy: Policy, episodes: int, seed: int, progress: bool, **extra) -> d
 def best_checkpoint(run: str, episodes: int, seed: int, min_step: int, progress: bool) -> list[dict]:
     rows = []
     for path in run_checkpoints(run, all_snapshots=True):
-        policy = Policy.load(path)
-        step = int(policy.config["step"])
-        if step < min_step:
-            continue
-        rows.append(_row(policy, episodes, seed, progress, step=step, checkpoint=str(path)))
-        print(f"step {step}: {rows[-1]['success']:.2f}", flush=True)
+        step = int(read_config(path)["step"])
+        if step >= min_step:
+            rows.append(_row(Policy.load(path), episodes, seed, progress, step=step, checkpoint=str(path)))
+            print(f"step {step}: {rows[-1]['success']:.2f}", flush=True)
     if not rows:
         raise ValueError(f"no checkpoint of {run} at step >= {min_step}")
     return rows
