@@ -47,7 +47,7 @@ def run_ablation(checkpoint, episodes: int, seed: int, k: int | None, delta: flo
                  also: list[tuple[int, float]] = ()) -> dict:
     base = Policy.load(checkpoint)   # loaded once: each row sets its own K and delta on the same agent
     k = k or base.num_proposals
-    delta = round(float(base.agent.delta), 6) if delta is None else delta  # a float32 buffer
+    delta = base.delta if delta is None else delta
     rows = []
     main = settings(k, delta)
     extra = [("another setting", ak, ad) for ak, ad in also if (ak, ad) not in {(r[1], r[2]) for r in main}]
@@ -77,6 +77,14 @@ def markdown_table(result: dict) -> str:
     lines += [f"| {name} | {d['mean']:+.2f} | {d['low']:+.2f} to {d['high']:+.2f} |"
               for name, d in result["paired_differences"].items()]
     return "\n".join(lines) + "\n"
+
+
+def print_table(table: str, path: str | None) -> None:
+    """Print a markdown table and, with --markdown PATH, write it there too (shared with `preflow select`)."""
+    print(table)
+    if path:
+        Path(path).parent.mkdir(parents=True, exist_ok=True)
+        Path(path).write_text(table)
 
 
 CURVE_FIELDS = ("step", "isolates", "K", "delta", "success", "ci_low", "ci_high")
@@ -155,9 +163,5 @@ def run(args) -> dict:
     also = [(int(k), float(d)) for k, d in (item.split(":") for item in args.also.split(",") if item)]
     result = run_ablation(args.checkpoint or EMBEDDED_POLICY_NAME, args.episodes, args.seed, args.num_proposals,
                           args.delta, not args.no_progress, also)
-    table = markdown_table(result)
-    print(table)
-    if args.markdown:
-        Path(args.markdown).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.markdown).write_text(table)
+    print_table(markdown_table(result), args.markdown)
     return json.loads(json.dumps(result))

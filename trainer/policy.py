@@ -51,6 +51,11 @@ class Policy:
     def env(self) -> str:
         return self.config["env"]
 
+    @property
+    def delta(self) -> float:
+        """The refinement scale in use, as set: the agent holds it in a float32 buffer (0.1 -> 0.10000000149)."""
+        return round(float(self.agent.delta), 6)
+
     def reset(self, seed: int) -> None:
         """Start an episode: the action noise stream is a function of the seed alone."""
         self.generator.manual_seed(int(seed))

@@ -19,6 +19,7 @@ import dataclasses
 import json
 from pathlib import Path
 
+from trainer.ablate import print_table, settings
 from trainer.checkpoint import load_checkpoint, read_config, run_checkpoints, save_checkpoint
 from trainer.evaluation import evaluate
 from trainer.policy import Policy
@@ -28,7 +29,7 @@ HELP = "choose the checkpoint, then K and delta, on validation seeds"
 
 def _row(policy: Policy, episodes: int, seed: int, progress: bool, **extra) -> dict:
     result = evaluate(policy, episodes=episodes, seed=seed, progress=progress)
-    return {**extra, "K": policy.num_proposals, "delta": round(float(policy.agent.delta), 6),  # a float32 buffer
+    return {**extra, "K": policy.num_proposals, "delta": policy.delta,
             "success": result.success_rate, "ci95": list(result.success_ci95),
             "mean_length": result.mean_episode_length}
 
@@ -58,10 +59,11 @@ def grid(checkpoint: str, ks: list[int], deltas: list[float], episodes: int, see
 
 
 def composing_setting(rows: list[dict]) -> dict | None:
-    """The best (K > 1, delta > 0) row that is >= selection alone and >= refinement alone."""
+    """The best (K > 1, delta > 0) row that is >= each of its ablations but the behavior flow alone
+    (refinement alone and selection alone, `ablate.settings`)."""
     at = {(r["K"], r["delta"]): r["success"] for r in rows}
     ok = [r for r in rows if r["K"] > 1 and r["delta"] > 0
-          and r["success"] >= at[(r["K"], 0.0)] and r["success"] >= at[(1, r["delta"])]]
+          and all(r["success"] >= at[(k, d)] for _, k, d in settings(r["K"], r["delta"])[1:3])]
     return max(ok, key=lambda r: (r["success"], -r["K"], -r["delta"]), default=None)
 
 
@@ -124,16 +126,13 @@ def run(args) -> dict:
         best = max(ckpt_rows, key=lambda r: (r["success"], r["step"]))
     rows = grid(best["checkpoint"], [int(k) for k in args.num_proposals.split(",")],
                 [float(d) for d in args.delta.split(",")], args.episodes, args.seed, progress)
-    setting = composing_setting(rows) or max(rows, key=lambda r: (r["success"], -r["K"], -r["delta"]))
+    composing = composing_setting(rows)
+    setting = composing or max(rows, key=lambda r: (r["success"], -r["K"], -r["delta"]))
     result = {"run": args.run, "episodes": args.episodes, "seed": args.seed, "checkpoints": ckpt_rows,
               "grid": rows, "chosen": {"step": best["step"], "checkpoint": best["checkpoint"], "K": setting["K"],
                                        "delta": setting["delta"], "success": setting["success"],
-                                       "both_mechanisms_add": composing_setting(rows) is not None}}
+                                       "both_mechanisms_add": composing is not None}}
     if args.export:
         result["exported"] = str(export(result["chosen"], args.export, args.seed, args.episodes, args.run))
-    table = markdown(result)
-    print(table)
-    if args.markdown:
-        Path(args.markdown).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.markdown).write_text(table)
+    print_table(markdown(result), args.markdown)
     return json.loads(json.dumps(result))
