@@ -5,6 +5,7 @@ and the refusal to run bf16 there is tested instead."""
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 
@@ -42,6 +43,55 @@ def test_bf16_refused_where_unsupported_and_auto_falls_back(monkeypatch):
     with pytest.raises(PrecisionError, match="not supported .* choose fp32 or auto"):
         precision.resolve_precision("bf16")
     assert precision.resolve_precision("auto") == "fp32"
+
+
+def test_recorded_bf16_is_a_preference_where_unsupported(monkeypatch, caplog):
+    """A config file's or checkpoint's bf16 runs in fp32 on a CPU without bf16 kernels, with one warning; the
+    environment switch makes any machine such a CPU, so this runs where CI has AMX too."""
+    import logging
+
+    import trainer.precision as precision
+
+    monkeypatch.setenv(precision.NO_BF16_ENV, "1")
+    assert not precision.bf16_supported("cpu")
+    with caplog.at_level(logging.WARNING, logger="preflow"):
+        assert precision.preferred_precision("bf16", source="checkpoint X") == "fp32"
+    assert len(caplog.records) == 1 and "checkpoint X asks for bf16" in caplog.records[0].getMessage()
+    caplog.clear()
+    assert precision.preferred_precision("fp32") == "fp32" and precision.preferred_precision("auto") == "fp32"
+    assert not caplog.records  # nothing to say when nothing falls back
+    with pytest.raises(PrecisionError, match="not supported"):
+        precision.resolve_precision("bf16")  # an explicit request stays a requirement
+
+
+@pytest.mark.slow
+def test_bf16_checkpoint_fine_tunes_in_fp32_where_unsupported(tiny_dataset, tmp_path):
+    """The path a user without AMX hits: a checkpoint that records bf16 (as the shipped ones do) fine-tunes in
+    fp32 with one warning line, its new config records fp32; `--precision bf16` on the command line is refused."""
+    base = [sys.executable, "-m", "trainer.cli", "train", "--dataset-path", str(tiny_dataset), "--no-progress",
+            "--eval_episodes", "0", "--threads", "1"]
+    tiny = ["--agent.hidden", "16,16", "--agent.num_critics", "2", "--agent.flow_steps", "2"]
+    env = {**os.environ, "PREFLOW_NO_BF16": "1"}
+    first = tmp_path / "first"
+    r = subprocess.run([*base, "--out", str(first), "--steps", "2", *tiny], capture_output=True, text=True,
+                       timeout=600, env={**os.environ})
+    assert r.returncode == 0, r.stderr[-2000:]
+    config_path = first / "checkpoint" / "config.json"
+    config = json.loads(config_path.read_text())
+    config["agent"]["precision"] = "bf16"  # what a checkpoint trained on an AMX CPU records
+    config_path.write_text(json.dumps(config))
+    out = tmp_path / "ft"
+    r = subprocess.run([*base, "--checkpoint", str(first / "checkpoint"), "--out", str(out), "--steps", "2"],
+                       capture_output=True, text=True, timeout=600, env=env)
+    assert r.returncode == 0, r.stderr[-2000:]
+    warnings = [line for line in r.stderr.splitlines() if "asks for bf16" in line]
+    assert len(warnings) == 1 and "running in fp32" in warnings[0]
+    assert "precision: fp32" in (out / "config.yaml").read_text()
+    assert json.loads((out / "checkpoint" / "config.json").read_text())["agent"]["precision"] == "fp32"
+    r = subprocess.run([*base, "--checkpoint", str(first / "checkpoint"), "--out", str(tmp_path / "no"),
+                        "--steps", "2", "--precision", "bf16"], capture_output=True, text=True, timeout=600, env=env)
+    assert r.returncode == 2 and "precision 'bf16' is not supported" in r.stderr and "Traceback" not in r.stderr
+    assert not (tmp_path / "no").exists()
 
 
 @needs_bf16

@@ -27,7 +27,7 @@ from trainer.checkpoint import CheckpointError
 from trainer.config import SELECTIONS
 from trainer.data.dataset import DatasetError
 from trainer.envs import GENERATABLE, UnknownEnvError
-from trainer.precision import PRECISIONS
+from trainer.precision import PRECISIONS, resolve_precision
 from trainer.update import NonFiniteBatchError
 
 USER_ERRORS = (UnknownEnvError, DatasetError, CheckpointError, NonFiniteBatchError, FileNotFoundError, ValueError)
@@ -87,6 +87,9 @@ def cmd_train(args, extra: list[str]) -> dict:
             overrides[key] = str(getattr(args, key))
     if args.precision is not None:
         overrides["agent.precision"] = args.precision
+    asked = args.precision or _parse_overrides(extra).get("agent.precision")
+    if asked:  # asked for on the command line: a requirement (a config file or checkpoint only prefers it)
+        resolve_precision(asked)
     cfg = build_config(env, args.config, overrides)
     summary = train(cfg, resume=args.resume, progress=not args.no_progress)
     print(json.dumps(summary, indent=2))
@@ -148,8 +151,9 @@ def build_parser():
     t.add_argument("--online-steps", type=int, default=None,
                    help="online env steps after the offline phase (with --resume: fine-tune a finished run)")
     t.add_argument("--precision", default=None, choices=PRECISIONS,
-                   help="compute precision of hidden layers (default fp32; bf16 needs AMX/AVX512-BF16 or a GPU; "
-                        "auto picks bf16 where supported). Weights, losses and output layers stay fp32")
+                   help="compute precision of hidden layers (default: the config's, else fp32). Given here it is a "
+                        "requirement: bf16 needs AMX/AVX512-BF16 or a GPU, auto picks bf16 where supported. A "
+                        "config file's or checkpoint's bf16 runs in fp32 where bf16 cannot (one warning)")
     t.add_argument("--checkpoint", default=None,
                    help="start from this checkpoint's weights and config (fine-tuning; e.g. with --bags)")
     t.add_argument("--bags", default=None, help="episode bags (a directory or one .mcap) to fine-tune on, in union "
@@ -174,7 +178,7 @@ def build_parser():
     e.add_argument("--delta", type=float, default=None, help="override the refinement scale")
     e.add_argument("--selection", default=None, choices=SELECTIONS)
     e.add_argument("--precision", default=None, choices=PRECISIONS,
-                   help="compute precision (default: the checkpoint's training precision)")
+                   help="compute precision of decisions (default fp32, whatever trained the weights)")
     e.add_argument("--no-progress", action="store_true")
     e.add_argument("--json", help="write the result here")
 

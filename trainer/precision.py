@@ -12,6 +12,8 @@ selection depends on (`docs/bench/precision.md` measures the agreement).
 from __future__ import annotations
 
 import contextlib
+import logging
+import os
 
 import torch
 from torch.nn import functional as F
@@ -19,7 +21,10 @@ from torch.nn import functional as F
 from trainer.config import PRECISIONS  # the names live with the other config choices
 
 __all__ = ["PRECISIONS", "PrecisionError", "bf16_supported", "compute_precision", "gradient_cosines",
-           "resolve_precision"]
+           "preferred_precision", "resolve_precision"]
+
+# Set to 1 to behave as a CPU without bf16 kernels (tests the fallback on machines that have them).
+NO_BF16_ENV = "PREFLOW_NO_BF16"
 
 
 class PrecisionError(ValueError):
@@ -27,6 +32,8 @@ class PrecisionError(ValueError):
 
 
 def bf16_supported(device: str | torch.device = "cpu") -> bool:
+    if os.environ.get(NO_BF16_ENV, "") not in ("", "0"):
+        return False
     device = torch.device(device)
     if device.type == "cuda":
         return torch.cuda.is_available() and torch.cuda.is_bf16_supported()
@@ -44,6 +51,18 @@ def resolve_precision(precision: str, device: str | torch.device = "cpu") -> str
         raise PrecisionError(f"precision 'bf16' is not supported on this {torch.device(device).type} "
                              f"(no bf16 matmul kernels); choose fp32 or auto")
     return precision
+
+
+def preferred_precision(precision: str, device: str | torch.device = "cpu", source: str = "the config") -> str:
+    """Like `resolve_precision`, for a precision that was *recorded* (a config file, a checkpoint) rather
+    than asked for on the command line: bf16 on a machine without bf16 kernels runs in fp32, with one
+    warning, so a recipe or a shipped checkpoint trained on an AMX CPU still runs on any other CPU."""
+    if precision == "bf16" and not bf16_supported(device):
+        logging.getLogger("preflow").warning(
+            f"warning: {source} asks for bf16, which this {torch.device(device).type} cannot run "
+            f"(no bf16 matmul kernels): running in fp32")
+        return "fp32"
+    return resolve_precision(precision, device)
 
 
 def compute_precision(precision: str, device: str | torch.device = "cpu"):

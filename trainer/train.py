@@ -32,7 +32,7 @@ from trainer.data.dataset import ChunkSampler, load_task_datasets
 from trainer.envs import make_env, parse_env_name
 from trainer.evaluation import evaluate
 from trainer.policy import Policy
-from trainer.precision import compute_precision, resolve_precision
+from trainer.precision import compute_precision, preferred_precision
 from trainer.rollout import Step, chunk_steps
 from trainer.update import make_optimizer, update_step
 
@@ -195,9 +195,11 @@ def _bag_replay(cfg: TrainConfig, agent: ActorCritic, offline, val):
 
 
 def _setup(cfg: TrainConfig, resume: bool) -> Run:
-    # 'auto' becomes what this machine runs, so config.yaml and the checkpoint record the real precision
-    cfg = dataclasses.replace(cfg, agent=dataclasses.replace(cfg.agent,
-                                                             precision=resolve_precision(cfg.agent.precision)))
+    # 'auto' becomes what this machine runs, so config.yaml and the checkpoint record the real precision. A
+    # recorded bf16 (config file, checkpoint) runs in fp32 where bf16 cannot; the CLI checked explicit requests.
+    source = f"checkpoint {cfg.init_checkpoint}" if cfg.init_checkpoint else "the run's config"
+    precision = preferred_precision(cfg.agent.precision, source=f"{source} (agent.precision)")
+    cfg = dataclasses.replace(cfg, agent=dataclasses.replace(cfg.agent, precision=precision))
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)

@@ -1,6 +1,6 @@
 # The embedded cube-single task1 policy (trainer/policies/cube-single-task1): offline, then online.
 # Versus cube-single-task1.yaml (the 400-episode recipe it replaced): 1000 generated episodes, the paper's
-# 10 critics, bf16 compute with the exact (erf) GELU (~1.9x the gradient steps per hour, docs/bench/),
+# 10 critics, bf16 compute where the CPU has it (precision: auto) with the exact (erf) GELU (~1.9x the gradient steps per hour, docs/bench/),
 # and online fine-tuning with half of every batch from the online transitions (RLPD's symmetric
 # sampling) at one update per two env steps. docs/trainer.md has the wall times and the learning curve.
 #   preflow data generate --domain cube-single --episodes 1000 --seed 0 --out data/cube-single-1000
@@ -24,7 +24,7 @@ seed: 0
 agent:
   hidden: [256, 256, 256]
   activation: gelu
-  precision: bf16
+  precision: auto  # bf16 where the CPU has bf16 kernels (AMX, AVX512-BF16), else fp32
   num_critics: 10
   flow_steps: 10
   horizon: 5

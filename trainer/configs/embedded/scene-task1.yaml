@@ -24,7 +24,7 @@ seed: 0
 agent:
   hidden: [256, 256, 256]
   activation: gelu
-  precision: bf16
+  precision: auto  # bf16 where the CPU has bf16 kernels (AMX, AVX512-BF16), else fp32
   num_critics: 4
   flow_steps: 10
   horizon: 5

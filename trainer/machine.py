@@ -1,0 +1,62 @@
+"""What machine this is, as far as float results depend on it.
+
+Two CPUs give bit-identical torch results only when they run the same kernels: the same torch build
+and the same instruction-set path (oneDNN/MKL pick AVX2, AVX-512 or AMX code at run time, and the
+reduction order differs between them). Bags record `machine_info()` so that replay can tell
+"exact" from "equal to float rounding" (docs/replay.md), and every benchmark prints it in its header.
+"""
+from __future__ import annotations
+
+import platform
+from pathlib import Path
+
+import torch
+
+# The CPU flags that change which matmul / elementwise kernels torch runs (Linux /proc/cpuinfo names).
+KERNEL_FLAGS = ("avx2", "fma", "avx512f", "avx512_bf16", "avx512_vnni", "amx_bf16", "amx_tile")
+
+
+def _cpuinfo() -> tuple[str, set[str]]:
+    model, flags = platform.processor() or platform.machine(), set()
+    try:
+        text = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return model, flags
+    for line in text.splitlines():
+        key, _, value = line.partition(":")
+        if key.strip() == "model name" and value.strip():
+            model = value.strip()
+        elif key.strip() == "flags":
+            flags = set(value.split())
+            break  # every core lists the same flags
+    return model, flags
+
+
+def machine_info(threads: int | None = None) -> dict:
+    """CPU model, the kernel-relevant ISA flags, torch's chosen CPU path, torch version and threads."""
+    from trainer.precision import bf16_supported
+
+    model, flags = _cpuinfo()
+    return {"cpu_model": model, "isa": sorted(f for f in KERNEL_FLAGS if f in flags),
+            "cpu_capability": torch.backends.cpu.get_cpu_capability(), "bf16_kernels": bf16_supported("cpu"),
+            "torch": torch.__version__, "threads": int(threads if threads is not None else torch.get_num_threads()),
+            "platform": platform.platform()}
+
+
+def same_kernels(a: dict | None, b: dict | None) -> bool:
+    """True when two `machine_info` records run the same kernels, so the same inputs give the same bits.
+    A missing record (a bag from before machines were recorded) is never the same."""
+    if not a or not b:
+        return False
+    keys = ("isa", "cpu_capability", "bf16_kernels", "torch", "threads")
+    return all(a.get(k) == b.get(k) for k in keys)
+
+
+def describe(info: dict | None) -> str:
+    """One line for a table header or a report: 'AMD EPYC (avx2 fma; torch 2.13.0, 1 thread)'."""
+    if not info:
+        return "an unrecorded machine"
+    threads = info.get("threads")
+    isa = " ".join(info.get("isa") or []) or "no AVX2"
+    return (f"{info.get('cpu_model', '?')} ({isa}; bf16 kernels {'yes' if info.get('bf16_kernels') else 'no'}; "
+            f"torch {info.get('torch', '?')}, {threads} thread{'s' if threads != 1 else ''})")
