@@ -67,15 +67,17 @@ def sha256_file(path: str | Path) -> str:
 
 def make_run_meta(checkpoint: str | Path | None, params: dict | None = None) -> dict:
     """The `run_meta` a bag needs to reproduce decisions: checkpoint path, sha256 of its
-    model.safetensors, its config.json, and the node parameters (K, delta, selection, seed, ...).
-    `checkpoint=None` means the embedded policy."""
+    model.safetensors, its config.json, the node parameters (K, delta, selection, seed, ...) and the
+    machine the decisions ran on (replay tells bit-exact from float rounding by it: trainer/machine.py).
+    `checkpoint=None` means the embedded policy. Call it after setting torch's thread count."""
     from trainer.checkpoint import read_config, resolve_checkpoint
+    from trainer.machine import machine_info
     from trainer.policy import EMBEDDED_POLICY
 
     path = resolve_checkpoint(checkpoint) if checkpoint else EMBEDDED_POLICY
     return {"checkpoint": {"path": str(path.resolve()), "embedded": checkpoint is None,
                            "sha256": sha256_file(path / "model.safetensors"), "config": read_config(path)},
-            "params": dict(params or {})}
+            "params": dict(params or {}), "machine": machine_info()}
 
 
 def _absolute(topic: str, namespace: str) -> str:

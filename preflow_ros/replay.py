@@ -9,7 +9,14 @@
 
 The check reseeds the policy with the episode's seed and calls `decide` on the recorded
 observations in order, exactly as the policy node did, and reports per decision the max |Δ|
-between its chunk and the recorded one. Same checkpoint (sha256) + seed must give 0.0 everywhere.
+between its chunk and the recorded one. The verdict is one of
+  exact                        every chunk bit-identical (same checkpoint + seed on the same kernels)
+  matches to float rounding    max |Δ| <= ROUNDING_TOLERANCE: another CPU's kernels round differently
+  DIFFERS                      beyond it: another checkpoint, seed, K or delta, or a flipped selection
+The bag records the machine it was served on (trainer/machine.py); replay says whether this one runs
+the same kernels, so "not exact" on another CPU is expected and on the same one is a finding. When the
+bag names its task and seed, the episode is also run again closed-loop in simulation and its outcome
+(success, length) compared with the recorded one.
 """
 from __future__ import annotations
 
@@ -17,9 +24,18 @@ from pathlib import Path
 
 import numpy as np
 
+import torch
+
 from preflow_ros.bag_format import PARTIAL_SUFFIX, SUFFIX, BagError
+from trainer.machine import describe, machine_info, same_kernels
 
 HELP = "re-check, re-publish (like ros2 bag play) or export to Rerun a recorded episode bag"
+
+# Largest max |Δ| per chunk still called float rounding. Chunks are actions in [-1, 1], where a float32 ulp is
+# 6e-8..1.2e-7; rounding differences between CPU kernels (AVX2 vs AVX-512/AMX, MKL vs oneDNN paths) compound
+# over 2 x 10 flow steps and the critic; measured 1.8e-7..3.6e-7 (docs/replay.md#exact-or-float-rounding).
+# Anything that changes the computation (seed, checkpoint, K, delta, a different pick) moves chunks by > 1e-2.
+ROUNDING_TOLERANCE = 1e-5
 
 
 def add_arguments(p) -> None:
@@ -28,6 +44,7 @@ def add_arguments(p) -> None:
                    help="checkpoint to re-run (default: the one recorded in the bag, else the embedded policy)")
     p.add_argument("--seed", type=int, default=None, help="policy seed (default: the episode's recorded seed)")
     p.add_argument("--no-check", action="store_true", help="skip re-running the policy")
+    p.add_argument("--no-outcome", action="store_true", help="skip re-running the episode in simulation")
     p.add_argument("--publish", action="store_true", help="re-publish the bag's topics with the recorded timing")
     p.add_argument("--rate", type=float, default=1.0, help="playback speed factor for --publish")
     p.add_argument("--topics", nargs="+", default=None, help="only publish these topics")
@@ -73,9 +90,14 @@ def _max_diff(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.abs(a - b).max()) if a.size else 0.0
 
 
-def reproduce(ep, checkpoint: str | None = None, seed: int | None = None) -> dict:
-    """Re-run the policy on the recorded observations; per decision, how far its outputs are from the bag's."""
-    policy, used = _replay_policy(ep, checkpoint)
+def reproduce(ep, checkpoint: str | None = None, seed: int | None = None, loaded=None) -> dict:
+    """Re-run the policy on the recorded observations; per decision, how far its outputs are from the bag's.
+    `loaded` is a (policy, checkpoint identity) pair from `_replay_policy`, to reuse one policy."""
+    policy, used = loaded or _replay_policy(ep, checkpoint)
+    # The node's thread count: a kernel may split its reductions differently with another.
+    threads = (ep.run.get("machine") or {}).get("threads") or ep.run.get("params", {}).get("torch_threads")
+    if threads:
+        torch.set_num_threads(int(threads))
     seed = ep.policy_seed if seed is None else seed
     if seed is None:
         raise BagError(f"{ep.path}: no seed recorded; pass --seed")
@@ -94,15 +116,50 @@ def reproduce(ep, checkpoint: str | None = None, seed: int | None = None) -> dic
         steps.append(row)
     diffs = [r["chunk_max_abs_diff"] for r in steps]
     first = next((r["decision"] for r in steps if r["chunk_max_abs_diff"] > 0), None)
+    recorded_machine, here = ep.run.get("machine"), machine_info(torch.get_num_threads())
+    same = same_kernels(recorded_machine, here)
     notes = []
     device = str(ep.run.get("params", {}).get("device", "cpu"))
     if not device.startswith("cpu"):  # GPU kernels round differently: low-bit differences are expected
         notes.append(f"recorded on {device}, re-run on cpu: bit-exact agreement is not expected")
+    elif not same:
+        notes.append(f"recorded on {describe(recorded_machine)}, re-run on {describe(here)}: other kernels, "
+                     f"so float rounding may differ")
     if not used["matches_recording"]:
         notes.append("the checkpoint re-run is not the recorded one (sha256 differs)")
-    return {"checkpoint": used, "seed": int(seed), "decisions": len(steps),
-            "max_abs_diff": max(diffs, default=0.0), "exact": all(d == 0.0 for d in diffs),
+    flipped = [r["decision"] for r in steps if r.get("recorded_selected") not in (None, r["selected"])]
+    if flipped:
+        notes.append(f"the critic picked another proposal at decision(s) {flipped[:5]}")
+    max_diff = max(diffs, default=0.0)
+    return {"checkpoint": used, "seed": int(seed), "decisions": len(steps), "max_abs_diff": max_diff,
+            "exact": all(d == 0.0 for d in diffs), "verdict": verdict(diffs), "tolerance": ROUNDING_TOLERANCE,
+            "same_kernels": same, "recorded_machine": recorded_machine, "machine": here,
             "first_divergence": first, "notes": notes, "steps": steps}
+
+
+def verdict(diffs: list[float]) -> str:
+    """'exact' | 'matches to float rounding' | 'DIFFERS' for per-decision max |Δ| (see ROUNDING_TOLERANCE)."""
+    if all(d == 0.0 for d in diffs):
+        return "exact"
+    return "matches to float rounding" if max(diffs) <= ROUNDING_TOLERANCE else "DIFFERS"
+
+
+def rerun_outcome(ep, policy) -> dict | None:
+    """Run the episode again closed-loop in simulation (the recorded env seed and policy seed) and compare its
+    outcome with the recorded one; None when the bag does not say which task or seed."""
+    from trainer.envs import make_env
+    from trainer.evaluation import run_episode
+
+    env_seed, policy_seed = ep.episode.get("seed"), ep.policy_seed
+    if not ep.env or env_seed is None or policy_seed is None or not ep.outcome.get("complete", ep.complete):
+        return None
+    # An episode reset before the env ended it is re-run for as long as it was recorded.
+    cap = ep.outcome.get("length") if ep.outcome.get("reason") == "reset" else None
+    success, length, _ = run_episode(make_env(ep.env), policy, int(env_seed), policy_seed=int(policy_seed),
+                                     max_steps=cap)
+    recorded = {"success": bool(ep.outcome.get("success")), "length": ep.outcome.get("length")}
+    rerun = {"success": bool(success), "length": int(length)}
+    return {"recorded": recorded, "rerun": rerun, "unchanged": recorded == rerun}
 
 
 def _rrd_path(out: str, bag: Path, many: bool) -> Path:
@@ -124,12 +181,21 @@ def _replay_one(path: Path, args, many: bool) -> dict:
     out = {"bag": str(path), "complete": ep.complete, "episode": ep.episode, "outcome": ep.outcome,
            "topics": {t: {"type": i.type_name, "count": i.count} for t, i in ep.topics.items()}}
     if not args.no_check:
-        out["reproduce"] = r = reproduce(ep, args.checkpoint, args.seed)
-        verdict = "reproduced exactly" if r["exact"] else \
-            f"DIFFER (max |Δ| {r['max_abs_diff']:.3g}, first at decision {r['first_divergence']})"
+        policy, used = _replay_policy(ep, args.checkpoint)
+        out["reproduce"] = r = reproduce(ep, seed=args.seed, loaded=(policy, used))
+        said = r["verdict"] if r["exact"] else \
+            f"{r['verdict']} (max |Δ| {r['max_abs_diff']:.3g}, first at decision {r['first_divergence']})"
         sha = (r["checkpoint"]["sha256"] or "?")[:12]
         note = "" if r["checkpoint"]["matches_recording"] else " (not the recorded checkpoint)"
-        print(f"{path.name}: {r['decisions']} chunks {verdict}; checkpoint {sha}{note}, seed {r['seed']}")
+        print(f"{path.name}: {r['decisions']} chunks: {said}; checkpoint {sha}{note}, seed {r['seed']}")
+        for line in r["notes"]:
+            print(f"  {line}")
+        if not args.no_outcome and args.seed is None:
+            out["outcome_check"] = o = rerun_outcome(ep, policy)
+            if o is not None:
+                rec, now = o["recorded"], o["rerun"]
+                print(f"  outcome {'unchanged' if o['unchanged'] else 'CHANGED'}: recorded success {rec['success']} "
+                      f"in {rec['length']} steps, re-run success {now['success']} in {now['length']} steps")
     if args.rrd:
         from preflow_ros.rerun_viz import export_episode
 
@@ -145,8 +211,6 @@ def _replay_one(path: Path, args, many: bool) -> dict:
 
 
 def run(args) -> dict:
-    import torch
-
     from preflow_ros.bag_reader import episode_files
 
     torch.set_num_threads(max(1, min(2, torch.get_num_threads())))
@@ -162,5 +226,8 @@ def run(args) -> dict:
                 print(f"{f.name}: skipped: {e}")
                 episodes.append({"bag": str(f), "error": str(e)})
     checks = [e["reproduce"] for e in episodes if "reproduce" in e]
+    outcomes = [e["outcome_check"] for e in episodes if e.get("outcome_check")]
     return {"bags": len(episodes), "errors": sum("error" in e for e in episodes),
-            "all_exact": all(c["exact"] for c in checks) if checks else None, "episodes": episodes}
+            "all_exact": all(c["exact"] for c in checks) if checks else None,
+            "all_within_rounding": all(c["verdict"] != "DIFFERS" for c in checks) if checks else None,
+            "outcomes_unchanged": all(o["unchanged"] for o in outcomes) if outcomes else None, "episodes": episodes}

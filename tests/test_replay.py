@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import base64
 import json
+import os
 import signal
 import subprocess
 import sys
@@ -329,13 +330,14 @@ def test_recorder_node_records_a_republished_episode(bags, tmp_path):
 
 
 def test_committed_sample_bag():
-    """bags/sample reads with both readers, holds every documented topic, and replays exactly while
-    it was recorded with today's embedded policy."""
+    """bags/sample reads with both readers, holds every documented topic, and replays while it was recorded
+    with today's embedded policy: bit-exact where this machine runs the recording machine's kernels, to float
+    rounding elsewhere (the sample was recorded on a Xeon with AMX, before bags named their machine)."""
     from rosbags.highlevel import AnyReader
 
     from preflow_ros.bag_reader import read_episode
     from preflow_ros.bag_writer import sha256_file
-    from preflow_ros.replay import reproduce
+    from preflow_ros.replay import ROUNDING_TOLERANCE, reproduce
     from trainer.policy import EMBEDDED_POLICY
 
     sample = sorted((ROOT / "bags" / "sample").glob("episode_*.mcap"))
@@ -351,7 +353,36 @@ def test_committed_sample_bag():
             assert sum(1 for _ in r.messages()) == sum(i.count for i in ep.topics.values())
     if ep.run["checkpoint"]["sha256"] != sha256_file(EMBEDDED_POLICY / "model.safetensors"):
         pytest.skip("the embedded policy changed since the sample was recorded; regenerate bags/sample")
-    assert reproduce(read_episode(sample[0]))["exact"]
+    r = reproduce(read_episode(sample[0]))
+    if r["same_kernels"]:
+        assert r["exact"], r["notes"]
+    else:
+        assert r["verdict"] in ("exact", "matches to float rounding"), (r["max_abs_diff"], r["notes"])
+        assert r["max_abs_diff"] <= ROUNDING_TOLERANCE
+
+
+def test_replay_on_other_kernels_matches_to_rounding(bags, tmp_path):
+    """The same bag re-run on another kernel path of this CPU (torch's scalar `default` build path instead of
+    AVX2/AVX-512): not the recorded kernels, so replay says so and accepts float rounding, and the episode
+    re-run in simulation ends the same way."""
+    import torch
+
+    from preflow_ros.bag_reader import read_episode
+    from preflow_ros.replay import ROUNDING_TOLERANCE
+
+    if torch.backends.cpu.get_cpu_capability() == "DEFAULT":
+        pytest.skip("this CPU already runs torch's default kernels")
+    r = subprocess.run([sys.executable, "-m", "preflow_ros.cli", "replay", str(bags[0]), "--json",
+                        str(tmp_path / "r.json")], capture_output=True, text=True, timeout=300,
+                       env={**os.environ, "ATEN_CPU_CAPABILITY": "default"})
+    assert r.returncode == 0, r.stderr[-2000:]
+    ep = json.loads((tmp_path / "r.json").read_text())["episodes"][0]
+    check = ep["reproduce"]
+    assert not check["same_kernels"] and check["machine"]["cpu_capability"] == "DEFAULT"
+    assert check["verdict"] in ("exact", "matches to float rounding") and check["max_abs_diff"] <= ROUNDING_TOLERANCE
+    assert "other kernels" in r.stdout
+    recorded = read_episode(bags[0]).outcome
+    assert ep["outcome_check"]["unchanged"] and ep["outcome_check"]["rerun"]["length"] == recorded["length"]
 
 
 def test_rerun_mcap_importer_decodes_every_message(bags, tmp_path):

@@ -43,12 +43,15 @@ def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, flo
     return (max(0.0, centre - half), min(1.0, centre + half))
 
 
-def run_episode(env, policy, seed: int) -> tuple[bool, int, float]:
-    """One episode; returns (success, length, return), the return summed step by step in order."""
+def run_episode(env, policy, seed: int, policy_seed: int | None = None,
+                max_steps: int | None = None) -> tuple[bool, int, float]:
+    """One episode; returns (success, length, return), the return summed step by step in order. The policy's
+    noise is seeded with `seed` too unless `policy_seed` says otherwise (a bag's recorded pair); `max_steps`
+    ends it at the first chunk boundary at or past that many steps (an episode that was reset early)."""
     obs, _ = env.reset(seed=seed)
-    policy.reset(seed)
+    policy.reset(seed if policy_seed is None else policy_seed)
     length, ret, step = 0, 0.0, None
-    while step is None or not step.done:
+    while (step is None or not step.done) and (max_steps is None or length < max_steps):
         for step in chunk_steps(env, policy.decide(obs).chunk):
             length, ret, obs = length + 1, ret + step.reward, step.obs
     return step.success, length, ret

@@ -53,10 +53,11 @@ def same_kernels(a: dict | None, b: dict | None) -> bool:
 
 
 def describe(info: dict | None) -> str:
-    """One line for a table header or a report: 'AMD EPYC (avx2 fma; torch 2.13.0, 1 thread)'."""
+    """One line for a table header or a report: 'AMD EPYC (avx2 fma; torch kernels AVX2; ...; 1 thread)'."""
     if not info:
-        return "an unrecorded machine"
+        return "a machine the record does not name"
     threads = info.get("threads")
     isa = " ".join(info.get("isa") or []) or "no AVX2"
-    return (f"{info.get('cpu_model', '?')} ({isa}; bf16 kernels {'yes' if info.get('bf16_kernels') else 'no'}; "
-            f"torch {info.get('torch', '?')}, {threads} thread{'s' if threads != 1 else ''})")
+    return (f"{info.get('cpu_model', '?')} ({isa}; torch kernels {info.get('cpu_capability', '?')}; bf16 kernels "
+            f"{'yes' if info.get('bf16_kernels') else 'no'}; torch {info.get('torch', '?')}, "
+            f"{threads} thread{'s' if threads != 1 else ''})")
