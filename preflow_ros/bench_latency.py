@@ -27,6 +27,7 @@ import numpy as np
 
 from preflow_ros import conversions as cv
 from preflow_ros.private_graph import PrivateGraph
+from trainer.machine import describe, machine_info
 
 ENV = "cube-single-play-singletask-task1-v0"
 DRIVER = "bench_driver"  # the benchmark's own node: it drives the graph and times what comes back
@@ -148,9 +149,11 @@ def main(argv=None) -> dict:
     os.environ.setdefault("MUJOCO_GL", "disable")
     work = Path(tempfile.mkdtemp(prefix="preflow_bench_"))
     ckpt = args.checkpoint or paper_checkpoint(work / "paper_ckpt")
-    out = {"machine": {"cpus": os.cpu_count(), "load_avg_start": os.getloadavg(), "python": platform.python_version()},
+    out = {"machine": {**machine_info(args.threads), "cpus": os.cpu_count(), "load_avg_start": os.getloadavg(),
+                       "python": platform.python_version()},
            "threads": args.threads, "checkpoint": str(args.checkpoint or "random-init paper size"),
            "latency": [], "throughput": []}
+    print(f"Machine: {describe(out['machine'])}", flush=True)
     for k in map(int, args.ks.split(",")):
         out["latency"].append(measure_latency(ckpt, k, args.chunks, args.warmup, args.threads, work))
         print(json.dumps(out["latency"][-1]), flush=True)

@@ -23,6 +23,7 @@ from pathlib import Path
 from preflow_ros import conversions as cv
 from preflow_ros.bench_latency import DRIVER, ENV, _percentiles, finish, observation_pool
 from preflow_ros.private_graph import PrivateGraph
+from trainer.machine import describe, machine_info
 from trainer.bench import busy_process
 
 
@@ -113,7 +114,9 @@ def main(argv=None) -> dict:
     args = p.parse_args(argv)
     os.environ.setdefault("MUJOCO_GL", "disable")
     work = Path(tempfile.mkdtemp(prefix="preflow_reliability_"))
-    out = {"machine": {"cpus": os.cpu_count(), "load_avg_start": os.getloadavg()}, "threads": [], "flood": []}
+    out = {"machine": {**machine_info(), "cpus": os.cpu_count(), "load_avg_start": os.getloadavg()}, "threads": [],
+           "flood": []}
+    print(f"Machine: {describe(out['machine'])}", flush=True)
     for contention in () if args.skip_threads else (False, True):
         for threads in map(int, args.threads.split(",")):
             out["threads"].append(measure_threads(threads, contention, args.seconds, args.rate, work))

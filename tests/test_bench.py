@@ -24,6 +24,9 @@ def test_bench_tiny_smoke(tmp_path):
     profile = result["updates"][0]["profile_ms"]
     assert profile["matmul"] > 0 and "outside aten ops (Python, autograd, profiler)" in profile
     assert "| matmul |" in r.stdout
+    machine = result["machine"]  # every table names the CPU it ran on
+    assert machine["cpu_model"] and machine["threads"] == 1 and "bf16_kernels" in machine and machine["torch"]
+    assert r.stdout.startswith(f"Machine: {machine['cpu_model']} (")
 
 
 def test_bench_compiled_networks_smoke():

@@ -249,3 +249,16 @@ def test_compare_runs_overlays_two_runs(tiny_dataset, tmp_path):
     result = compare([str(tmp_path / "fp32"), str(tmp_path / "gelu"), "--out", str(tmp_path / "cmp")])
     assert (tmp_path / "cmp" / "losses.png").stat().st_size > 10_000
     assert "| fp32 | 30 |" in result["table"] and "| gelu | 30 |" in result["table"]
+
+
+def test_machine_info_names_the_kernels_that_decide_rounding():
+    from trainer.machine import describe, machine_info, same_kernels
+
+    here = machine_info(1)
+    assert here["cpu_model"] and here["torch"] == torch.__version__ and here["threads"] == 1
+    assert here["bf16_kernels"] == bf16_supported("cpu") and set(here["isa"]) <= {
+        "avx2", "fma", "avx512f", "avx512_bf16", "avx512_vnni", "amx_bf16", "amx_tile"}
+    assert same_kernels(here, dict(here)) and not same_kernels(here, None)
+    assert not same_kernels(here, {**here, "isa": [*here["isa"], "amx_bf16"]})
+    assert not same_kernels(here, {**here, "torch": "2.0.0"}) and not same_kernels(here, {**here, "threads": 2})
+    assert here["cpu_model"] in describe(here) and "1 thread)" in describe(here)

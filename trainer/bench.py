@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from trainer.machine import describe, machine_info
 from trainer.precision import compute_precision, gradient_cosines
 
 HELP = "time training updates (PReFlow, QAM, editor) and action generation"
@@ -328,7 +329,8 @@ def measure_equivalence(checkpoint: str | None, dataset_path: str, states: int =
 
 
 def markdown(result: dict) -> str:
-    lines = [f"Device: {result['device']}; measured matmul peak {result['matmul_peak_gflops']:.1f} GFLOP/s (fp32).", "",
+    lines = [f"Machine: {describe(result.get('machine'))}.",
+             f"Device: {result['device']}; measured matmul peak {result['matmul_peak_gflops']:.1f} GFLOP/s (fp32).", "",
              "| method | size | threads | precision | activation | flow steps | critic grad (ms) | actor grad (ms) "
              "| full update (ms) | speed-up | GFLOP/update | under load (ms, slowdown) |",
              "|---|---|---|---|---|---|---|---|---|---|---|---|"]
@@ -423,7 +425,7 @@ def run(args) -> dict:
     latency = [row for p in args.precision.split(",") for a in args.activation.split(",")
                for row in measure_latency(sizes[0], calls=args.latency_calls, device=args.device, precision=p,
                                           activation=a)]
-    result = {"size": args.size, "threads": threads,
+    result = {"size": args.size, "threads": threads, "machine": machine_info(threads[0] or None),
               "device": torch.cuda.get_device_name(args.device) if args.device.startswith("cuda") else "cpu",
               "matmul_peak_gflops": matmul_peak_gflops(args.device), "updates": updates, "latency": latency,
               "train_loop": measure_train_loop(args) if args.train_loop else [],

@@ -16,6 +16,7 @@ import torch
 
 from trainer.agents import make_agent
 from trainer.config import AgentConfig
+from trainer.machine import machine_info
 from trainer.update import make_optimizer, update_step
 
 
@@ -58,7 +59,8 @@ def main(argv=None) -> None:
     cfg = AgentConfig(hidden=tuple(int(h) for h in args.hidden.split(",")), num_critics=args.critics,
                       flow_steps=args.flow_steps, horizon=args.horizon, refinement=args.refinement)
     result = time_update(args.obs_dim, args.action_dim, cfg, args.batch, calls=args.calls)
-    print(json.dumps({**vars(args), **result, "torch_threads": torch.get_num_threads()}))
+    print(json.dumps({**vars(args), **result, "torch_threads": torch.get_num_threads(),
+                      "machine": machine_info()}))
 
 
 if __name__ == "__main__":
