@@ -61,7 +61,7 @@ from trainer.agents.base import pessimistic_value
 from trainer.checkpoint import resolve_checkpoint, run_checkpoints
 from trainer.envs import make_env, parse_env_name
 from trainer.policy import EMBEDDED_POLICY, Policy
-from trainer.precision import compute_precision
+from trainer.precision import compute_precision, fastest_kernels
 from trainer.rollout import chunk_steps
 
 HELP = "does the critic rank the behavior flow's K proposals like the returns that follow them?"
@@ -196,7 +196,7 @@ def score_proposals(policy: Policy, obs: np.ndarray, num_proposals: int, seed: i
     agent = policy.agent
     o = torch.from_numpy(np.asarray(obs, dtype=np.float32)).to(policy.device).unsqueeze(0)
     gen = torch.Generator(device=policy.device).manual_seed(seed)
-    with compute_precision(policy.precision, policy.device):
+    with fastest_kernels(policy.precision, policy.device), compute_precision(policy.precision, policy.device):
         d = agent.act(o, num_proposals, "argmax", gen)
         flat = d.proposals[0]
         q_ens = agent.critic(o.expand(num_proposals, -1), flat)                      # (M, K)

@@ -39,11 +39,13 @@ _ONEDNN_MIN_ROWS = 16  # below this MKL's small-matrix path was faster in a micr
 def _fused_linear_gelu(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor,
                        approximate: str = "tanh") -> torch.Tensor | None:
     """gelu(x W^T + b) as one oneDNN GEMM with the GELU in its epilogue (no second pass over memory), or
-    None where that kernel does not apply: a graph being recorded, not CPU, not 2-D, under 16 rows, or
-    inside torch.compile (Inductor does its own fusion). x, weight and bias must share one dtype, so a
+    None where that kernel does not apply: a graph being recorded, not CPU, not 2-D, under 16 rows, inside
+    torch.compile (Inductor does its own fusion), or oneDNN switched off (`precision.compute_precision`).
+    x, weight and bias must share one dtype, so a
     bf16 caller passes bf16 copies of the weights (`linear_gelu`, `VelocityField.rollout`)."""
     if (torch.is_grad_enabled() or not _ONEDNN_LINEAR_GELU or x.device.type != "cpu" or x.dim() != 2
-            or x.shape[0] < _ONEDNN_MIN_ROWS or torch.compiler.is_compiling()):
+            or x.shape[0] < _ONEDNN_MIN_ROWS or torch.compiler.is_compiling()
+            or not torch._C._get_mkldnn_enabled()):  # switched off where it is slower (precision.py)
         return None
     with torch.autocast("cpu", enabled=False):
         return torch.ops.mkldnn._linear_pointwise(x, weight, bias, "gelu", [], approximate)
@@ -114,18 +116,27 @@ class VelocityField(nn.Module):
         dtype = low_precision_dtype(x0) or x0.dtype  # hidden layers' dtype; the state x stays fp32
         first, *hidden, last = self.net.layers
         approximate = self.net.approximate
-        hidden = [(layer.weight.to(dtype), layer.bias.to(dtype)) for layer in hidden]  # cast once per rollout
+        # Everything that does not change between steps is prepared once per rollout (casts, transposes, the
+        # first layer's condition and time terms), so a step is 2 + 2 * len(hidden) kernels: on a CPU a batch
+        # of 1-8 rows costs per kernel launch, not per FLOP (docs/bench/avx2.md).
+        hidden = [(layer.weight.to(dtype), layer.bias.to(dtype)) for layer in hidden]
+        hidden_t = [(weight.t(), bias) for weight, bias in hidden]
         c, d = cond.shape[-1], x0.shape[-1]
-        w_x, w_t = first.weight[:, c:c + d].t().to(dtype), first.weight[:, c + d].to(dtype)
+        w_x = first.weight[:, c:c + d].t().to(dtype)
+        w_last, dt = last.weight.t(), 1.0 / steps
         with torch.autocast(x0.device.type, enabled=False):
-            cond_part = torch.addmm(first.bias, cond, first.weight[:, :c].t()).to(dtype)
-            x, dt = x0, 1.0 / steps
+            cond_part = torch.addmm(first.bias, cond, first.weight[:, :c].t())
+            times = torch.arange(steps, dtype=cond_part.dtype, device=cond_part.device).mul_(dt)
+            first_bias = torch.addcmul(cond_part, times.view(-1, 1, 1), first.weight[:, c + d]).to(dtype)
+            step_bias = last.bias * dt
+            x = x0
             for i in range(steps):
-                h = gelu(torch.addmm(cond_part, x.to(dtype), w_x).add_(w_t, alpha=i * dt), approximate)
-                for weight, bias in hidden:
+                h = gelu(torch.addmm(first_bias[i], x.to(dtype), w_x), approximate)
+                for (weight, bias), (weight_t, _) in zip(hidden, hidden_t):
                     fused = _fused_linear_gelu(h, weight, bias, approximate)
-                    h = fused if fused is not None else gelu(torch.addmm(bias, h, weight.t()), approximate)
-                x = x + dt * torch.addmm(last.bias, h.to(last.weight.dtype), last.weight.t())  # fp32 output layer
+                    h = fused if fused is not None else gelu(torch.addmm(bias, h, weight_t), approximate)
+                # x + dt * (h W^T + b), the output layer in fp32
+                x = torch.addmm(x + step_bias, h.to(w_last.dtype), w_last, alpha=dt)
         return x
 
 

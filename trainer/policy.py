@@ -13,7 +13,7 @@ import numpy as np
 import torch
 
 from trainer.checkpoint import SHIPPED_POLICIES, load_checkpoint
-from trainer.precision import compute_precision, resolve_precision
+from trainer.precision import compute_precision, fastest_kernels, resolve_precision
 
 EMBEDDED_POLICY = next(iter(SHIPPED_POLICIES.values()))  # cube-single task1
 
@@ -68,7 +68,7 @@ class Policy:
         if not np.isfinite(obs).all():
             raise ValueError("observation contains NaN or inf")
         o = torch.from_numpy(obs).to(self.device).unsqueeze(0)
-        with compute_precision(self.precision, self.device):
+        with fastest_kernels(self.precision, self.device), compute_precision(self.precision, self.device):
             d = self.agent.act(o, self.num_proposals, self.selection, self.generator)
         h, A = self.horizon, self.action_dim
         return Decision(

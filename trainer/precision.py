@@ -20,7 +20,7 @@ from torch.nn import functional as F
 
 from trainer.config import PRECISIONS  # the names live with the other config choices
 
-__all__ = ["PRECISIONS", "PrecisionError", "bf16_supported", "compute_precision", "gradient_cosines",
+__all__ = ["PRECISIONS", "PrecisionError", "bf16_supported", "compute_precision", "fastest_kernels", "gradient_cosines",
            "preferred_precision", "resolve_precision"]
 
 # Set to 1 to behave as a CPU without bf16 kernels (tests the fallback on machines that have them).
@@ -70,6 +70,34 @@ def compute_precision(precision: str, device: str | torch.device = "cpu"):
     if precision == "bf16":
         return torch.autocast(torch.device(device).type, dtype=torch.bfloat16)
     return contextlib.nullcontext()
+
+
+def fastest_kernels(precision: str, device: str | torch.device = "cpu"):
+    """The context around a whole update (forward and backward) or decision that picks this machine's faster
+    kernels for `precision`: ATen's own elementwise kernels for fp32 on AVX2 CPUs, else torch's defaults."""
+    if precision == "fp32" and torch.device(device).type == "cpu" and prefer_aten_kernels():
+        return aten_elementwise_kernels()
+    return contextlib.nullcontext()
+
+
+def prefer_aten_kernels() -> bool:
+    """fp32 on a CPU without AVX-512 (AVX2 only: AMD Zen, older Intel): torch routes GELU through oneDNN,
+    whose per-call set-up costs ~14 us more than ATen's own vectorised kernel (21 vs 7.6 us at 8 x 256 on an
+    AMD EPYC), and oneDNN's fused linear+GELU is slower there than MKL's GEMM plus ATen's GELU
+    (docs/bench/avx2.md). On AVX-512 / AMX CPUs oneDNN stays on: that is where it was measured to help."""
+    return torch.backends.cpu.get_cpu_capability() in ("DEFAULT", "AVX2") and hasattr(torch._C, "_set_mkldnn_enabled")
+
+
+@contextlib.contextmanager
+def aten_elementwise_kernels():
+    """oneDNN off inside: ATen's native kernels for GELU and friends (fp32 matmuls are MKL's either way).
+    torch.backends.mkldnn.flags does the same at ~30 us per use, too slow around a 3 ms decision."""
+    previous = torch._C._get_mkldnn_enabled()
+    torch._C._set_mkldnn_enabled(False)
+    try:
+        yield
+    finally:
+        torch._C._set_mkldnn_enabled(previous)
 
 
 def low_precision_dtype(x: torch.Tensor) -> torch.dtype | None:

@@ -4,7 +4,7 @@ from __future__ import annotations
 import torch
 
 from trainer.agents.base import ActorCritic
-from trainer.precision import compute_precision
+from trainer.precision import compute_precision, fastest_kernels
 
 
 class NonFiniteBatchError(ValueError):
@@ -41,12 +41,14 @@ def update_step(agent: ActorCritic, optimizer: torch.optim.Optimizer, batch: dic
     """One gradient step. Returns detached metric tensors (convert with float() only when logging)."""
     if validate:
         check_finite(batch)
-    with compute_precision(agent.cfg.precision, batch["observations"].device):  # forward only; backward follows it
-        total, info = agent.losses(batch, batched_samples)
-    optimizer.zero_grad(set_to_none=True)
-    total.backward()
-    info.update(_clip(agent))
-    optimizer.step()
-    agent.update_target()
+    device = batch["observations"].device
+    with fastest_kernels(agent.cfg.precision, device):
+        with compute_precision(agent.cfg.precision, device):  # forward only; backward follows it
+            total, info = agent.losses(batch, batched_samples)
+        optimizer.zero_grad(set_to_none=True)
+        total.backward()
+        info.update(_clip(agent))
+        optimizer.step()
+        agent.update_target()
     info["loss/total"] = total.detach()
     return info
