@@ -32,11 +32,11 @@ def test_bench_tiny_smoke(tmp_path):
 def test_bench_compiled_networks_smoke():
     """`--compile` runs the update with torch.compile'd networks (reported like the eager numbers)."""
     r = subprocess.run([sys.executable, "-m", "preflow_ros.cli", "bench", "--size", "tiny", "--calls", "2",
-                        "--latency-calls", "5", "--flow-steps", "2", "--threads", "1", "--methods", "preflow,qam",
-                        "--compile"], capture_output=True, text=True, timeout=600)
+                        "--latency-calls", "5", "--flow-steps", "2", "--threads", "1", "--methods", "preflow",
+                        "--no-reference", "--compile"], capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr[-2000:]
+    # one method: compiling is per module class (MLP, EnsembleMLP), the same for every method, and costs ~40 s
     assert "| preflow (compiled) | tiny | 1 | fp32 | gelu_tanh | 2 |" in r.stdout
-    assert "| qam (compiled) | tiny | 1 | fp32 | gelu_tanh | 2 |" in r.stdout
 
 
 def test_flop_count_includes_the_fused_linear_gelu():

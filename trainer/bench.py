@@ -26,7 +26,7 @@ import numpy as np
 import torch
 
 from trainer.machine import describe, machine_info
-from trainer.precision import compute_precision, gradient_cosines
+from trainer.precision import compute_precision, fastest_kernels, gradient_cosines
 
 HELP = "time training updates (PReFlow, QAM, editor) and action generation"
 SIZES = {"paper": {"hidden": (512, 512, 512, 512), "critics": 10, "batch": 256, "obs_dim": 37},
@@ -159,17 +159,19 @@ def measure_update(method: str, flow_steps: int, size: str = "paper", calls: int
     if compile:
         compile_networks(agent)
 
-    def critic_grad():
+    def critic_grad():  # on the kernels `update_step` picks (precision.fastest_kernels)
         opt.zero_grad(set_to_none=True)
-        with compute_precision(precision, device):
-            loss = agent.critic_loss(batch)[0]
-        loss.backward()
+        with fastest_kernels(precision, device):
+            with compute_precision(precision, device):
+                loss = agent.critic_loss(batch)[0]
+            loss.backward()
 
     def actor_grad():
         opt.zero_grad(set_to_none=True)
-        with compute_precision(precision, device):
-            loss = agent.actor_loss(batch)[0]
-        loss.backward()
+        with fastest_kernels(precision, device):
+            with compute_precision(precision, device):
+                loss = agent.actor_loss(batch)[0]
+            loss.backward()
 
     def full():
         update_step(agent, opt, batch, validate=False, batched_samples=not reference)
