@@ -221,7 +221,7 @@ def test_unknown_precision_is_a_one_line_error(tiny_dataset, tmp_path):
                         "--out", str(tmp_path / "r"), "--steps", "1", "--agent.precision", "fp8"],
                        capture_output=True, text=True, timeout=300)
     assert r.returncode == 2
-    assert "precision must be one of ('fp32', 'bf16', 'auto')" in r.stderr
+    assert "unknown precision 'fp8'; choose one of fp32, bf16, auto" in r.stderr
     assert "Traceback" not in r.stderr
 
 
