@@ -117,3 +117,31 @@ def test_curves_draw_every_run_and_evaluation(tmp_path):
     assert ax.get_xlim()[0] == 0 and ax.get_ylim() == (-2, 102)
     (tmp_path / "out").mkdir()
     assert [p.name for p in learning_curves(runs, tmp_path / "out")] == ["curve_cube-single.png"]
+
+
+@pytest.mark.unit
+def test_grid_values_carry_their_own_settings_and_the_comparison_grid_parses(tmp_path):
+    """`per_value` gives each method its own published settings inside a method x seed grid; the shipped
+    cube-double comparison grid gives QAM and FEdit their K = 1 and squared TD loss, PReFlow its c2 settings."""
+    import yaml
+
+    from trainer.sweep import expand_grid, trial_name
+
+    trials = expand_grid({"seed": [0, 1], "method": ["preflow", "qam"]}, {"steps": 5},
+                         {"method": {"qam": {"agent.kappa": 0.5}}})
+    assert [trial_name(t, ["seed", "method"]) for t in trials] == [
+        "seed=0__method=preflow", "seed=0__method=qam", "seed=1__method=preflow", "seed=1__method=qam"]
+    assert [t.get("agent.kappa") for t in trials] == [None, "0.5", None, "0.5"]
+    assert all(t["steps"] == "5" for t in trials)
+
+    from pathlib import Path
+    root = Path(__file__).resolve().parents[1] / "trainer" / "configs" / "embedded"
+    spec = yaml.safe_load((root / "cube-double-task1-grid.yaml").read_text())
+    grid = expand_grid(spec["grid"], spec["base"], spec["per_value"])
+    by_method = {t["method"]: t for t in grid if t["seed"] == "0"}
+    assert set(by_method) == {"preflow", "qam", "editor"} and len(grid) == 6
+    for baseline in ("qam", "editor"):
+        assert by_method[baseline]["agent.num_proposals"] == "1" and by_method[baseline]["agent.kappa"] == "0.5"
+    assert "agent.kappa" not in by_method["preflow"]  # the recipe's kappa 0.7 and K = 8
+    recipe = yaml.safe_load((root / spec["base"]["config"].split("/")[-1]).read_text())
+    assert recipe["agent"]["kappa"] == 0.7 and recipe["agent"]["num_proposals"] == 8

@@ -41,11 +41,18 @@ def parse_assignments(items: list[str] | None) -> dict[str, list[str]]:
     return out
 
 
-def expand_grid(grid: dict[str, list], base: dict[str, object]) -> list[dict[str, str]]:
+def expand_grid(grid: dict[str, list], base: dict[str, object],
+                per_value: dict[str, dict[str, dict]] | None = None) -> list[dict[str, str]]:
+    """The cross product of `grid` over `base`. `per_value` adds the settings that belong to one value of a
+    grid key, e.g. {method: {qam: {agent.kappa: 0.5}}}: each method keeps its own published settings while
+    the grid crosses methods with seeds (trial names still come from the grid keys alone)."""
     keys = list(grid)
     trials = []
     for combo in itertools.product(*(grid[k] for k in keys)):
-        trials.append({**{k: str(v) for k, v in base.items()}, **{k: str(v) for k, v in zip(keys, combo)}})
+        trial = {**{k: str(v) for k, v in base.items()}, **{k: str(v) for k, v in zip(keys, combo)}}
+        for key, table in (per_value or {}).items():
+            trial.update({k: str(v) for k, v in (table.get(trial.get(key)) or {}).items()})
+        trials.append(trial)
     return trials
 
 
@@ -132,23 +139,25 @@ def add_arguments(p) -> None:
     p.add_argument("--out", required=True, help="sweep directory: one run directory per trial")
     p.add_argument("--grid", action="append", help="key=v1,v2,... (repeatable); keys as for `preflow train`")
     p.add_argument("--set", action="append", help="key=value applied to every trial (repeatable)")
-    p.add_argument("--grid-file", help="YAML with `grid: {key: [values]}` and `base: {key: value}`")
+    p.add_argument("--grid-file", help="YAML with `grid: {key: [values]}`, `base: {key: value}` and optionally "
+                                       "`per_value: {key: {value: {key: value}}}` (settings that go with one value)")
     p.add_argument("--workers", type=int, default=2, help="parallel trials on a local Ray instance")
     p.add_argument("--address", default=None, help="an existing Ray cluster (e.g. ray://head:10001)")
     p.add_argument("--json", help="write the trial results here")
 
 
 def run(args) -> dict:
-    grid, base = {}, {}
+    grid, base, per_value = {}, {}, {}
     if args.grid_file:
         spec = yaml.safe_load(Path(args.grid_file).read_text()) or {}
         grid.update({k: list(v) for k, v in (spec.get("grid") or {}).items()})
         base.update(spec.get("base") or {})
+        per_value = {k: {str(v): o for v, o in (table or {}).items()} for k, table in (spec.get("per_value") or {}).items()}
     grid.update(parse_assignments(args.grid))
     base.update({k: v[0] for k, v in parse_assignments(args.set).items()})
     if not grid:
         raise ValueError("nothing to sweep: give --grid key=v1,v2 or --grid-file")
-    results = sweep(expand_grid(grid, base), list(grid), Path(args.out), args.workers, args.address)
+    results = sweep(expand_grid(grid, base, per_value), list(grid), Path(args.out), args.workers, args.address)
     failed = [r["name"] for r in results if r["status"] != "done"]
     print(f"[sweep] {len(results) - len(failed)}/{len(results)} trials done" +
           (f"; failed (rerun the same command to retry): {failed}" if failed else ""))
