@@ -27,6 +27,7 @@ from trainer.checkpoint import CheckpointError
 from trainer.config import SELECTIONS
 from trainer.data.dataset import DatasetError
 from trainer.envs import GENERATABLE, UnknownEnvError
+from trainer.execution import STRATEGIES
 from trainer.precision import PRECISIONS, resolve_precision
 from trainer.update import NonFiniteBatchError
 
@@ -106,11 +107,27 @@ def cmd_eval(args) -> dict:
         return {"policies": list(SHIPPED_POLICIES)}
     policy = Policy.load(args.checkpoint, num_proposals=args.num_proposals, delta=args.delta,
                          selection=args.selection, precision=args.precision)
+    if args.inference_delay is not None or args.execution is not None:
+        return _eval_delayed(policy, args)
     result = evaluate(policy, args.env or policy.env, args.episodes, args.seed, progress=not args.no_progress)
     lo, hi = result.success_ci95
     print(f"{result.env}: success {result.success_rate:.3f} (95% CI {lo:.3f}-{hi:.3f}) over {result.episodes} "
           f"episodes, mean length {result.mean_episode_length:.1f}")
     return result.as_dict()
+
+
+def _eval_delayed(policy, args) -> dict:
+    from trainer.execution import evaluate_delayed
+
+    r = evaluate_delayed(policy, args.env or policy.env, args.episodes, args.seed, args.inference_delay or 0,
+                         args.execution or "hold", progress=not args.no_progress)
+    lo, hi = r.success_ci95
+    ratio = r.mean_switch_jump / r.mean_inner_delta if r.mean_inner_delta > 0 else float("nan")
+    print(f"{r.env} (inference delay {r.inference_delay} steps, {r.execution}): success {r.success_rate:.3f} "
+          f"(95% CI {lo:.3f}-{hi:.3f}) over {r.episodes} episodes, mean length {r.mean_episode_length:.1f}; "
+          f"jump at chunk switches {r.mean_switch_jump:.3f} vs {r.mean_inner_delta:.3f} inside chunks "
+          f"({ratio:.2f}x), holding {100 * r.hold_fraction:.0f}% of steps")
+    return r.as_dict()
 
 
 def cmd_toy(args) -> dict:
@@ -179,6 +196,12 @@ def build_parser():
     e.add_argument("--selection", default=None, choices=SELECTIONS)
     e.add_argument("--precision", default=None, choices=PRECISIONS,
                    help="compute precision of decisions (default fp32, whatever trained the weights)")
+    e.add_argument("--inference-delay", type=int, default=None, metavar="D",
+                   help="control steps between an observation and the first tick its chunk can run "
+                        "(trainer/execution.py: a virtual clock, no waiting); default: lockstep")
+    e.add_argument("--execution", default=None, choices=STRATEGIES,
+                   help="how chunks overlap under delay: hold (ask when done, stand still d steps) or naive "
+                        "(ask d steps early; the new chunk replaces the old); default hold")
     e.add_argument("--no-progress", action="store_true")
     e.add_argument("--json", help="write the result here")
 

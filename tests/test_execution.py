@@ -1,0 +1,144 @@
+"""Chunk execution under inference delay on a virtual clock (trainer/execution.py): the bridge's real-time
+rule, real OGBench env, real shipped policy."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from trainer.envs import make_env
+from trainer.evaluation import evaluate, run_episode
+from trainer.execution import RealtimeSchedule, evaluate_delayed, request_lead, run_delayed_episode
+from trainer.policy import Policy
+
+H = 5
+
+
+@pytest.fixture(scope="module")
+def policy():
+    import torch
+
+    torch.set_num_threads(1)
+    return Policy.load(None)
+
+
+@pytest.fixture(scope="module")
+def env(policy):
+    return make_env(policy.env)
+
+
+class ActionLog:
+    """The env, logging every action env.step receives."""
+
+    def __init__(self, env):
+        self.env, self.actions = env, []
+
+    def __getattr__(self, name):
+        return getattr(self.env, name)
+
+    def reset(self, **kwargs):
+        self.actions.clear()
+        return self.env.reset(**kwargs)
+
+    def step(self, action):
+        self.actions.append(np.array(action))
+        return self.env.step(action)
+
+
+class Recording:
+    """The shipped policy, remembering the chunk of every decision it made."""
+
+    def __init__(self, policy):
+        self.policy, self.chunks = policy, []
+
+    def reset(self, seed):
+        self.policy.reset(seed)
+
+    def decide(self, obs):
+        d = self.policy.decide(obs)
+        self.chunks.append(d.chunk)
+        return d
+
+
+def test_the_bridge_runs_the_same_rule():
+    from sim_bridge import schedule
+
+    assert schedule.RealtimeSchedule is RealtimeSchedule
+
+
+@pytest.mark.parametrize("strategy", ["hold", "naive"])
+def test_no_delay_is_lockstep_evaluation_bit_for_bit(policy, env, strategy):
+    lockstep = evaluate(policy, episodes=3, seed=5, progress=False, env=env)
+    delayed = evaluate_delayed(policy, episodes=3, seed=5, delay=0, strategy=strategy, progress=False)
+    assert delayed.successes == lockstep.successes
+    assert delayed.mean_episode_length == lockstep.mean_episode_length
+    assert delayed.mean_return == lockstep.mean_return and delayed.hold_fraction == 0.0
+    ep = run_delayed_episode(env, policy, 5, 0, strategy)
+    assert (ep.success, ep.length) == run_episode(env, policy, 5)[:2]
+    assert [k for _, k in ep.executed] == [t % H for t in range(ep.length)]  # every point of every chunk
+
+
+@pytest.mark.parametrize("delay", [1, 2, 3])
+def test_hold_stands_still_while_thinking_then_runs_the_rest(policy, env, delay):
+    rec = Recording(policy)
+    ep = run_delayed_episode(env, rec, 0, delay, "hold")
+    executed = ep.executed
+    # each decision: d ticks of holding (its first d points are past when it arrives), then points d..h-1
+    period = delay + (H - delay)
+    for t, (decision, k) in enumerate(executed):
+        phase = t % period
+        assert (decision, k) == ((-1, -1) if phase < delay else (t // period, phase)), (t, executed[:12])
+    assert ep.hold_steps == sum(1 for d, _ in executed if d < 0) and ep.decisions == len(rec.chunks)
+
+
+@pytest.mark.parametrize("delay", [1, 2])
+def test_naive_asks_early_and_the_new_chunk_takes_over_at_its_first_executable_point(policy, env, delay):
+    rec = Recording(policy)
+    ep = run_delayed_episode(env, rec, 0, delay, "naive")
+    runs = [(d, k) for d, k in ep.executed if d >= 0]
+    assert ep.executed[:delay] == [(-1, -1)] * delay  # start-up: nothing to run yet
+    assert all(k >= delay for _, k in runs)  # points before index d are past when a chunk arrives
+    # a decision's chunk runs until the next one arrives: no holding after start-up while 2d + 1 <= h
+    assert ep.hold_steps == delay
+    switches = [i for i in range(1, len(runs)) if runs[i][0] != runs[i - 1][0]]
+    assert all(runs[i][1] == delay and runs[i][0] == runs[i - 1][0] + 1 for i in switches)
+    assert ep.switch_jumps and ep.inner_deltas
+
+
+def test_the_env_receives_the_scheduled_points_and_zeros_while_holding(policy, env):
+    """What env.step got, tick by tick, is the point the schedule named, or the zero action."""
+    rec, logged = Recording(policy), ActionLog(env)
+    ep = run_delayed_episode(logged, rec, 1, 2, "naive")
+    assert len(logged.actions) == ep.length
+    for action, (d, k) in zip(logged.actions, ep.executed):
+        expected = np.zeros(5, np.float32) if d < 0 else rec.chunks[d][k]
+        assert np.array_equal(action, expected)
+    jumps = [np.linalg.norm(np.float64(a) - np.float64(b)) for a, b in zip(logged.actions[1:], logged.actions)]
+    assert np.isclose(sum(ep.switch_jumps) + sum(ep.inner_deltas), sum(jumps[ep.executed.index((0, 2)):]))  # after start-up
+
+
+def test_strategies_and_delays_are_checked():
+    assert request_lead("hold", 3) == 0 and request_lead("naive", 3) == 3
+    with pytest.raises(ValueError, match="unknown execution strategy 'rtc2'"):
+        request_lead("rtc2", 1)
+    with pytest.raises(ValueError, match="inference delay must be >= 0"):
+        run_delayed_episode(None, None, 0, -1, "hold")
+
+
+@pytest.mark.slow
+def test_eval_command_prints_success_and_the_switch_jump(tmp_path):
+    import json
+    import subprocess
+    import sys
+
+    out = tmp_path / "d3.json"
+    r = subprocess.run([sys.executable, "-m", "preflow_ros.cli", "eval", "--episodes", "3", "--seed", "0",
+                        "--inference-delay", "3", "--execution", "naive", "--no-progress", "--json", str(out)],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "(inference delay 3 steps, naive): success" in r.stdout and "jump at chunk switches" in r.stdout
+    result = json.loads(out.read_text())
+    assert result["inference_delay"] == 3 and result["execution"] == "naive" and result["episodes"] == 3
+    assert result["mean_switch_jump"] > 0 and result["mean_inner_delta"] > 0 and 0 < result["hold_fraction"] < 1
+    bad = subprocess.run([sys.executable, "-m", "preflow_ros.cli", "eval", "--inference-delay", "-1",
+                          "--episodes", "1", "--no-progress"], capture_output=True, text=True, timeout=300)
+    assert bad.returncode == 2 and "inference delay must be >= 0" in bad.stderr and "Traceback" not in bad.stderr

@@ -1,0 +1,185 @@
+"""Executing action chunks while the next one is being computed: the control loop under inference delay.
+
+One scheduling rule, used by the sim bridge in real time (sim_bridge/node.py, clock in nanoseconds) and
+by `preflow eval --inference-delay D` on a virtual clock (here, clock in control steps):
+
+- a chunk answering the observation taken at time T has its point k scheduled at T + k·dt;
+- at each tick t the point scheduled at t is applied from the newest chunk that has one; points whose
+  time has passed are skipped, never replayed late; when no chunk covers t the zero action is applied
+  (OGBench's relative end-effector control: "stay where you are, keep the gripper as it is");
+- a new observation is taken when the points left to run are <= the strategy's request lead, and only
+  one decision is in flight at a time. The check follows each tick (the bridge publishes the state the
+  tick left), so a chunk that becomes available at tick t lets the next request go out at t + 1 at the
+  earliest: with `naive` and 2d + 1 > h the policy cannot keep up, and the robot holds between chunks.
+
+`d` (the inference delay) is the number of control steps between the observation a decision answers
+and the first tick at which its chunk is available. Execution strategies (`STRATEGIES`):
+
+- `hold`: ask when the chunk is done; the robot holds still (zero action) for d steps while the policy
+  thinks, then runs the new chunk's points from index d (the earlier ones are past).
+- `naive`: ask d steps before the chunk ends, so the new chunk arrives as the old one runs out and takes
+  over from its first executable point, index d: h − d actions per decision, no pause, but nothing makes
+  the new chunk agree with the d actions that ran while it was computed.
+
+With d = 0 both are exactly lockstep evaluation (trainer/evaluation.py; tested bit for bit).
+"""
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+from tqdm import tqdm
+
+from trainer.envs import make_env
+from trainer.rollout import chunk_steps
+
+STRATEGIES = ("hold", "naive")
+
+
+@dataclass
+class TimedChunk:
+    stamp_ns: int        # when point 0 is scheduled (the observation's time); any integer clock unit
+    dt_ns: int           # the control period in the same unit
+    actions: np.ndarray  # (n, A)
+
+    def index_at(self, t_ns: int) -> int | None:
+        """The point scheduled at t (nearest grid step, robust to float rounding of MuJoCo time)."""
+        k = (t_ns - self.stamp_ns + self.dt_ns // 2) // self.dt_ns
+        return int(k) if 0 <= k < len(self.actions) else None
+
+    def points_left(self, t_ns: int) -> int:
+        """Points scheduled at or after t."""
+        first = max(0, (t_ns - self.stamp_ns + self.dt_ns // 2) // self.dt_ns)
+        return max(0, len(self.actions) - int(first))
+
+
+class RealtimeSchedule:
+    """The chunks in play (newest last) and the time-aligned merge described above."""
+
+    def __init__(self, request_lead: int = 0):
+        self.request_lead = request_lead
+        self.chunks: deque[TimedChunk] = deque(maxlen=2)  # the newest and the one it may fall back on
+
+    def add(self, chunk: TimedChunk) -> None:
+        self.chunks.append(chunk)
+
+    def point_at(self, t_ns: int) -> tuple[TimedChunk, int] | None:
+        """(chunk, index) of the point applied at tick t, or None when nothing covers t (hold)."""
+        for chunk in reversed(self.chunks):
+            k = chunk.index_at(t_ns)
+            if k is not None:
+                return chunk, k
+        return None
+
+    def action_at(self, t_ns: int) -> np.ndarray | None:
+        """The action for tick t, or None when the bridge must hold."""
+        point = self.point_at(t_ns)
+        return None if point is None else point[0].actions[point[1]]
+
+    def needs_observation(self, t_ns: int) -> bool:
+        return max((c.points_left(t_ns) for c in self.chunks), default=0) <= self.request_lead
+
+    def clear(self) -> None:
+        self.chunks.clear()
+
+
+def request_lead(strategy: str, delay: int) -> int:
+    """Points left when the next observation is taken: `hold` waits for the chunk to end, `naive` asks d
+    steps early so the answer arrives as the old chunk runs out."""
+    if strategy not in STRATEGIES:
+        raise ValueError(f"unknown execution strategy {strategy!r}; choose one of {', '.join(STRATEGIES)}")
+    return 0 if strategy == "hold" else delay
+
+
+@dataclass
+class DelayedEpisode:
+    success: bool
+    length: int
+    ret: float
+    decisions: int
+    hold_steps: int                                          # ticks no chunk covered (zero action)
+    executed: list[tuple[int, int]] = field(default_factory=list)  # per tick (decision, point); (-1, -1) = hold
+    switch_jumps: list[float] = field(default_factory=list)  # ||a_t - a_{t-1}|| where a new chunk takes over
+    inner_deltas: list[float] = field(default_factory=list)  # ||a_t - a_{t-1}|| inside one chunk
+
+
+def run_delayed_episode(env, policy, seed: int, delay: int, strategy: str) -> DelayedEpisode:
+    """One episode on a virtual clock in control steps: the decision for the observation at step T becomes
+    available at step T + delay. Env and policy noise are seeded with `seed`, as `run_episode` does."""
+    if delay < 0:
+        raise ValueError(f"inference delay must be >= 0 control steps, got {delay}")
+    obs, _ = env.reset(seed=seed)
+    policy.reset(seed)
+    schedule = RealtimeSchedule(request_lead(strategy, delay))
+    zero = np.zeros(env.action_space.shape, dtype=env.action_space.dtype)
+    ep = DelayedEpisode(False, 0, 0.0, 0, 0)
+    in_flight: tuple[int, TimedChunk] | None = None   # (step it becomes available, chunk)
+    previous: tuple[np.ndarray, TimedChunk | None] | None = None   # (action, its chunk) at the last tick
+    numbers: dict[int, int] = {}   # id of a chunk in play -> its decision number (chunks stay alive in play)
+    t = 0
+    while True:
+        if in_flight is None and schedule.needs_observation(t):
+            in_flight = (t + delay, TimedChunk(t, 1, policy.decide(obs).chunk))
+            numbers[id(in_flight[1])] = ep.decisions
+            ep.decisions += 1
+        if in_flight is not None and in_flight[0] <= t:
+            schedule.add(in_flight[1])
+            in_flight = None
+        point = schedule.point_at(t)
+        action, source = (zero, None) if point is None else (point[0].actions[point[1]], point[0])
+        ep.hold_steps += point is None
+        ep.executed.append((-1, -1) if point is None else (numbers[id(point[0])], point[1]))
+        if previous is not None and source is not None and (ep.decisions > 1 or previous[1] is not None):
+            # a chunk's own step, or a switch: a new chunk taking over from the old one or from a hold
+            # (not the first chunk of the episode taking over from the start-up hold)
+            jump = float(np.linalg.norm(np.asarray(action, np.float64) - np.asarray(previous[0], np.float64)))
+            (ep.inner_deltas if source is previous[1] else ep.switch_jumps).append(jump)
+        (step,) = chunk_steps(env, action[None])
+        ep.length, ep.ret, obs, previous = ep.length + 1, ep.ret + step.reward, step.obs, (action, source)
+        t += 1
+        if step.done:
+            ep.success = step.success
+            return ep
+
+
+@dataclass
+class DelayedEvalResult:
+    env: str
+    episodes: int
+    seed: int
+    inference_delay: int
+    execution: str
+    success_rate: float
+    success_ci95: tuple[float, float]
+    mean_episode_length: float
+    mean_return: float
+    mean_switch_jump: float     # mean ||a_first new - a_last old|| over chunk switches
+    mean_inner_delta: float     # mean ||a_t - a_{t-1}|| inside chunks
+    hold_fraction: float        # share of ticks with no chunk to run
+    successes: list[int]
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+def _mean(values: list[float]) -> float:
+    return float(np.mean(values)) if values else math.nan
+
+
+def evaluate_delayed(policy, env_name: str | None = None, episodes: int = 100, seed: int = 0,
+                     delay: int = 0, strategy: str = "hold", progress: bool = True) -> DelayedEvalResult:
+    from trainer.evaluation import wilson_interval
+
+    env_name = env_name or policy.env
+    env = make_env(env_name)
+    runs = [run_delayed_episode(env, policy, seed + i, delay, strategy)
+            for i in tqdm(range(episodes), desc=f"eval {env_name} d={delay} {strategy}", disable=not progress,
+                          leave=False)]
+    succ = [int(r.success) for r in runs]
+    return DelayedEvalResult(
+        env_name, episodes, seed, delay, strategy, float(np.mean(succ)), wilson_interval(sum(succ), episodes),
+        float(np.mean([r.length for r in runs])), float(np.mean([r.ret for r in runs])),
+        _mean([j for r in runs for j in r.switch_jumps]), _mean([j for r in runs for j in r.inner_deltas]),
+        sum(r.hold_steps for r in runs) / max(1, sum(r.length for r in runs)), succ)
