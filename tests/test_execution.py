@@ -53,8 +53,8 @@ class Recording:
     def reset(self, seed):
         self.policy.reset(seed)
 
-    def decide(self, obs):
-        d = self.policy.decide(obs)
+    def decide(self, obs, committed=None):
+        d = self.policy.decide(obs, committed)
         self.chunks.append(d.chunk)
         return d
 
@@ -117,7 +117,7 @@ def test_the_env_receives_the_scheduled_points_and_zeros_while_holding(policy, e
 
 
 def test_strategies_and_delays_are_checked():
-    assert request_lead("hold", 3) == 0 and request_lead("naive", 3) == 3
+    assert request_lead("hold", 3) == 0 and request_lead("naive", 3) == 3 == request_lead("replace", 3)
     with pytest.raises(ValueError, match="unknown execution strategy 'rtc2'"):
         request_lead("rtc2", 1)
     with pytest.raises(ValueError, match="inference delay must be >= 0"):
@@ -142,3 +142,37 @@ def test_eval_command_prints_success_and_the_switch_jump(tmp_path):
     bad = subprocess.run([sys.executable, "-m", "preflow_ros.cli", "eval", "--inference-delay", "-1",
                           "--episodes", "1", "--no-progress"], capture_output=True, text=True, timeout=300)
     assert bad.returncode == 2 and "inference delay must be >= 0" in bad.stderr and "Traceback" not in bad.stderr
+
+
+@pytest.mark.parametrize("delay", [1, 2, 3])
+def test_replace_starts_each_chunk_with_exactly_what_ran_meanwhile(policy, env, delay):
+    """The committed prefix of every decision is what the robot executed during its inference, bit for bit,
+    and the chunk then takes over at index d as under `naive`."""
+    rec, logged = Recording(policy), ActionLog(env)
+    ep = run_delayed_episode(logged, rec, 2, delay, "replace")
+    request_ticks = {}
+    for t, (d, k) in enumerate(ep.executed):
+        if d >= 0:
+            request_ticks.setdefault(d, t - k)  # the chunk's stamp: the tick its observation was taken
+    for d, t0 in request_ticks.items():
+        if d == 0:
+            continue  # the first decision has nothing committed: it ran on a hold
+        ran = logged.actions[t0:t0 + delay]
+        assert len(ran) == delay and np.array_equal(np.stack(ran), rec.chunks[d][:delay]), d
+    assert all(k >= delay for d, k in ep.executed if d >= 0)
+
+
+def test_committed_prefix_leaves_other_decisions_alone(policy):
+    obs = np.linspace(-1, 1, policy.obs_dim).astype(np.float32)
+    policy.reset(0)
+    plain = policy.decide(obs)
+    policy.reset(0)
+    assert np.array_equal(policy.decide(obs, np.zeros((0, 5), np.float32)).chunk, plain.chunk)
+    committed = np.array([[0.1, 0.2, -0.3, 0.0, 0.5], [0.05, 0.1, 0.0, 0.2, -0.5]], np.float32)
+    policy.reset(0)
+    d = policy.decide(obs, committed)
+    assert np.array_equal(d.chunk[:2], committed) and np.array_equal(d.proposals[:, :2], np.broadcast_to(
+        committed, (policy.num_proposals, 2, 5)))
+    assert not np.allclose(d.chunk[2:], plain.chunk[2:])
+    with pytest.raises(ValueError, match="committed actions have shape"):
+        policy.decide(obs, np.zeros((6, 5), np.float32))

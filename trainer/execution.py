@@ -20,6 +20,11 @@ and the first tick at which its chunk is available. Execution strategies (`STRAT
 - `naive`: ask d steps before the chunk ends, so the new chunk arrives as the old one runs out and takes
   over from its first executable point, index d: h − d actions per decision, no pause, but nothing makes
   the new chunk agree with the d actions that ran while it was computed.
+- `replace`: ask as `naive` does, and tell the policy what will run meanwhile (the committed prefix: the
+  schedule's actions for the next d ticks). PReFlow samples every proposal as an inpainting of it
+  (replacement: `flows.CommittedPrefix`), scores them with it in place and refines only the free part,
+  so the new chunk starts with exactly what ran and continues it. It is the cheap alternative to
+  real-time chunking's guided inpainting (Black et al., 2025), which needs a gradient per flow step.
 
 With d = 0 both are exactly lockstep evaluation (trainer/evaluation.py; tested bit for bit).
 """
@@ -35,7 +40,7 @@ from tqdm import tqdm
 from trainer.envs import make_env
 from trainer.rollout import chunk_steps
 
-STRATEGIES = ("hold", "naive")
+STRATEGIES = ("hold", "naive", "replace")
 
 
 @dataclass
@@ -93,6 +98,12 @@ def request_lead(strategy: str, delay: int) -> int:
     return 0 if strategy == "hold" else delay
 
 
+def committed_actions(schedule: RealtimeSchedule, t: int, delay: int, zero: np.ndarray) -> np.ndarray:
+    """(d, A): what the schedule applies at ticks t .. t + d - 1 (the zero action where nothing covers one)."""
+    return np.stack([a if (a := schedule.action_at(t + i)) is not None else zero for i in range(delay)]) \
+        if delay else np.zeros((0, *zero.shape), zero.dtype)
+
+
 @dataclass
 class DelayedEpisode:
     success: bool
@@ -121,7 +132,9 @@ def run_delayed_episode(env, policy, seed: int, delay: int, strategy: str) -> De
     t = 0
     while True:
         if in_flight is None and schedule.needs_observation(t):
-            in_flight = (t + delay, TimedChunk(t, 1, policy.decide(obs).chunk))
+            committed = committed_actions(schedule, t, delay, zero) if strategy == "replace" else None
+            chunk = policy.decide(obs).chunk if committed is None else policy.decide(obs, committed).chunk
+            in_flight = (t + delay, TimedChunk(t, 1, chunk))
             numbers[id(in_flight[1])] = ep.decisions
             ep.decisions += 1
         if in_flight is not None and in_flight[0] <= t:

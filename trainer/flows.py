@@ -4,11 +4,37 @@ Equation labels refer to the PReFlow paper (Proposal-Conditioned Refinement Flow
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Callable
 
 import torch
 
 Velocity = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]  # (x, t) -> dx/dt
+
+
+@dataclass(frozen=True)
+class CommittedPrefix:
+    """The start of a chunk that is already committed when it is computed (real-time execution,
+    trainer/execution.py): the actions that run while the policy thinks. `actions` (B, D) holds them at
+    their flat chunk positions, `mask` (B or 1, D) is 1 there and 0 elsewhere."""
+
+    actions: torch.Tensor
+    mask: torch.Tensor
+
+    def repeat_interleave(self, k: int) -> "CommittedPrefix":
+        """The prefix of each of B states for each of its K proposals (rows in `choose`'s order)."""
+        mask = self.mask if self.mask.shape[0] == 1 else self.mask.repeat_interleave(k, dim=0)
+        return CommittedPrefix(self.actions.repeat_interleave(k, dim=0), mask)
+
+    def inpaint(self, x: torch.Tensor, x0: torch.Tensor, t: float) -> torch.Tensor:
+        """Replacement inpainting: on committed entries x_t is put back on the straight path from its noise
+        to the committed action, (1 - t) x0 + t a (the interpolant eq. flow-matching trains on), so at t = 1
+        the sample holds the committed actions exactly and the free entries were generated next to them."""
+        return torch.where(self.mask.bool(), (1.0 - t) * x0 + t * self.actions, x)
+
+    def keep(self, chunk: torch.Tensor, proposal: torch.Tensor) -> torch.Tensor:
+        """`chunk` with the committed entries of `proposal` (a refinement must not move committed actions)."""
+        return torch.where(self.mask.bool(), proposal, chunk)
 
 
 def euler_rollout(velocity: Velocity, x0: torch.Tensor, steps: int) -> torch.Tensor:

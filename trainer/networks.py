@@ -11,7 +11,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from trainer.flows import euler_rollout
+from trainer.flows import CommittedPrefix, euler_rollout
 from trainer.precision import fp32_baddbmm, fp32_linear, low_precision_dtype
 
 LAYER_NORM_EPS = 1e-6  # Flax's default, which QAM uses
@@ -103,8 +103,10 @@ class VelocityField(nn.Module):
         t = t.expand(x.shape[0], 1) if t.dim() < 2 or t.shape[0] == 1 else t
         return self.net(torch.cat([cond, x, t], dim=-1))
 
-    def rollout(self, cond: torch.Tensor, x0: torch.Tensor, steps: int) -> torch.Tensor:
-        """x1 = ODE_v(x0; cond) by `steps` Euler steps from t = 0 (eq. fm-ode).
+    def rollout(self, cond: torch.Tensor, x0: torch.Tensor, steps: int,
+                prefix: CommittedPrefix | None = None) -> torch.Tensor:
+        """x1 = ODE_v(x0; cond) by `steps` Euler steps from t = 0 (eq. fm-ode); with a committed `prefix`
+        (no graph only), its entries are inpainted after every step (`CommittedPrefix.inpaint`).
 
         With a graph being recorded this is `euler_rollout` over `forward`. Without one (sampling, TD
         targets) it runs the same arithmetic cheaper: the condition's share of the first layer,
@@ -112,6 +114,8 @@ class VelocityField(nn.Module):
         activations are updated in place, and hidden layers fuse their GELU into the matmul (see
         `linear_gelu`). Equal to the plain rollout to float rounding (tested)."""
         if torch.is_grad_enabled():
+            if prefix is not None:
+                raise ValueError("committed-prefix inpainting is for sampling (no graph)")
             return euler_rollout(lambda x, t: self(cond, x, t), x0, steps)
         dtype = low_precision_dtype(x0) or x0.dtype  # hidden layers' dtype; the state x stays fp32
         first, *hidden, last = self.net.layers
@@ -137,6 +141,8 @@ class VelocityField(nn.Module):
                     h = fused if fused is not None else gelu(torch.addmm(bias, h, weight_t), approximate)
                 # x + dt * (h W^T + b), the output layer in fp32
                 x = torch.addmm(x + step_bias, h.to(w_last.dtype), w_last, alpha=dt)
+                if prefix is not None:
+                    x = prefix.inpaint(x, x0, (i + 1) / steps)  # exactly 1 at the end
         return x
 
 

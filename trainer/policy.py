@@ -13,6 +13,7 @@ import numpy as np
 import torch
 
 from trainer.checkpoint import SHIPPED_POLICIES, load_checkpoint
+from trainer.flows import CommittedPrefix
 from trainer.precision import compute_precision, fastest_kernels, resolve_precision
 
 EMBEDDED_POLICY = next(iter(SHIPPED_POLICIES.values()))  # cube-single task1
@@ -42,6 +43,20 @@ class Policy:
         self.generator = torch.Generator(device=device)
         self.generator.manual_seed(0)
 
+    def _prefix(self, committed: np.ndarray) -> CommittedPrefix:
+        committed = np.asarray(committed, dtype=np.float32)
+        if committed.ndim != 2 or committed.shape[1] != self.action_dim or len(committed) > self.horizon:
+            raise ValueError(f"committed actions have shape {committed.shape}; expected (d <= {self.horizon}, "
+                             f"{self.action_dim})")
+        if self.agent.method != "preflow":
+            raise ValueError(f"committed-prefix decisions are implemented for PReFlow, not {self.agent.method!r}")
+        D, n = self.horizon * self.action_dim, committed.size
+        actions = torch.zeros(1, D, device=self.device)
+        actions[0, :n] = torch.from_numpy(committed.reshape(-1)).to(self.device)
+        mask = torch.zeros(1, D, device=self.device)
+        mask[0, :n] = 1.0
+        return CommittedPrefix(actions, mask)
+
     @classmethod
     def load(cls, path: str | Path | None = None, device: str = "cpu", **overrides) -> "Policy":
         agent, config = load_checkpoint(path or EMBEDDED_POLICY, device=device)
@@ -61,15 +76,22 @@ class Policy:
         self.generator.manual_seed(int(seed))
 
     @torch.inference_mode()
-    def decide(self, obs: np.ndarray) -> Decision:
+    def decide(self, obs: np.ndarray, committed: np.ndarray | None = None) -> Decision:
+        """The chunk for `obs`. `committed` (d, A): the actions that will run while this decision is computed
+        (real-time execution, trainer/execution.py); the chunk then starts with them exactly and continues
+        them (PReFlow only)."""
         obs = np.asarray(obs, dtype=np.float32)
         if obs.shape != (self.obs_dim,):
             raise ValueError(f"observation has shape {obs.shape}, policy expects ({self.obs_dim},)")
         if not np.isfinite(obs).all():
             raise ValueError("observation contains NaN or inf")
         o = torch.from_numpy(obs).to(self.device).unsqueeze(0)
+        prefix = self._prefix(committed) if committed is not None and len(committed) else None
         with fastest_kernels(self.precision, self.device), compute_precision(self.precision, self.device):
-            d = self.agent.act(o, self.num_proposals, self.selection, self.generator)
+            if prefix is None:
+                d = self.agent.act(o, self.num_proposals, self.selection, self.generator)
+            else:
+                d = self.agent.act(o, self.num_proposals, self.selection, self.generator, prefix=prefix)
         h, A = self.horizon, self.action_dim
         return Decision(
             chunk=d.action[0].view(h, A).cpu().numpy(),

@@ -12,7 +12,7 @@ from torch import nn
 from torch.func import functional_call
 
 from trainer.config import AgentConfig
-from trainer.flows import flow_matching_loss
+from trainer.flows import CommittedPrefix, flow_matching_loss
 from trainer.networks import CriticEnsemble, VelocityField
 
 
@@ -81,9 +81,10 @@ class ActorCritic(nn.Module):
     def clip(self, a: torch.Tensor) -> torch.Tensor:
         return a.clamp(self.action_low, self.action_high)
 
-    def propose(self, obs: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
-        """a = ODE_{f_beta}(eps; s) for a flat batch (eq. fm-ode), clipped like QAM's flow actions."""
-        return self.clip(self.behavior.rollout(obs, noise, self.cfg.flow_steps))
+    def propose(self, obs: torch.Tensor, noise: torch.Tensor, prefix: CommittedPrefix | None = None) -> torch.Tensor:
+        """a = ODE_{f_beta}(eps; s) for a flat batch (eq. fm-ode), clipped like QAM's flow actions; with a
+        committed prefix, sampled as its inpainting (the prefix's entries come out as committed)."""
+        return self.clip(self.behavior.rollout(obs, noise, self.cfg.flow_steps, prefix))
 
     def q_mean(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         return self.critic(obs, actions).mean(0)
@@ -102,15 +103,18 @@ class ActorCritic(nn.Module):
         return g
 
     def choose(self, base_sample, obs: torch.Tensor, num_proposals: int | None, selection: str | None,
-               generator, with_q: bool, tau: float | torch.Tensor = 1.0):
+               generator, with_q: bool, tau: float | torch.Tensor = 1.0, prefix: CommittedPrefix | None = None):
         """K base samples per state in one batched rollout, scored by the ensemble once, one chosen per state.
+        With a committed prefix every proposal is sampled around it, so the critic scores each with the
+        prefix in place: what will run.
 
         Returns proposals (B, K, D), q (B, K) (NaN if not computed), selected (B,), chosen (B, D).
         """
         K = num_proposals or self.cfg.num_proposals
         B, D = obs.shape[0], self.chunk_dim
         obs_k = obs.repeat_interleave(K, dim=0)
-        flat = base_sample(obs_k, torch.randn(B * K, D, generator=generator, device=obs.device))
+        noise = torch.randn(B * K, D, generator=generator, device=obs.device)
+        flat = base_sample(obs_k, noise) if prefix is None else base_sample(obs_k, noise, prefix.repeat_interleave(K))
         if K > 1 or with_q:
             q = self.q_mean(obs_k, flat).view(B, K)
         else:

@@ -11,6 +11,7 @@ from torch import nn
 
 from trainer.agents.base import ActorCritic, ChunkDecision
 from trainer.config import AgentConfig
+from trainer.flows import CommittedPrefix
 from trainer.refinement import REFINEMENT_CLASSES
 
 
@@ -45,11 +46,16 @@ class PReFlowAgent(ActorCritic):
     # ---- action generation (Algorithm preflow-action) ----
     @torch.no_grad()
     def act(self, obs: torch.Tensor, num_proposals: int | None = None, selection: str | None = None,
-            generator: torch.Generator | None = None, with_q: bool = True) -> ChunkDecision:
+            generator: torch.Generator | None = None, with_q: bool = True,
+            prefix: CommittedPrefix | None = None) -> ChunkDecision:
+        """With a committed `prefix` (real-time execution) the proposals inpaint it, the critic ranks them with
+        it in place, and the refinement leaves it as committed."""
         proposals, q, selected, a = self.choose(self.propose, obs, num_proposals, selection, generator, with_q,
-                                                self.tau)
+                                                self.tau, prefix)
         y0 = torch.randn(a.shape, generator=generator, device=obs.device)
         refinement = self.delta * self.refiner.sample(obs, a, y0)   # delta * y1, eq. refinement-policy
+        if prefix is not None:
+            refinement = prefix.keep(refinement, torch.zeros_like(refinement))
         return ChunkDecision(self.clip(a + refinement), proposals, q, selected, refinement)
 
     # ---- refinement update (Algorithm PReFlow) ----
