@@ -7,7 +7,7 @@ set -euo pipefail
 CKPT="${1:-cube-single-task1}"
 EPISODES="${2:-100}"
 OUT="${3:-docs/results/realtime/$CKPT}"
-STRATEGIES="${STRATEGIES:-hold naive replace}"
+STRATEGIES="${STRATEGIES:-hold naive replace rtc}"
 mkdir -p "$OUT"
 for d in 0 1 2 3 4; do
   for s in $STRATEGIES; do

@@ -53,8 +53,8 @@ class Recording:
     def reset(self, seed):
         self.policy.reset(seed)
 
-    def decide(self, obs, committed=None):
-        d = self.policy.decide(obs, committed)
+    def decide(self, obs, committed=None, guidance=0.0):
+        d = self.policy.decide(obs, committed, guidance)
         self.chunks.append(d.chunk)
         return d
 
@@ -144,12 +144,12 @@ def test_eval_command_prints_success_and_the_switch_jump(tmp_path):
     assert bad.returncode == 2 and "inference delay must be >= 0" in bad.stderr and "Traceback" not in bad.stderr
 
 
-@pytest.mark.parametrize("delay", [1, 2, 3])
-def test_replace_starts_each_chunk_with_exactly_what_ran_meanwhile(policy, env, delay):
+@pytest.mark.parametrize("strategy,delay", [("replace", 1), ("replace", 2), ("replace", 3), ("rtc", 2)])
+def test_committed_prefix_is_exactly_what_ran_meanwhile(policy, env, strategy, delay):
     """The committed prefix of every decision is what the robot executed during its inference, bit for bit,
     and the chunk then takes over at index d as under `naive`."""
     rec, logged = Recording(policy), ActionLog(env)
-    ep = run_delayed_episode(logged, rec, 2, delay, "replace")
+    ep = run_delayed_episode(logged, rec, 2, delay, strategy)
     request_ticks = {}
     for t, (d, k) in enumerate(ep.executed):
         if d >= 0:
@@ -176,3 +176,22 @@ def test_committed_prefix_leaves_other_decisions_alone(policy):
     assert not np.allclose(d.chunk[2:], plain.chunk[2:])
     with pytest.raises(ValueError, match="committed actions have shape"):
         policy.decide(obs, np.zeros((6, 5), np.float32))
+
+
+def test_guided_inpainting_pulls_the_prefix_towards_the_committed_actions():
+    """RTC's guidance on a field that ignores it (v = 0): the endpoint moves onto the committed entries
+    (weighted error shrinks every step) and the free entries stay where the field puts them."""
+    import torch
+
+    from trainer.flows import CommittedPrefix, guidance_weight, guided_inpainting_rollout
+
+    torch.manual_seed(0)
+    x0 = torch.randn(3, 6)
+    target = torch.zeros(3, 6)
+    target[:, :2] = 0.7
+    mask = torch.zeros(1, 6)
+    mask[0, :2] = 1.0
+    x1 = guided_inpainting_rollout(lambda x, t: torch.zeros_like(x), x0, 10, CommittedPrefix(target, mask, 5.0))
+    assert torch.allclose(x1[:, 2:], x0[:, 2:])
+    assert (x1[:, :2] - 0.7).abs().max() < 0.5 * (x0[:, :2] - 0.7).abs().max()
+    assert guidance_weight(0.0, 5.0) == 5.0 and guidance_weight(0.5, 5.0) == 2.0 and guidance_weight(0.9, 5.0) == 5.0

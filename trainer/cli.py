@@ -201,8 +201,9 @@ def build_parser():
                         "(trainer/execution.py: a virtual clock, no waiting); default: lockstep")
     e.add_argument("--execution", default=None, choices=STRATEGIES,
                    help="how chunks overlap under delay: hold (ask when done, stand still d steps), naive "
-                        "(ask d steps early; the new chunk replaces the old) or replace (as naive, the new chunk "
-                        "inpainting the d actions that run meanwhile); default hold")
+                        "(ask d steps early; the new chunk replaces the old), replace (as naive, the new chunk "
+                        "inpainting the d actions that run meanwhile) or rtc (real-time chunking's guided "
+                        "inpainting of them); default hold")
     e.add_argument("--no-progress", action="store_true")
     e.add_argument("--json", help="write the result here")
 

@@ -23,8 +23,13 @@ and the first tick at which its chunk is available. Execution strategies (`STRAT
 - `replace`: ask as `naive` does, and tell the policy what will run meanwhile (the committed prefix: the
   schedule's actions for the next d ticks). PReFlow samples every proposal as an inpainting of it
   (replacement: `flows.CommittedPrefix`), scores them with it in place and refines only the free part,
-  so the new chunk starts with exactly what ran and continues it. It is the cheap alternative to
-  real-time chunking's guided inpainting (Black et al., 2025), which needs a gradient per flow step.
+  so the new chunk starts with exactly what ran and continues it: the cheap alternative to `rtc`.
+- `rtc`: real-time chunking (Black et al., 2025) for PReFlow: as `replace`, but every proposal is sampled
+  with RTC's guided inpainting (`flows.guided_inpainting_rollout`, maximum weight `RTC_GUIDANCE`): a
+  vector-Jacobian product through the behavior flow per step pulls its predicted endpoint towards the
+  committed actions, instead of overwriting them, so the free part is generated as the flow's own
+  continuation. The critic scores each proposal with the committed actions in place and the refinement
+  leaves them as committed (shared with `replace`).
 
 With d = 0 both are exactly lockstep evaluation (trainer/evaluation.py; tested bit for bit).
 """
@@ -40,7 +45,8 @@ from tqdm import tqdm
 from trainer.envs import make_env
 from trainer.rollout import chunk_steps
 
-STRATEGIES = ("hold", "naive", "replace")
+STRATEGIES = ("hold", "naive", "replace", "rtc")
+RTC_GUIDANCE = 5.0  # RTC's maximum guidance weight beta (the paper's value)
 
 
 @dataclass
@@ -132,8 +138,9 @@ def run_delayed_episode(env, policy, seed: int, delay: int, strategy: str) -> De
     t = 0
     while True:
         if in_flight is None and schedule.needs_observation(t):
-            committed = committed_actions(schedule, t, delay, zero) if strategy == "replace" else None
-            chunk = policy.decide(obs).chunk if committed is None else policy.decide(obs, committed).chunk
+            committed = committed_actions(schedule, t, delay, zero) if strategy in ("replace", "rtc") else None
+            guidance = RTC_GUIDANCE if strategy == "rtc" else 0.0
+            chunk = policy.decide(obs).chunk if committed is None else policy.decide(obs, committed, guidance).chunk
             in_flight = (t + delay, TimedChunk(t, 1, chunk))
             numbers[id(in_flight[1])] = ep.decisions
             ep.decisions += 1

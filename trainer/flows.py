@@ -20,11 +20,12 @@ class CommittedPrefix:
 
     actions: torch.Tensor
     mask: torch.Tensor
+    guidance: float = 0.0  # 0: replacement inpainting; > 0: RTC's guided inpainting, this maximum weight (beta)
 
     def repeat_interleave(self, k: int) -> "CommittedPrefix":
         """The prefix of each of B states for each of its K proposals (rows in `choose`'s order)."""
         mask = self.mask if self.mask.shape[0] == 1 else self.mask.repeat_interleave(k, dim=0)
-        return CommittedPrefix(self.actions.repeat_interleave(k, dim=0), mask)
+        return CommittedPrefix(self.actions.repeat_interleave(k, dim=0), mask, self.guidance)
 
     def inpaint(self, x: torch.Tensor, x0: torch.Tensor, t: float) -> torch.Tensor:
         """Replacement inpainting: on committed entries x_t is put back on the straight path from its noise
@@ -44,6 +45,29 @@ def euler_rollout(velocity: Velocity, x0: torch.Tensor, steps: int) -> torch.Ten
     for i in range(steps):
         t = torch.full((1, 1), i * dt, dtype=x0.dtype, device=x0.device)
         x = x + dt * velocity(x, t)
+    return x
+
+
+def guidance_weight(t: float, beta: float) -> float:
+    """RTC's guidance weight min(beta, d(t) / (t (1 - t))), d(t) = t^2 + (1 - t)^2; beta at the ends."""
+    return beta if t <= 0.0 or t >= 1.0 else min(beta, (t * t + (1.0 - t) ** 2) / (t * (1.0 - t)))
+
+
+def guided_inpainting_rollout(velocity: Velocity, x0: torch.Tensor, steps: int, prefix: CommittedPrefix) -> torch.Tensor:
+    """Real-time chunking's guided sampler (Black et al., 2025) in this project's time convention (t = 0 noise,
+    1 data): at each Euler step the velocity is corrected towards the committed actions by the gradient of
+    the weighted error of the predicted endpoint, x1_hat = x_t + (1 - t) v(x_t, t):
+        v <- v + w(t) (d x1_hat / d x_t)^T [mask * (actions - x1_hat)]
+    one vector-Jacobian product through the velocity network per step, batched over every row."""
+    x, dt = x0, 1.0 / steps
+    for i in range(steps):
+        t = i / steps
+        with torch.enable_grad():
+            xg = x.detach().requires_grad_(True)
+            v = velocity(xg, torch.full((1, 1), t, dtype=x0.dtype, device=x0.device))
+            x1_hat = xg + (1.0 - t) * v
+            (g,) = torch.autograd.grad(x1_hat, xg, grad_outputs=prefix.mask * (prefix.actions - x1_hat.detach()))
+        x = x.detach() + dt * (v.detach() + guidance_weight(t, prefix.guidance) * g)
     return x
 
 

@@ -11,7 +11,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from trainer.flows import CommittedPrefix, euler_rollout
+from trainer.flows import CommittedPrefix, euler_rollout, guided_inpainting_rollout
 from trainer.precision import fp32_baddbmm, fp32_linear, low_precision_dtype
 
 LAYER_NORM_EPS = 1e-6  # Flax's default, which QAM uses
@@ -113,6 +113,8 @@ class VelocityField(nn.Module):
         W_c cond + b, is computed once per rollout instead of once per step, nothing is concatenated,
         activations are updated in place, and hidden layers fuse their GELU into the matmul (see
         `linear_gelu`). Equal to the plain rollout to float rounding (tested)."""
+        if prefix is not None and prefix.guidance > 0:  # needs a gradient per step: the graph path
+            return guided_inpainting_rollout(lambda x, t: self(cond, x, t), x0, steps, prefix)
         if torch.is_grad_enabled():
             if prefix is not None:
                 raise ValueError("committed-prefix inpainting is for sampling (no graph)")

@@ -43,7 +43,7 @@ class Policy:
         self.generator = torch.Generator(device=device)
         self.generator.manual_seed(0)
 
-    def _prefix(self, committed: np.ndarray) -> CommittedPrefix:
+    def _prefix(self, committed: np.ndarray, guidance: float) -> CommittedPrefix:
         committed = np.asarray(committed, dtype=np.float32)
         if committed.ndim != 2 or committed.shape[1] != self.action_dim or len(committed) > self.horizon:
             raise ValueError(f"committed actions have shape {committed.shape}; expected (d <= {self.horizon}, "
@@ -55,7 +55,7 @@ class Policy:
         actions[0, :n] = torch.from_numpy(committed.reshape(-1)).to(self.device)
         mask = torch.zeros(1, D, device=self.device)
         mask[0, :n] = 1.0
-        return CommittedPrefix(actions, mask)
+        return CommittedPrefix(actions, mask, float(guidance))
 
     @classmethod
     def load(cls, path: str | Path | None = None, device: str = "cpu", **overrides) -> "Policy":
@@ -75,18 +75,22 @@ class Policy:
         """Start an episode: the action noise stream is a function of the seed alone."""
         self.generator.manual_seed(int(seed))
 
-    @torch.inference_mode()
-    def decide(self, obs: np.ndarray, committed: np.ndarray | None = None) -> Decision:
+    def decide(self, obs: np.ndarray, committed: np.ndarray | None = None, guidance: float = 0.0) -> Decision:
         """The chunk for `obs`. `committed` (d, A): the actions that will run while this decision is computed
         (real-time execution, trainer/execution.py); the chunk then starts with them exactly and continues
-        them (PReFlow only)."""
+        them (PReFlow only): sampled by replacement inpainting, or by RTC's guided inpainting with maximum
+        weight `guidance` > 0 (which needs autograd, so that decision runs outside inference mode)."""
+        with torch.inference_mode(not (guidance > 0 and committed is not None and len(committed))):
+            return self._decide(obs, committed, guidance)
+
+    def _decide(self, obs: np.ndarray, committed: np.ndarray | None, guidance: float) -> Decision:
         obs = np.asarray(obs, dtype=np.float32)
         if obs.shape != (self.obs_dim,):
             raise ValueError(f"observation has shape {obs.shape}, policy expects ({self.obs_dim},)")
         if not np.isfinite(obs).all():
             raise ValueError("observation contains NaN or inf")
         o = torch.from_numpy(obs).to(self.device).unsqueeze(0)
-        prefix = self._prefix(committed) if committed is not None and len(committed) else None
+        prefix = self._prefix(committed, guidance) if committed is not None and len(committed) else None
         with fastest_kernels(self.precision, self.device), compute_precision(self.precision, self.device):
             if prefix is None:
                 d = self.agent.act(o, self.num_proposals, self.selection, self.generator)

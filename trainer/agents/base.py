@@ -114,7 +114,11 @@ class ActorCritic(nn.Module):
         B, D = obs.shape[0], self.chunk_dim
         obs_k = obs.repeat_interleave(K, dim=0)
         noise = torch.randn(B * K, D, generator=generator, device=obs.device)
-        flat = base_sample(obs_k, noise) if prefix is None else base_sample(obs_k, noise, prefix.repeat_interleave(K))
+        if prefix is None:
+            flat = base_sample(obs_k, noise)
+        else:  # scored (and returned) with the committed actions in place, as they will run
+            prefix_k = prefix.repeat_interleave(K)
+            flat = prefix_k.keep(base_sample(obs_k, noise, prefix_k), prefix_k.actions)
         if K > 1 or with_q:
             q = self.q_mean(obs_k, flat).view(B, K)
         else:
