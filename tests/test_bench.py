@@ -7,7 +7,8 @@ import sys
 def test_bench_tiny_smoke(tmp_path):
     out = tmp_path / "bench.json"
     r = subprocess.run([sys.executable, "-m", "preflow_ros.cli", "bench", "--size", "tiny", "--calls", "2",
-                        "--latency-calls", "20", "--flow-steps", "3", "--threads", "1", "--profile", "--json", str(out)],
+                        "--latency-calls", "20", "--flow-steps", "3", "--threads", "1", "--profile", "--json", str(out),
+                        "--executions", "plain,rtc"],
                        capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr[-2000:]
     result = json.loads(out.read_text())
@@ -19,7 +20,8 @@ def test_bench_tiny_smoke(tmp_path):
         assert u["size"] == "tiny" and u["precision"] == "fp32"
     qam, preflow = result["updates"][4], result["updates"][3]
     assert qam["actor_grad_gflop"] > preflow["actor_grad_gflop"]  # counted work: QAM's backward solve costs more
-    assert [row["K"] for row in result["latency"]] == [1, 4, 8]
+    assert [(row["execution"], row["K"]) for row in result["latency"]] == [
+        ("plain", 1), ("plain", 4), ("plain", 8), ("rtc", 1), ("rtc", 4), ("rtc", 8)]
     assert "| preflow | tiny | 1 | fp32 | gelu_tanh | 3 |" in r.stdout
     profile = result["updates"][0]["profile_ms"]
     assert profile["matmul"] > 0 and "outside aten ops (Python, autograd, profiler)" in profile

@@ -187,27 +187,38 @@ def measure_update(method: str, flow_steps: int, size: str = "paper", calls: int
     return out
 
 
+# What a decision costs per execution strategy (trainer/execution.py): hold and naive decide plainly;
+# replace and rtc decide with a committed prefix of EXECUTION_DELAY actions (rtc: guided, a VJP per step).
+EXECUTION_DELAY = 2
+
+
 def measure_latency(size: str, ks=(1, 4, 8), calls: int = 1000, device: str = "cpu", precision: str = "fp32",
-                    activation: str = "gelu_tanh") -> list[dict]:
+                    activation: str = "gelu_tanh", executions=("plain",)) -> list[dict]:
+    from trainer.execution import RTC_GUIDANCE
     from trainer.policy import Policy
 
+    prefix = {"plain": (None, 0.0), "replace": (np.zeros((EXECUTION_DELAY, 5), np.float32), 0.0),
+              "rtc": (np.zeros((EXECUTION_DELAY, 5), np.float32), RTC_GUIDANCE)}
     rows = []
-    for k in ks:
-        agent, _ = _agent_and_batch("preflow", size, 10, obs_dim=28, device=device, precision=precision,
-                                    activation=activation)
-        agent.eval()
-        policy = Policy(agent, {"env": "cube-single-play-singletask-task1-v0"}, device=device, num_proposals=k)
-        obs = np.zeros(28, np.float32)
-        for _ in range(20):
-            policy.decide(obs)
-        lat = []
-        for _ in range(calls):
-            t0 = time.perf_counter()
-            policy.decide(obs)
-            lat.append(time.perf_counter() - t0)
-        rows.append({"K": k, "size": size, "precision": precision, "activation": activation,
-                     "threads": torch.get_num_threads(), "p50_ms": 1000 * float(np.percentile(lat, 50)),
-                     "p99_ms": 1000 * float(np.percentile(lat, 99)), "calls": calls})
+    for execution in executions:
+        committed, guidance = prefix[execution]
+        for k in ks:
+            agent, _ = _agent_and_batch("preflow", size, 10, obs_dim=28, device=device, precision=precision,
+                                        activation=activation)
+            agent.eval()
+            policy = Policy(agent, {"env": "cube-single-play-singletask-task1-v0"}, device=device, num_proposals=k)
+            obs = np.zeros(28, np.float32)
+            for _ in range(20):
+                policy.decide(obs, committed, guidance)
+            lat = []
+            for _ in range(calls):
+                t0 = time.perf_counter()
+                policy.decide(obs, committed, guidance)
+                lat.append(time.perf_counter() - t0)
+            rows.append({"K": k, "size": size, "precision": precision, "activation": activation,
+                         "execution": execution, "threads": torch.get_num_threads(),
+                         "p50_ms": 1000 * float(np.percentile(lat, 50)),
+                         "p99_ms": 1000 * float(np.percentile(lat, 99)), "calls": calls})
     return rows
 
 
@@ -370,10 +381,10 @@ def markdown(result: dict) -> str:
                   f"{eq['spearman_min']:.4f} |", f"| argmax agreement | {eq['argmax_agreement']:.3f} |",
                   f"| mean abs Q difference / mean Q spread over proposals | {eq['q_abs_diff_mean']:.4f} / "
                   f"{eq['q_spread_mean']:.4f} |"]
-    lines += ["", "| K | size | precision | activation | threads | p50 (ms) | p99 (ms) | calls |",
-              "|---|---|---|---|---|---|---|---|"]
-    lines += [f"| {r['K']} | {r['size']} | {r['precision']} | {r['activation']} | {r['threads']} | "
-              f"{r['p50_ms']:.2f} | {r['p99_ms']:.2f} | {r['calls']} |" for r in result["latency"]]
+    lines += ["", "| K | size | precision | activation | execution | threads | p50 (ms) | p99 (ms) | calls |",
+              "|---|---|---|---|---|---|---|---|---|"]
+    lines += [f"| {r['K']} | {r['size']} | {r['precision']} | {r['activation']} | {r.get('execution', 'plain')} | "
+              f"{r['threads']} | {r['p50_ms']:.2f} | {r['p99_ms']:.2f} | {r['calls']} |" for r in result["latency"]]
     return "\n".join(lines)
 
 
@@ -391,6 +402,9 @@ def add_arguments(p) -> None:
     p.add_argument("--flow-steps", default="10", help="comma-separated, e.g. 5,10,20,50,100")
     p.add_argument("--calls", type=int, default=30, help="timed calls per measurement (after 5 warm-up)")
     p.add_argument("--latency-calls", type=int, default=1000)
+    p.add_argument("--executions", default="plain",
+                   help="decision latency per execution strategy, comma-separated of plain (hold, naive), "
+                        f"replace, rtc (the last two with a committed prefix of {EXECUTION_DELAY} actions)")
     p.add_argument("--threads", default="0", help="torch threads, comma-separated (0 = torch default)")
     p.add_argument("--contention", action="store_true",
                    help="repeat each update row beside one busy process of its own and report the slowdown")
@@ -426,7 +440,7 @@ def run(args) -> dict:
     updates = measure_rows(args)
     latency = [row for p in args.precision.split(",") for a in args.activation.split(",")
                for row in measure_latency(sizes[0], calls=args.latency_calls, device=args.device, precision=p,
-                                          activation=a)]
+                                          activation=a, executions=args.executions.split(","))]
     result = {"size": args.size, "threads": threads, "machine": machine_info(threads[0] or None),
               "device": torch.cuda.get_device_name(args.device) if args.device.startswith("cuda") else "cpu",
               "matmul_peak_gflops": matmul_peak_gflops(args.device), "updates": updates, "latency": latency,
