@@ -106,8 +106,8 @@ def request_lead(strategy: str, delay: int) -> int:
 
 def committed_actions(schedule: RealtimeSchedule, t: int, delay: int, zero: np.ndarray) -> np.ndarray:
     """(d, A): what the schedule applies at ticks t .. t + d - 1 (the zero action where nothing covers one)."""
-    return np.stack([a if (a := schedule.action_at(t + i)) is not None else zero for i in range(delay)]) \
-        if delay else np.zeros((0, *zero.shape), zero.dtype)
+    actions = [schedule.action_at(t + i) for i in range(delay)]
+    return np.stack([zero if a is None else a for a in actions]) if delay else np.zeros((0, *zero.shape), zero.dtype)
 
 
 @dataclass
@@ -135,7 +135,7 @@ def run_delayed_episode(env, policy, seed: int, delay: int, strategy: str) -> De
     in_flight: tuple[int, TimedChunk] | None = None   # (step it becomes available, chunk)
     previous: tuple[np.ndarray, TimedChunk | None] | None = None   # (action, its chunk) at the last tick
     numbers: dict[int, int] = {}   # id of a chunk in play -> its decision number (chunks stay alive in play)
-    t = 0
+    t, ran_before = 0, False   # ran_before: some chunk's point has been applied this episode
     while True:
         if in_flight is None and schedule.needs_observation(t):
             committed = committed_actions(schedule, t, delay, zero) if strategy in ("replace", "rtc") else None
@@ -151,11 +151,12 @@ def run_delayed_episode(env, policy, seed: int, delay: int, strategy: str) -> De
         action, source = (zero, None) if point is None else (point[0].actions[point[1]], point[0])
         ep.hold_steps += point is None
         ep.executed.append((-1, -1) if point is None else (numbers[id(point[0])], point[1]))
-        if previous is not None and source is not None and (ep.decisions > 1 or previous[1] is not None):
-            # a chunk's own step, or a switch: a new chunk taking over from the old one or from a hold
-            # (not the first chunk of the episode taking over from the start-up hold)
+        if source is not None and ran_before:
+            # a chunk's own next step, or a switch: a new chunk taking over from the old one or from a hold
+            # (the episode's first chunk taking over from the start-up hold is neither)
             jump = float(np.linalg.norm(np.asarray(action, np.float64) - np.asarray(previous[0], np.float64)))
             (ep.inner_deltas if source is previous[1] else ep.switch_jumps).append(jump)
+        ran_before = ran_before or source is not None
         (step,) = chunk_steps(env, action[None])
         ep.length, ep.ret, obs, previous = ep.length + 1, ep.ret + step.reward, step.obs, (action, source)
         t += 1
