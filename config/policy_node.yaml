@@ -30,3 +30,9 @@
     strict_labels: false
     # seconds between latency log lines and diagnostics messages
     stats_period: 10.0
+    # chunk overlap under inference delay (docs/realtime.md): naive answers each observation as it is; replace / rtc start the chunk with the actions that run while it is computed and continue them (run the bridge with request_lead = d) (naive, replace, rtc)
+    execution: "naive"
+    # replace/rtc: control steps d from an observation to its chunk's first executable point; -1 = this node's p99 decision latency in steps
+    inference_delay: -1
+    # publish no sooner than this after an observation arrives: emulates a slower computer for tests and demos (blocks this node's executor meanwhile)
+    min_decision_ms: 0.0

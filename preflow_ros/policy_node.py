@@ -44,6 +44,14 @@ PARAMS = (
     Param("rerun_path", "", "rerun_mode file: the .rrd path ('' = <record_dir or .>/preflow.rrd)"),
     Param("strict_labels", False, "reject observations whose labels differ from the policy's (else warn once)"),
     Param("stats_period", 10.0, "seconds between latency log lines and diagnostics messages", min=0.1),
+    Param("execution", "naive", "chunk overlap under inference delay (docs/realtime.md): naive answers each "
+                                "observation as it is; replace / rtc start the chunk with the actions that run "
+                                "while it is computed and continue them (run the bridge with request_lead = d)",
+          choices=("naive", "replace", "rtc")),
+    Param("inference_delay", -1, "replace/rtc: control steps d from an observation to its chunk's first "
+                                 "executable point; -1 = this node's p99 decision latency in steps", min=-1),
+    Param("min_decision_ms", 0.0, "publish no sooner than this after an observation arrives: emulates a slower "
+                                  "computer for tests and demos (blocks this node's executor meanwhile)", min=0.0),
 )
 
 
@@ -89,7 +97,8 @@ class PolicyNode(Node):
         policy = Policy.load(self.p.checkpoint or None, device=self.p.device,
                              num_proposals=self.p.num_proposals or None, selection=self.p.selection or None,
                              delta=self.p.delta if self.p.delta >= 0 else None, precision=self.p.precision)
-        return PolicyRuntime(policy, self.p.seed, self.p.strict_labels, warn=self.get_logger().warn)
+        return PolicyRuntime(policy, self.p.seed, self.p.strict_labels, warn=self.get_logger().warn,
+                             execution=self.p.execution, inference_delay=self.p.inference_delay)
 
     def make_recording(self):
         if not self.p.record_dir:
@@ -155,6 +164,9 @@ class PolicyNode(Node):
             if isinstance(e, NonFiniteDecision):  # the bag keeps the state that produced it
                 self.record(tp.OBSERVATION, msg)
             return
+        wait_s = self.p.min_decision_ms / 1e3 - (time.perf_counter_ns() - received) / 1e9
+        if wait_s > 0 and not answer.repeated:
+            time.sleep(wait_s)
         self.chunk_pub.publish(answer.chunk)
         if answer.repeated:
             return

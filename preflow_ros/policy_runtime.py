@@ -6,6 +6,7 @@ adapts messages to it, so ROS evaluation and in-process evaluation make the same
 """
 from __future__ import annotations
 
+import math
 from collections import Counter, deque
 from dataclasses import dataclass, field, replace
 from typing import Callable
@@ -15,6 +16,7 @@ import numpy as np
 from preflow_ros import conversions as cv
 from preflow_ros import topics as tp
 from preflow_ros.labels import action_labels, observation_labels
+from trainer.execution import RTC_GUIDANCE, TimedChunk
 
 DEFAULT_DT_NS = 50_000_000  # OGBench manipulation control period; episode start events carry the env's own
 # Observations are positions, angles and velocities of order 1 (OGBench); any entry beyond this is not a
@@ -74,8 +76,15 @@ def trace_messages(decision) -> dict:
 
 
 class PolicyRuntime:
-    def __init__(self, policy, seed: int = 0, strict_labels: bool = False, warn: Callable[[str], None] = print):
+    """`execution` (trainer/execution.py): `naive` answers an observation as it is; `replace` and `rtc` start
+    the chunk with the actions that run while it is computed (this node's previous chunk at the next d
+    ticks, the zero action where it has none) and continue them. d is `inference_delay` control steps, or,
+    when that is negative, this node's p99 decision latency rounded up to steps."""
+
+    def __init__(self, policy, seed: int = 0, strict_labels: bool = False, warn: Callable[[str], None] = print,
+                 execution: str = "naive", inference_delay: int = -1):
         self.policy, self.strict_labels, self.warn = policy, strict_labels, warn
+        self.execution, self.inference_delay = execution, inference_delay
         self.expected_labels = observation_labels(policy.env, policy.obs_dim)
         self.joint_names = action_labels(policy.env, policy.action_dim)
         self.dt_ns = DEFAULT_DT_NS
@@ -137,7 +146,11 @@ class PolicyRuntime:
             self.counts["repeated"] += 1
             return replace(self.last, repeated=True)
         try:
-            decision = self.policy.decide(obs)
+            if self.execution == "naive":
+                decision = self.policy.decide(obs)
+            else:
+                guidance = RTC_GUIDANCE if self.execution == "rtc" else 0.0
+                decision = self.policy.decide(obs, self.committed(stamp), guidance)
         except ValueError as e:
             raise cv.MessageRejected("invalid", str(e)) from e
         if not all(np.isfinite(a).all() for a in (decision.chunk, decision.proposals, decision.refinement)):
@@ -149,6 +162,29 @@ class PolicyRuntime:
         self.counts["chunks"] += 1
         return self.last
 
+    def delay_steps(self) -> int:
+        """d for `replace`/`rtc`: the fixed parameter, else the p99 decision latency in whole control steps."""
+        if self.inference_delay >= 0:
+            d = self.inference_delay
+        else:
+            p99 = self.latency.summary().get("p99_ms")
+            d = 1 if p99 is None else math.ceil(p99 * 1e6 / self.dt_ns)
+        return int(min(max(d, 0), self.policy.horizon - 1))
+
+    def committed(self, stamp_ns: int) -> np.ndarray:
+        """(d, A): what runs at the d ticks from `stamp_ns` on: the previous chunk's points scheduled then
+        (the bridge's rule, trainer/execution.py), the zero action (hold) where it has none."""
+        d, dt = self.delay_steps(), self.dt_ns
+        out = np.zeros((d, self.policy.action_dim), dtype=np.float32)
+        if self.last is not None and self.last.decision is not None:
+            previous = TimedChunk(self.last.stamp_ns, dt, self.last.decision.chunk)
+            for i in range(d):
+                k = previous.index_at(stamp_ns + i * dt)
+                if k is not None:
+                    out[i] = previous.actions[k]
+        return out
+
     def diagnostics(self) -> dict:
         lat = {f"latency_{k}": v for k, v in self.latency.summary().items()}
-        return {"episode": (self.episode or {}).get("episode", -1), **lat, **dict(sorted(self.counts.items()))}
+        timing = {} if self.execution == "naive" else {"execution": self.execution, "inference_delay_steps": self.delay_steps()}
+        return {"episode": (self.episode or {}).get("episode", -1), **lat, **timing, **dict(sorted(self.counts.items()))}

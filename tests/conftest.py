@@ -10,7 +10,8 @@ os.environ.setdefault("MUJOCO_GL", "disable")  # no display here; nothing in the
 TINY_ENV = "cube-single-play-singletask-task1-v0"
 
 # Test tiers (pytest.ini): modules whose tests start ROS graphs or heavy subprocesses; the rest are unit.
-ROS_MODULES = {"test_ros_fuzz", "test_ros_install", "test_ros_lockstep", "test_ros_robustness", "test_replay",
+ROS_MODULES = {"test_ros_fuzz", "test_ros_install", "test_ros_lockstep", "test_ros_robustness", "test_ros_realtime",
+               "test_replay",
                "test_shipped_policies"}
 SLOW_MODULES = {"test_methods", "test_sweep_report", "test_training", "test_bench", "test_toy", "test_errors",
                 "test_bag_finetune", "test_data"}
