@@ -29,6 +29,11 @@ def add_arguments(p) -> None:
     p.add_argument("--num-proposals", type=int, default=0, metavar="K",
                    help="K behavior proposals per decision (default 0: the checkpoint's)")
     p.add_argument("--env", default=None, help="env (default: the checkpoint's own task)")
+    p.add_argument("--inference-delay", type=int, default=None, metavar="D",
+                   help="run the bridge in real time with the policy answering D control periods after each "
+                        "observation (emulated: min_decision_ms = (D - 0.5) periods); default: lockstep")
+    p.add_argument("--execution", default="naive", choices=("hold", "naive", "replace", "rtc"),
+                   help="with --inference-delay: the execution strategy (docs/realtime.md; default naive)")
     p.add_argument("--no-rerun", action="store_true", help="do not write the .rrd")
     p.add_argument("--timeout", type=float, default=600.0, help="give up after this many seconds")
     p.add_argument("--json", help="write the summary here")
@@ -96,13 +101,17 @@ def run(args) -> dict:
                      "rerun_path": str(rrd or ""), "seed": args.seed, "stats_period": 5.0,
                      "num_proposals": getattr(args, "num_proposals", 0)}  # improve.py builds its own args
     bridge_params = {"env": env_name, "mode": "lockstep", "seed": args.seed, "episodes": args.episodes}
+    delay = getattr(args, "inference_delay", None)  # improve.py builds its own args
+    if delay is not None:
+        policy_params, bridge_params = realtime_params(policy_params, bridge_params, delay, args.execution)
     with PrivateGraph(out / "logs", node_name="preflow_demo_monitor") as g:  # logs/<node>.log
         g.observer.follow_events()
         g.observer.follow_diagnostics()
         try:
             for name, params in (("policy_node", policy_params), ("sim_bridge", bridge_params)):
                 g.start(name, params)
-            print(f"preflow demo: {args.episodes} lockstep episodes of {env_name}, seed {args.seed}, "
+            mode = "lockstep" if delay is None else f"real-time (d = {delay}, {args.execution})"
+            print(f"preflow demo: {args.episodes} {mode} episodes of {env_name}, seed {args.seed}, "
                   f"ROS_DOMAIN_ID {g.domain_id} (localhost only)")
             ends = _run_episodes(g, args.episodes, args.timeout)
             g.observer.spin_once(0.5)  # the policy node publishes its diagnostics on the last end event
@@ -112,10 +121,25 @@ def run(args) -> dict:
     return _summary(args, env_name, ends, latency, out, rrd, codes)
 
 
+def realtime_params(policy: dict, bridge: dict, delay: int, execution: str,
+                    period_ms: float = 50.0) -> tuple[dict, dict]:
+    """The parameters of a real-time run with an emulated inference delay of `delay` control periods: the
+    policy answers half a period before the delay-th tick, and the bridge asks for the next chunk `delay`
+    points early (`hold`: when its chunk is done), as trainer/execution.py's strategies do."""
+    if delay < 0:
+        raise ValueError(f"--inference-delay must be >= 0, got {delay}")
+    policy = {**policy, "execution": execution if execution in ("replace", "rtc") else "naive",
+              "inference_delay": delay, "min_decision_ms": max(0.0, (delay - 0.5) * period_ms)}
+    bridge = {**bridge, "mode": "realtime", "request_lead": 0 if execution == "hold" else delay}
+    return policy, bridge
+
+
 def _summary(args, env_name, ends, latency, out: Path, rrd, codes) -> dict:
     bags = sorted(str(p) for p in (out / "bags").glob("episode_*.mcap"))
     successes = [bool(e["success"]) for e in ends]
     result = {"env": env_name, "episodes": len(ends), "seed": args.seed,
+              "inference_delay": getattr(args, "inference_delay", None), "execution": getattr(args, "execution", None),
+              "hold_ticks": [e.get("hold_ticks") for e in ends],
               "success_rate": sum(successes) / max(1, len(ends)), "successes": [int(s) for s in successes],
               "returns": [e["return"] for e in ends], "lengths": [e["length"] for e in ends],
               "latency_p50_ms": _float(latency.get("latency_p50_ms")),
