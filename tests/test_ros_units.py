@@ -203,3 +203,31 @@ def test_runtime_reseeds_per_episode_and_answers_a_resent_observation_without_ne
     assert rt.counts["late_episode_start"] == 1
     label = a.trace["policy/q_values"].layout.dim[0].label
     assert label == f"proposal;selected={a.decision.selected}"
+
+
+def test_runtime_commits_the_previous_chunk_for_the_next_d_ticks(runtime_policy):
+    """execution:=replace: d from the parameter or from the p99 latency (in whole control steps, at least 1,
+    at most h - 1); the committed prefix is the previous chunk's points at the next d ticks, zeros past it."""
+    from preflow_ros.policy_runtime import PolicyRuntime
+
+    rt = PolicyRuntime(runtime_policy, warn=lambda _: None, execution="replace", inference_delay=-1)
+    dt = rt.dt_ns
+    assert rt.delay_steps() == 1  # no latency measured yet
+    for _ in range(10):
+        rt.latency.add(int(1.2 * dt))
+    assert rt.delay_steps() == 2  # 1.2 periods -> 2 steps
+    rt.latency.add(100 * dt)
+    assert rt.delay_steps() == runtime_policy.horizon - 1
+    rt.inference_delay = 2
+
+    def obs(stamp):
+        return cv.observation_msg(np.full(28, 0.1), rt.expected_labels, stamp)
+    rt.on_event(cv.event_msg({"event": "start", "seed": 1, "stamp_ns": 0}))
+    first = rt.answer(obs(0))
+    assert np.array_equal(first.decision.chunk[:2], np.zeros((2, 5)))  # nothing ran yet: the bridge holds
+    second = rt.answer(obs(3 * dt))
+    assert np.array_equal(second.decision.chunk[:2], first.decision.chunk[3:5])  # its points 3, 4 run meanwhile
+    third = rt.answer(obs(3 * dt + 4 * dt))
+    assert np.array_equal(third.decision.chunk[0], second.decision.chunk[4])
+    assert np.array_equal(third.decision.chunk[1], np.zeros(5))  # past the end of the previous chunk: a hold
+    assert rt.diagnostics()["execution"] == "replace" and rt.diagnostics()["inference_delay_steps"] == 2
