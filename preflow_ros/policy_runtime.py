@@ -16,7 +16,7 @@ import numpy as np
 from preflow_ros import conversions as cv
 from preflow_ros import topics as tp
 from preflow_ros.labels import action_labels, observation_labels
-from trainer.execution import RTC_GUIDANCE, TimedChunk
+from trainer.execution import RTC_GUIDANCE, RealtimeSchedule, TimedChunk, committed_actions
 
 DEFAULT_DT_NS = 50_000_000  # OGBench manipulation control period; episode start events carry the env's own
 # Observations are positions, angles and velocities of order 1 (OGBench); any entry beyond this is not a
@@ -174,15 +174,11 @@ class PolicyRuntime:
     def committed(self, stamp_ns: int) -> np.ndarray:
         """(d, A): what runs at the d ticks from `stamp_ns` on: the previous chunk's points scheduled then
         (the bridge's rule, trainer/execution.py), the zero action (hold) where it has none."""
-        d, dt = self.delay_steps(), self.dt_ns
-        out = np.zeros((d, self.policy.action_dim), dtype=np.float32)
+        schedule = RealtimeSchedule()
         if self.last is not None and self.last.decision is not None:
-            previous = TimedChunk(self.last.stamp_ns, dt, self.last.decision.chunk)
-            for i in range(d):
-                k = previous.index_at(stamp_ns + i * dt)
-                if k is not None:
-                    out[i] = previous.actions[k]
-        return out
+            schedule.add(TimedChunk(self.last.stamp_ns, self.dt_ns, self.last.decision.chunk))
+        zero = np.zeros(self.policy.action_dim, dtype=np.float32)
+        return committed_actions(schedule, stamp_ns, self.delay_steps(), zero, self.dt_ns)
 
     def diagnostics(self) -> dict:
         lat = {f"latency_{k}": v for k, v in self.latency.summary().items()}

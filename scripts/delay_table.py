@@ -13,7 +13,8 @@ import math
 import sys
 from pathlib import Path
 
-STRATEGIES = ("hold", "naive", "replace", "rtc")
+from trainer.execution import STRATEGIES
+
 COLORS = {"hold": "tab:gray", "naive": "tab:red", "replace": "tab:blue", "rtc": "tab:green"}
 
 
@@ -70,8 +71,9 @@ def plot(dirs: list[Path], path: Path) -> None:
 def main() -> None:
     dirs = [Path(a) for a in sys.argv[1:]]
     for out in dirs:
-        (out / "table.md").write_text(table(out))
-        print(f"{out}:\n{table(out)}")
+        text = table(out)
+        (out / "table.md").write_text(text)
+        print(f"{out}:\n{text}")
     path = dirs[0] / "delay.png" if len(dirs) == 1 else dirs[0].parent / "delay.png"
     plot(dirs, path)
     print(f"plot -> {path}")

@@ -159,19 +159,18 @@ def measure_update(method: str, flow_steps: int, size: str = "paper", calls: int
     if compile:
         compile_networks(agent)
 
-    def critic_grad():  # on the kernels `update_step` picks (precision.fastest_kernels)
+    def gradient(loss_fn):  # one loss's backward, on the kernels `update_step` picks (precision.fastest_kernels)
         opt.zero_grad(set_to_none=True)
         with fastest_kernels(precision, device):
             with compute_precision(precision, device):
-                loss = agent.critic_loss(batch)[0]
+                loss = loss_fn(batch)[0]
             loss.backward()
 
+    def critic_grad():
+        gradient(agent.critic_loss)
+
     def actor_grad():
-        opt.zero_grad(set_to_none=True)
-        with fastest_kernels(precision, device):
-            with compute_precision(precision, device):
-                loss = agent.actor_loss(batch)[0]
-            loss.backward()
+        gradient(agent.actor_loss)
 
     def full():
         update_step(agent, opt, batch, validate=False, batched_samples=not reference)

@@ -104,9 +104,10 @@ def request_lead(strategy: str, delay: int) -> int:
     return 0 if strategy == "hold" else delay
 
 
-def committed_actions(schedule: RealtimeSchedule, t: int, delay: int, zero: np.ndarray) -> np.ndarray:
-    """(d, A): what the schedule applies at ticks t .. t + d - 1 (the zero action where nothing covers one)."""
-    actions = [schedule.action_at(t + i) for i in range(delay)]
+def committed_actions(schedule: RealtimeSchedule, t: int, delay: int, zero: np.ndarray, dt: int = 1) -> np.ndarray:
+    """(d, A): what the schedule applies at the d ticks t, t + dt, ... (the zero action where nothing covers
+    one): the committed prefix of a decision taken at t, for the virtual clock here and the policy node."""
+    actions = [schedule.action_at(t + i * dt) for i in range(delay)]
     return np.stack([zero if a is None else a for a in actions]) if delay else np.zeros((0, *zero.shape), zero.dtype)
 
 

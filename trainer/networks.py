@@ -126,7 +126,7 @@ class VelocityField(nn.Module):
         # first layer's condition and time terms), so a step is 2 + 2 * len(hidden) kernels: on a CPU a batch
         # of 1-8 rows costs per kernel launch, not per FLOP (docs/bench/avx2.md).
         hidden = [(layer.weight.to(dtype), layer.bias.to(dtype)) for layer in hidden]
-        hidden_t = [(weight.t(), bias) for weight, bias in hidden]
+        hidden = [(weight, bias, weight.t()) for weight, bias in hidden]
         c, d = cond.shape[-1], x0.shape[-1]
         w_x = first.weight[:, c:c + d].t().to(dtype)
         w_last, dt = last.weight.t(), 1.0 / steps
@@ -138,7 +138,7 @@ class VelocityField(nn.Module):
             x = x0
             for i in range(steps):
                 h = gelu(torch.addmm(first_bias[i], x.to(dtype), w_x), approximate)
-                for (weight, bias), (weight_t, _) in zip(hidden, hidden_t):
+                for weight, bias, weight_t in hidden:
                     fused = _fused_linear_gelu(h, weight, bias, approximate)
                     h = fused if fused is not None else gelu(torch.addmm(bias, h, weight_t), approximate)
                 # x + dt * (h W^T + b), the output layer in fp32

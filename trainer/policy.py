@@ -80,7 +80,8 @@ class Policy:
         (real-time execution, trainer/execution.py); the chunk then starts with them exactly and continues
         them (PReFlow only): sampled by replacement inpainting, or by RTC's guided inpainting with maximum
         weight `guidance` > 0 (which needs autograd, so that decision runs outside inference mode)."""
-        with torch.inference_mode(not (guidance > 0 and committed is not None and len(committed))):
+        committed = committed if committed is not None and len(committed) else None  # d = 0: nothing committed
+        with torch.inference_mode(not (guidance > 0 and committed is not None)):
             return self._decide(obs, committed, guidance)
 
     def _decide(self, obs: np.ndarray, committed: np.ndarray | None, guidance: float) -> Decision:
@@ -90,7 +91,7 @@ class Policy:
         if not np.isfinite(obs).all():
             raise ValueError("observation contains NaN or inf")
         o = torch.from_numpy(obs).to(self.device).unsqueeze(0)
-        prefix = self._prefix(committed, guidance) if committed is not None and len(committed) else None
+        prefix = None if committed is None else self._prefix(committed, guidance)
         with fastest_kernels(self.precision, self.device), compute_precision(self.precision, self.device):
             if prefix is None:
                 d = self.agent.act(o, self.num_proposals, self.selection, self.generator)

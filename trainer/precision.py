@@ -12,6 +12,7 @@ selection depends on (`docs/bench/precision.md` measures the agreement).
 from __future__ import annotations
 
 import contextlib
+import functools
 import logging
 import os
 
@@ -80,11 +81,13 @@ def fastest_kernels(precision: str, device: str | torch.device = "cpu"):
     return contextlib.nullcontext()
 
 
+@functools.cache
 def prefer_aten_kernels() -> bool:
     """fp32 on a CPU without AVX-512 (AVX2 only: AMD Zen, older Intel): torch routes GELU through oneDNN,
-    whose per-call set-up costs ~14 us more than ATen's own vectorised kernel (21 vs 7.6 us at 8 x 256 on an
-    AMD EPYC), and oneDNN's fused linear+GELU is slower there than MKL's GEMM plus ATen's GELU
-    (docs/bench/avx2.md). On AVX-512 / AMX CPUs oneDNN stays on: that is where it was measured to help."""
+    whose per-call set-up costs more than ATen's own vectorised kernel (15.5 vs 7.0 us at 8 x 256 on an AMD
+    EPYC, scripts/avx2_kernels.py), and oneDNN's fused linear+GELU is slower there than MKL's GEMM plus
+    ATen's GELU (docs/bench/avx2.md). On AVX-512 / AMX CPUs oneDNN stays on: that is where it was measured
+    to help. Asked once per process: the kernel path does not change while it runs."""
     return torch.backends.cpu.get_cpu_capability() in ("DEFAULT", "AVX2") and hasattr(torch._C, "_set_mkldnn_enabled")
 
 
