@@ -28,7 +28,7 @@
     rerun_path: ""
     # reject observations whose labels differ from the policy's (else warn once)
     strict_labels: false
-    # seconds between latency log lines and diagnostics messages
+    # seconds between latency log lines
     stats_period: 10.0
     # chunk overlap under inference delay (docs/realtime.md): naive answers each observation as it is; replace / rtc start the chunk with the actions that run while it is computed and continue them (run the bridge with request_lead = d) (naive, replace, rtc)
     execution: "naive"
@@ -36,3 +36,19 @@
     inference_delay: -1
     # publish no sooner than this after an observation arrives: emulates a slower computer for tests and demos (blocks this node's executor meanwhile)
     min_decision_ms: 0.0
+    # seconds without a fresh observation inside an episode before one hold chunk is sent (watchdog); 0 = two chunk lengths (2 h dt: 0.5 s at 20 Hz, h = 5); negative = off
+    observation_timeout: 0.0
+    # seconds: an observation stamped further in the past than this (by the node's clock; use_sim_time follows /clock) is answered with a hold; 0 = off
+    max_observation_age: 0.0
+    # Motion limits (unset here: a ROS parameter file cannot hold an empty list). One value or one per action dimension:
+    # action_lower: [-1.0, -1.0, -1.0, -1.0, -1.0]   # unset = the checkpoint's action bounds
+    # action_upper: [1.0, 1.0, 1.0, 1.0, 1.0]        # unset = the checkpoint's action bounds
+    # max_action_change: [0.5]                       # bound on |a_k - a_(k-1)|, inside a chunk and across the switch; unset = none
+    # publish policy/proposal_markers (visualization_msgs/MarkerArray) per decision
+    markers: true
+    # frame_id of the markers (OGBench's world frame: the robot base at the origin)
+    marker_frame: "world"
+    # configure and activate on start (as a lifecycle manager would)
+    autostart: true
+    # seconds between diagnostics messages (every state)
+    diagnostics_period: 1.0

@@ -187,17 +187,34 @@ def event_from_msg(msg) -> dict:
 
 
 # ---- diagnostics: diagnostic_msgs/DiagnosticArray, the standard health topic ----
-def diagnostics_msg(name: str, hardware_id: str, values: dict, stamp_ns: int, warn: bool = False):
+def diagnostics_array(statuses, hardware_id: str, stamp_ns: int):
+    """One DiagnosticStatus per (name, level, message, values) row (`node_health.Status` or alike)."""
     from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 
-    status = DiagnosticStatus(level=DiagnosticStatus.WARN if warn else DiagnosticStatus.OK, name=name,
-                              hardware_id=hardware_id, message="rejected input" if warn else "ok",
-                              values=[KeyValue(key=str(k), value=str(v)) for k, v in values.items()])
-    msg = DiagnosticArray(status=[status])
+    msg = DiagnosticArray(status=[DiagnosticStatus(level=bytes([s.level]), name=s.name, hardware_id=hardware_id,
+                                                   message=s.message,
+                                                   values=[KeyValue(key=str(k), value=str(v))
+                                                           for k, v in s.values.items()])
+                                  for s in statuses])
     msg.header.stamp = ns_to_stamp(stamp_ns)
     return msg
 
 
+def diagnostics_msg(name: str, hardware_id: str, values: dict, stamp_ns: int, warn: bool = False):
+    """A single status: OK, or WARN with 'rejected input' (the sim bridge's health)."""
+    from types import SimpleNamespace
+
+    status = SimpleNamespace(name=name, level=1 if warn else 0, message="rejected input" if warn else "ok",
+                             values=values)
+    return diagnostics_array([status], hardware_id, stamp_ns)
+
+
 def diagnostics_values(msg) -> dict[str, dict[str, str]]:
-    """{status name: {key: value}} from a DiagnosticArray."""
-    return {s.name: {kv.key: kv.value for kv in s.values} for s in msg.status}
+    """{status name: {key: value}} from a DiagnosticArray; the statuses of one node's concerns
+    (`policy_node: input`, ...) are also merged under the node's name (`policy_node`)."""
+    out = {s.name: {kv.key: kv.value for kv in s.values} for s in msg.status}
+    for s in msg.status:
+        node, sep, _ = s.name.partition(": ")
+        if sep:
+            out.setdefault(node, {}).update({kv.key: kv.value for kv in s.values})
+    return out

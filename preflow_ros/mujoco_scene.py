@@ -210,12 +210,6 @@ def action_position_scale(env) -> np.ndarray:
     return (np.asarray(high[:3]) - np.asarray(low[:3])) / 2.0
 
 
-def planned_path(start: np.ndarray, chunk: np.ndarray, scale: np.ndarray) -> np.ndarray:
-    """(h+1, 3) effector waypoints: each action moves the target by its xyz delta (unnormalised)."""
-    deltas = np.clip(np.asarray(chunk)[:, :3], -1.0, 1.0) * scale
-    return np.vstack([start, start + np.cumsum(deltas, axis=0)])
-
-
 def resimulate(env, seed: int, chunks: np.ndarray) -> Resim:
     """Replay `chunks` from `env.reset(seed=seed)`; returns every state along the way."""
     data = mujoco_model_data(env)[1]

@@ -1,28 +1,44 @@
-"""`policy_node`: serves a PReFlow checkpoint on `observation` -> `action_chunk` (docs/design.md).
+"""`policy_node`: serves a PReFlow checkpoint on `observation` -> `action_chunk` as a managed (lifecycle) node.
 
-    policy_node                                     # embedded default policy, root namespace
+    policy_node                                     # embedded default policy, autostart: configured and active
     policy_node --ros-args -p checkpoint:=runs/preflow/checkpoint -p num_proposals:=8 -p record_dir:=bags/run1
+    policy_node --ros-args -p autostart:=false      # wait for a supervisor's configure / activate
 
-Thin adapter: decisions come from `trainer.policy.Policy` through `preflow_ros.policy_runtime`;
-episode bags through `preflow_ros.recording`; the Rerun view through `preflow_ros.rerun_viz.LiveView`
-(`self.viz` is None when rerun_mode is off).
+States (docs/ros.md): *configure* loads and warms up the policy, checks the motion limits and opens
+recording; *activate* starts answering observations; *deactivate* sends one hold chunk and stops;
+*cleanup* releases the policy and closes the open bag; *shutdown* from any state. A failed configure
+leaves the node unconfigured with the reason logged and in diagnostics. Parameters can be changed
+while unconfigured and take effect at the next configure.
+
+Thin adapter: decisions come from `trainer.policy.Policy` through `preflow_ros.policy_runtime`; limits and
+the watchdog from `preflow_ros.safety`; health from `preflow_ros.node_health`; episode bags through
+`preflow_ros.recording`; the Rerun view through `preflow_ros.rerun_viz.LiveView`; markers through
+`preflow_ros.markers`.
 """
 from __future__ import annotations
 
+import json
 import sys
 import time
 from pathlib import Path
 
+import numpy as np
+
 from diagnostic_msgs.msg import DiagnosticArray
-from rclpy.node import Node
+from rcl_interfaces.msg import SetParametersResult
+from rclpy.lifecycle import LifecycleNode, TransitionCallbackReturn
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float32, Float32MultiArray, String
+from std_srvs.srv import SetBool, Trigger
 from trajectory_msgs.msg import JointTrajectory
+from visualization_msgs.msg import MarkerArray
 
 from preflow_ros import conversions as cv
 from preflow_ros import topics as tp
+from preflow_ros.node_health import HealthReport, NodeState
 from preflow_ros.policy_runtime import NonFiniteDecision
-from preflow_ros.ros_params import Param, declare
+from preflow_ros.ros_params import Param, declare, read
+from preflow_ros.safety import Watchdog
 from trainer.config import PRECISIONS, SELECTIONS
 
 PARAMS = (
@@ -43,7 +59,7 @@ PARAMS = (
     Param("rerun_mode", "off", "Rerun view of proposals/refinements", choices=("off", "live", "file")),
     Param("rerun_path", "", "rerun_mode file: the .rrd path ('' = <record_dir or .>/preflow.rrd)"),
     Param("strict_labels", False, "reject observations whose labels differ from the policy's (else warn once)"),
-    Param("stats_period", 10.0, "seconds between latency log lines and diagnostics messages", min=0.1),
+    Param("stats_period", 10.0, "seconds between latency log lines", min=0.1),
     Param("execution", "naive", "chunk overlap under inference delay (docs/realtime.md): naive answers each "
                                 "observation as it is; replace / rtc start the chunk with the actions that run "
                                 "while it is computed and continue them (run the bridge with request_lead = d)",
@@ -52,44 +68,107 @@ PARAMS = (
                                  "executable point; -1 = this node's p99 decision latency in steps", min=-1),
     Param("min_decision_ms", 0.0, "publish no sooner than this after an observation arrives: emulates a slower "
                                   "computer for tests and demos (blocks this node's executor meanwhile)", min=0.0),
+    Param("observation_timeout", 0.0, "seconds without a fresh observation inside an episode before one hold "
+                                      "chunk is sent (watchdog); 0 = two chunk lengths (2 h dt: 0.5 s at 20 Hz, "
+                                      "h = 5); negative = off", min=-1.0),
+    Param("max_observation_age", 0.0, "seconds: an observation stamped further in the past than this (by the "
+                                      "node's clock; use_sim_time follows /clock) is answered with a hold; 0 = off",
+          min=0.0),
+    Param("action_lower", None, "per-dimension lower bounds of sent actions (one value or one per dimension); "
+                                "unset = the checkpoint's action bounds", numbers=True),
+    Param("action_upper", None, "per-dimension upper bounds of sent actions; unset = the checkpoint's", numbers=True),
+    Param("max_action_change", None, "bound on |a_k - a_(k-1)| between consecutive sent actions, inside a chunk "
+                                     "and across the switch (one value or one per dimension); unset = none",
+          numbers=True),
+    Param("markers", True, "publish policy/proposal_markers (visualization_msgs/MarkerArray) per decision"),
+    Param("marker_frame", "world", "frame_id of the markers (OGBench's world frame: the robot base at the origin)"),
+    Param("autostart", True, "configure and activate on start (as a lifecycle manager would)", fixed=True),
+    Param("diagnostics_period", 1.0, "seconds between diagnostics messages (every state)", min=0.05, fixed=True),
 )
+FIXED = {spec.name for spec in PARAMS if spec.fixed}
 
 
-class PolicyNode(Node):
+class PolicyNode(LifecycleNode):
     def __init__(self, qos: dict):
         super().__init__("policy_node")
-        self.p = declare(self, PARAMS)
-        self.runtime = self.load_runtime()
-        self.recording = self.make_recording()
-        self.viz = self.make_viz()
-        self.chunk_pub = self.create_publisher(JointTrajectory, tp.ACTION_CHUNK, qos[tp.ACTION_CHUNK])
-        self.trace_pubs = {t: self.create_publisher(Float32MultiArray, t, qos[t])
-                           for t in (tp.PROPOSALS, tp.Q_VALUES, tp.REFINEMENT)}
-        self.latency_pub = self.create_publisher(Float32, tp.LATENCY, qos[tp.LATENCY])
+        self.qos = qos
+        self.p = declare(self, PARAMS, read_only=False, validate=False)  # validated at configure
+        self.add_on_set_parameters_callback(self.on_set_parameters)
+        self.state, self.configure_error, self.enabled = "unconfigured", "", True
+        self.runtime = self.recording = self.viz = None
+        self.watchdog, self.watchdog_tripped, self.last_obs_stamp = Watchdog(0), False, None
+        self.entities: list = []  # what configure creates and cleanup destroys
+        self.health = HealthReport("policy_node")
+        # Health, enable and reset exist in every state: a supervisor sees why a node is not active.
         self.diag_pub = self.create_publisher(DiagnosticArray, tp.DIAGNOSTICS, qos[tp.DIAGNOSTICS])
-        # The executor serves ready subscriptions in creation order and the bridge delivers (acked)
-        # a start event before the episode's first observation: the seed is applied before answering.
-        # The bridge's step topics are for the bags; rewards also feed the Rerun view.
-        for topic, kind, callback in ((tp.JOINT_STATES, JointState, None), (tp.REWARD, Float32, self.on_reward),
-                                      (tp.EXECUTED_ACTION, JointState, None)):
-            if self.recording is not None or (callback is not None and self.viz is not None):
-                self.create_subscription(kind, topic, callback or (lambda m, t=topic: self.record(t, m)),
-                                         qos[f"{topic}:record"])
-        if self.recording is not None:
-            self.create_timer(0.1, lambda: self.recording.poll(self.now_ns()))
-        self.create_subscription(String, tp.EPISODE_EVENT, self.on_event, qos[tp.EPISODE_EVENT])
-        self.create_subscription(JointState, tp.OBSERVATION, self.on_observation, qos[tp.OBSERVATION])
-        self.create_timer(self.p.stats_period, self.report)
-        pol = self.runtime.policy
-        self.get_logger().info(f"serving {self.p.checkpoint or 'the embedded policy'} ({pol.env}): "
-                               f"K={pol.num_proposals} "
-                               f"selection={pol.selection} {pol.agent.summary()}")
+        self.create_service(SetBool, tp.ENABLE_SERVICE, self.on_enable)
+        self.create_service(Trigger, tp.RESET_SERVICE, self.on_reset)
+        self.create_timer(self.p.diagnostics_period, lambda: self.guard("diagnostics", self.publish_diagnostics))
+        if self.p.autostart and self.trigger_configure() == TransitionCallbackReturn.SUCCESS:
+            self.trigger_activate()
 
-    # ---- construction ----
+    # ---- lifecycle transitions ----
+    def on_configure(self, state) -> TransitionCallbackReturn:
+        try:
+            self.p = read(self, PARAMS)
+            self.runtime = self.load_runtime()
+            self.recording = self.make_recording()
+            self.viz = self.make_viz()
+            self.create_interface()
+        except Exception as e:  # noqa: BLE001 - any failure leaves the node unconfigured, alive, with the reason
+            self.configure_error = f"{type(e).__name__}: {e}" if not isinstance(e, ValueError) else str(e)
+            self.get_logger().error(f"configure failed, staying unconfigured: {self.configure_error}")
+            self.release()
+            return TransitionCallbackReturn.FAILURE
+        self.configure_error, self.state = "", "inactive"
+        pol = self.runtime.policy
+        self.get_logger().info(f"configured {self.p.checkpoint or 'the embedded policy'} ({pol.env}): "
+                               f"K={pol.num_proposals} selection={pol.selection} {pol.agent.summary()}")
+        return super().on_configure(state)
+
+    def on_activate(self, state) -> TransitionCallbackReturn:
+        self.state, self.watchdog_tripped = "active", False
+        self.watchdog.disarm()  # armed by the first fresh observation
+        return super().on_activate(state)
+
+    def on_deactivate(self, state) -> TransitionCallbackReturn:
+        self.send_hold("deactivate_holds")  # while the publisher is still active
+        self.state = "inactive"
+        self.watchdog.disarm()
+        return super().on_deactivate(state)
+
+    def on_cleanup(self, state) -> TransitionCallbackReturn:
+        self.release()
+        return super().on_cleanup(state)
+
+    def on_shutdown(self, state) -> TransitionCallbackReturn:
+        if self.state == "active":
+            self.send_hold("shutdown_holds")
+        self.release()
+        self.state = "finalized"
+        return super().on_shutdown(state)
+
+    def on_error(self, state) -> TransitionCallbackReturn:
+        self.get_logger().error("a transition raised; releasing everything and returning to unconfigured")
+        self.release()
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_set_parameters(self, params) -> SetParametersResult:
+        fixed = [p.name for p in params if p.name in FIXED]
+        if fixed:
+            return SetParametersResult(successful=False, reason=f"{fixed} are read at start-up only")
+        if self.state != "unconfigured":
+            return SetParametersResult(successful=False, reason=f"the node is {self.state}: parameters take "
+                                                                "effect at configure (deactivate, cleanup, set, "
+                                                                "configure)")
+        return SetParametersResult(successful=True)
+
+    # ---- construction (configure) and release (cleanup) ----
     def load_runtime(self):
         import torch
 
         from preflow_ros.policy_runtime import PolicyRuntime
+        from preflow_ros.safety import MotionLimits
         from trainer.policy import Policy
 
         if self.p.torch_threads:
@@ -97,8 +176,10 @@ class PolicyNode(Node):
         policy = Policy.load(self.p.checkpoint or None, device=self.p.device,
                              num_proposals=self.p.num_proposals or None, selection=self.p.selection or None,
                              delta=self.p.delta if self.p.delta >= 0 else None, precision=self.p.precision)
+        limits = MotionLimits.build(policy.action_dim, policy.config["action_low"], policy.config["action_high"],
+                                    self.p.action_lower, self.p.action_upper, self.p.max_action_change)
         return PolicyRuntime(policy, self.p.seed, self.p.strict_labels, warn=self.get_logger().warn,
-                             execution=self.p.execution, inference_delay=self.p.inference_delay)
+                             execution=self.p.execution, inference_delay=self.p.inference_delay, limits=limits)
 
     def make_recording(self):
         if not self.p.record_dir:
@@ -130,6 +211,56 @@ class PolicyNode(Node):
             self.get_logger().warn(view.scene_error)
         return view
 
+    def create_interface(self) -> None:
+        qos, add = self.qos, self.entities.append
+        # Lifecycle publishers publish only while active (a hold on deactivate goes out before they stop).
+        self.chunk_pub = self.create_lifecycle_publisher(JointTrajectory, tp.ACTION_CHUNK, qos[tp.ACTION_CHUNK])
+        self.trace_pubs = {t: self.create_lifecycle_publisher(Float32MultiArray, t, qos[t])
+                           for t in (tp.PROPOSALS, tp.Q_VALUES, tp.REFINEMENT, tp.LIMITS)}
+        self.latency_pub = self.create_lifecycle_publisher(Float32, tp.LATENCY, qos[tp.LATENCY])
+        self.hold_pub = self.create_lifecycle_publisher(String, tp.HOLD, qos[tp.HOLD])
+        self.marker_pub = self.create_lifecycle_publisher(MarkerArray, tp.PROPOSAL_MARKERS, qos[tp.PROPOSAL_MARKERS])
+        for pub in (self.chunk_pub, *self.trace_pubs.values(), self.latency_pub, self.hold_pub, self.marker_pub):
+            add(("publisher", pub))
+        # The executor serves ready subscriptions in creation order and the bridge delivers (acked)
+        # a start event before the episode's first observation: the seed is applied before answering.
+        # The bridge's step topics are for the bags; rewards also feed the Rerun view.
+        for topic, kind, callback in ((tp.JOINT_STATES, JointState, None), (tp.REWARD, Float32, self.on_reward),
+                                      (tp.EXECUTED_ACTION, JointState, None)):
+            if self.recording is not None or (callback is not None and self.viz is not None):
+                add(("subscription", self.create_subscription(
+                    kind, topic, callback or (lambda m, t=topic: self.record(t, m)), qos[f"{topic}:record"])))
+        if self.recording is not None:
+            add(("timer", self.create_timer(0.1, lambda: self.guard("recording",
+                                                                     lambda: self.recording.poll(self.now_ns())))))
+        add(("subscription", self.create_subscription(String, tp.EPISODE_EVENT, self.on_event, qos[tp.EPISODE_EVENT])))
+        add(("subscription", self.create_subscription(JointState, tp.OBSERVATION, self.on_observation,
+                                                      qos[tp.OBSERVATION])))
+        add(("timer", self.create_timer(self.p.stats_period, self.log_latency)))
+        add(("timer", self.create_timer(self.watchdog_period(), lambda: self.guard("watchdog", self.check_watchdog))))
+
+    def release(self) -> None:
+        """Close the bag and the Rerun view, destroy what configure created, drop the policy."""
+        self.close_outputs()
+        for kind, entity in reversed(self.entities):
+            if kind == "publisher":
+                self.destroy_lifecycle_publisher(entity)
+            elif kind == "subscription":
+                self.destroy_subscription(entity)
+            else:
+                self.destroy_timer(entity)
+        self.entities.clear()
+        self.runtime = self.recording = self.viz = None
+        self.state, self.watchdog_tripped, self.last_obs_stamp = "unconfigured", False, None
+        self.watchdog.disarm()
+
+    def close_outputs(self) -> None:
+        if self.recording is not None:
+            self.guard("recording", self.recording.close)
+        if self.viz is not None:
+            self.guard("rerun", self.viz.close)
+        self.recording = self.viz = None
+
     # ---- callbacks ----
     def on_event(self, msg: String) -> None:
         self.guard("event_callback", lambda: self.serve_event(msg))
@@ -142,12 +273,24 @@ class PolicyNode(Node):
         if self.viz is not None:
             self.guard("rerun", lambda: self.viz.on_reward(msg.data))
 
+    def on_enable(self, request, response):
+        response.success, response.message = True, self.guard("enable", lambda: self.serve_enable(request.data)) or ""
+        return response
+
+    def on_reset(self, request, response):
+        message = self.guard("reset", self.serve_reset)
+        response.success, response.message = message is not None and self.runtime is not None, message or ""
+        return response
+
     def serve_event(self, msg: String) -> None:
         try:
             event = self.runtime.on_event(msg)
         except cv.MessageRejected as e:
             self.reject("episode event", e)
             return
+        if event["event"] in ("end", "finished"):  # between episodes silence is expected
+            self.watchdog.disarm()
+            self.watchdog_tripped = False
         if self.recording is not None:
             self.guard("recording", lambda: self.recording.on_event(event, msg, self.now_ns()))
         if self.viz is not None:
@@ -157,6 +300,14 @@ class PolicyNode(Node):
 
     def serve_observation(self, msg: JointState) -> None:
         received = time.perf_counter_ns()
+        if self.state != "active":
+            self.runtime.counts["ignored_inactive"] += 1
+            return
+        if not self.enabled or self.too_old(msg):
+            stamp, _ = self.runtime.parse(msg)  # still validated: a bad message is counted, not answered
+            self.last_obs_stamp = stamp
+            self.send_hold("disabled_holds" if not self.enabled else "stale_observations", stamp)
+            return
         try:
             answer = self.runtime.answer(msg)
         except cv.MessageRejected as e:
@@ -164,24 +315,98 @@ class PolicyNode(Node):
             if isinstance(e, NonFiniteDecision):  # the bag keeps the state that produced it
                 self.record(tp.OBSERVATION, msg)
             return
+        self.last_obs_stamp = answer.stamp_ns
         wait_s = self.p.min_decision_ms / 1e3 - (time.perf_counter_ns() - received) / 1e9
         if wait_s > 0 and not answer.repeated:
             time.sleep(wait_s)
         self.chunk_pub.publish(answer.chunk)
-        if answer.repeated:
-            return
-        latency_ns = time.perf_counter_ns() - received  # observation in -> chunk out, as the bridge sees it
+        if not answer.repeated:
+            self.watchdog.fresh(time.monotonic_ns())  # waiting for the next state starts now
+            self.watchdog_tripped = False
+            self.publish_decision(answer, msg, time.perf_counter_ns() - received)
+
+    def publish_decision(self, answer, msg: JointState, latency_ns: int) -> None:
+        """After the chunk is out: latency, trace, markers, bag and Rerun (none of it delays the chunk)."""
         self.runtime.latency.add(latency_ns)
         trace = {**answer.trace, tp.LATENCY: Float32(data=latency_ns / 1e6)}
         for topic, m in trace.items():
             (self.latency_pub if topic == tp.LATENCY else self.trace_pubs[topic]).publish(m)
         for topic, m in ((tp.OBSERVATION, msg), (tp.ACTION_CHUNK, answer.chunk), *trace.items()):
             self.record(topic, m)
+        if self.p.markers:
+            self.guard("markers", lambda: self.marker_pub.publish(self.markers(answer)))
         if self.viz is not None:
             self.guard("rerun", lambda: self.viz.on_decision(answer.stamp_ns, answer.obs, answer.decision,
                                                             latency_ns / 1e6))
 
+    def serve_enable(self, enabled: bool) -> str:
+        was, self.enabled = self.enabled, bool(enabled)
+        if was and not self.enabled and self.state == "active":
+            self.send_hold("disabled_holds")
+        self.watchdog.disarm()
+        note = "" if self.state == "active" else f" (the node is {self.state}: no decisions until active)"
+        return ("enabled" if self.enabled else "disabled: hold chunks, no decisions") + note
+
+    def serve_reset(self) -> str:
+        if self.runtime is None:
+            return f"the node is {self.state}: nothing to reset"
+        self.runtime.forget_episode()
+        self.watchdog.disarm()
+        self.watchdog_tripped, self.last_obs_stamp = False, None
+        return f"episode state cleared; seed {self.runtime.seed} until the next start event"
+
+    # ---- safety ----
+    def too_old(self, msg: JointState) -> bool:
+        if self.p.max_observation_age <= 0:
+            return False
+        age_ns = self.now_ns() - cv.stamp_to_ns(msg.header.stamp)
+        return age_ns > self.p.max_observation_age * 1e9
+
+    def observation_timeout_ns(self) -> int:
+        if self.p.observation_timeout < 0:
+            return 0
+        if self.p.observation_timeout > 0:
+            return int(self.p.observation_timeout * 1e9)
+        return 2 * self.runtime.policy.horizon * self.runtime.dt_ns
+
+    def watchdog_period(self) -> float:
+        """A twentieth of the timeout (5-25 ms): the hold goes out well within one control period of it."""
+        return min(max(self.observation_timeout_ns() / 20e9, 0.005), 0.025)
+
+    def check_watchdog(self) -> None:
+        if self.state != "active" or not self.enabled:
+            return
+        self.watchdog.timeout_ns = self.observation_timeout_ns()
+        silence = self.watchdog.check(time.monotonic_ns())
+        if silence is not None:
+            self.watchdog_tripped = True
+            self.send_hold("watchdog_holds", silence_ms=silence / 1e6)
+            self.get_logger().warn(f"no fresh observation for {silence / 1e6:.0f} ms: sent a hold chunk")
+            self.publish_diagnostics()
+
+    def send_hold(self, reason: str, stamp_ns: int | None = None, silence_ms: float | None = None) -> None:
+        """One hold chunk (the zero action) answering `stamp_ns` (default: the last observation's)."""
+        if self.runtime is None:
+            return
+        stamp = stamp_ns if stamp_ns is not None else (self.last_obs_stamp or 0)
+        self.chunk_pub.publish(self.runtime.hold(stamp, reason))
+        info = {"reason": reason.removesuffix("_holds").removesuffix("_observations"), "stamp_ns": stamp,
+                **({"silence_ms": round(silence_ms, 3)} if silence_ms is not None else {})}
+        hold = String(data=json.dumps(info))
+        self.hold_pub.publish(hold)
+        self.record(tp.HOLD, hold)
+
     # ---- helpers ----
+    def markers(self, answer) -> MarkerArray:
+        from preflow_ros.decision_paths import ACTION_POSITION_SCALE_M, decision_paths, effector_from_observation
+        from preflow_ros.markers import proposal_markers
+
+        d = answer.decision
+        start = effector_from_observation(self.runtime.policy.env, answer.obs)
+        paths = decision_paths(np.zeros(3) if start is None else start, d.proposals, d.q_values, d.selected,
+                               answer.sent, np.full(3, ACTION_POSITION_SCALE_M))
+        return proposal_markers(paths, self.p.marker_frame, answer.chunk.header.stamp)
+
     def now_ns(self) -> int:
         return self.get_clock().now().nanoseconds
 
@@ -189,48 +414,65 @@ class PolicyNode(Node):
         if self.recording is not None:
             self.guard("recording", lambda: self.recording.write(topic, msg, self.now_ns()))
 
-    def guard(self, what: str, call) -> None:
+    def guard(self, what: str, call):
         """Nothing may take the node down: validation rejects what it knows is bad (counted as
         rejected_*); anything else that raises in a callback, in recording or in the Rerun view is
         counted as <what>_errors, logged (throttled), and the node goes on serving."""
         try:
-            call()
+            return call()
+        except cv.MessageRejected as e:
+            self.reject(what, e)
         except Exception as e:  # noqa: BLE001 - disk full, closed viewer, ...: all non-fatal here
-            self.runtime.counts[f"{what}_errors"] += 1
+            if self.runtime is not None:
+                self.runtime.counts[f"{what}_errors"] += 1
             self.get_logger().error(f"{what} failed: {e}", throttle_duration_sec=5.0)
+        return None
 
     def reject(self, what: str, e: cv.MessageRejected) -> None:
-        self.runtime.counts[e.counter] += 1
+        if self.runtime is not None:
+            self.runtime.counts[e.counter] += 1
         self.get_logger().warn(f"ignored {what}: {e}", throttle_duration_sec=1.0)
 
-    def report(self) -> None:
-        lat = self.runtime.latency.summary()
+    def log_latency(self) -> None:
+        lat = self.runtime.latency.summary() if self.runtime is not None else {"count": 0}
         if lat["count"]:
             self.get_logger().info(f"latency over {lat['count']} chunks: p50 {lat['p50_ms']} ms, "
                                    f"p99 {lat['p99_ms']} ms, max {lat['max_ms']} ms")
-        self.publish_diagnostics()
+
+    def node_state(self) -> NodeState:
+        rt = self.runtime
+        if rt is None:
+            return NodeState(self.state, self.enabled, {}, {"count": 0}, 0.0, self.configure_error)
+        extra = {"episode": (rt.episode or {}).get("episode", -1),
+                 "observation_timeout_ms": self.observation_timeout_ns() / 1e6}
+        if rt.execution != "naive":
+            extra.update(execution=rt.execution, inference_delay_steps=rt.delay_steps())
+        return NodeState(self.state, self.enabled, dict(rt.counts), rt.latency.summary(), rt.dt_ns / 1e6,
+                         watchdog_tripped=self.watchdog_tripped, limits=rt.limits.describe(),
+                         recording=self.p.record_dir if self.recording is not None else "", extra=extra)
 
     def publish_diagnostics(self) -> None:
-        values = self.runtime.diagnostics()
-        warn = any(k.startswith("rejected_") or k.endswith("_errors") or k == "non_finite_decisions" for k in values)
-        self.diag_pub.publish(cv.diagnostics_msg("policy_node", self.runtime.policy.env, values, self.now_ns(), warn))
+        hardware = self.runtime.policy.env if self.runtime is not None else "policy_node"
+        statuses = self.health.statuses(self.node_state())
+        self.diag_pub.publish(cv.diagnostics_array(statuses, hardware, self.now_ns()))
 
     def close(self) -> None:
-        if self.recording is not None:
-            self.guard("recording", self.recording.close)
-        if self.viz is not None:
-            self.guard("rerun", self.viz.close)
+        """Process exit (SIGINT/SIGTERM): a hold if active, then the bag and the view closed cleanly."""
+        if self.state == "active":
+            self.guard("hold", lambda: self.send_hold("shutdown_holds"))
+        self.close_outputs()
 
 
 def main(args=None) -> int:
+    from rclpy.exceptions import InvalidParameterTypeException
+
     from preflow_ros.ros_params import ParameterError
     from preflow_ros.spin import run_node
-    from trainer.checkpoint import CheckpointError
 
-    from trainer.precision import PrecisionError
-
+    # Only a bad start-up parameter (autostart, diagnostics_period, a value of the wrong type) stops the
+    # process; everything configure checks leaves it running, unconfigured, with the reason logged.
     return run_node(lambda: PolicyNode(tp.qos_profiles()), "policy_node",
-                    (ParameterError, CheckpointError, FileNotFoundError, PrecisionError), args)
+                    (ParameterError, InvalidParameterTypeException), args)
 
 
 if __name__ == "__main__":

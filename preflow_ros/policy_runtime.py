@@ -1,5 +1,6 @@
 """What the policy node does, without ROS plumbing: validate an observation message, run the
-trainer's `Policy.decide`, build the chunk and trace messages, reseed per episode, time itself.
+trainer's `Policy.decide`, bound the chunk by the motion limits, build the chunk and trace messages,
+build hold chunks, reseed per episode, time itself.
 
 Action generation itself is `trainer.policy.Policy` (the single implementation); this module only
 adapts messages to it, so ROS evaluation and in-process evaluation make the same decisions.
@@ -16,6 +17,7 @@ import numpy as np
 from preflow_ros import conversions as cv
 from preflow_ros import topics as tp
 from preflow_ros.labels import action_labels, observation_labels
+from preflow_ros.safety import LimitCounts, MotionLimits, hold_chunk
 from trainer.execution import RTC_GUIDANCE, RealtimeSchedule, TimedChunk, committed_actions
 
 DEFAULT_DT_NS = 50_000_000  # OGBench manipulation control period; episode start events carry the env's own
@@ -62,6 +64,8 @@ class Answer:
     trace: dict = field(default_factory=dict)      # topic -> Float32MultiArray
     decision: object = None                        # trainer.policy.Decision
     repeated: bool = False                         # the same observation again: same chunk, no new decision
+    sent: np.ndarray | None = None                 # (h, A) the chunk's actions after the motion limits
+    limited: LimitCounts = field(default_factory=LimitCounts)
 
 
 def selected_label(selected: int) -> str:
@@ -69,10 +73,14 @@ def selected_label(selected: int) -> str:
     return tp.selected_label(selected)
 
 
-def trace_messages(decision) -> dict:
-    return {tp.PROPOSALS: cv.multiarray_msg(decision.proposals, ["proposal", "step", "action"]),
-            tp.Q_VALUES: cv.multiarray_msg(decision.q_values, [selected_label(decision.selected)]),
-            tp.REFINEMENT: cv.multiarray_msg(decision.refinement, ["step", "action"])}
+def trace_messages(decision, sent: np.ndarray | None = None) -> dict:
+    """The trace topics; `policy/limits` (what the motion limits moved, sent - refined) only when they did."""
+    trace = {tp.PROPOSALS: cv.multiarray_msg(decision.proposals, ["proposal", "step", "action"]),
+             tp.Q_VALUES: cv.multiarray_msg(decision.q_values, [selected_label(decision.selected)]),
+             tp.REFINEMENT: cv.multiarray_msg(decision.refinement, ["step", "action"])}
+    if sent is not None and not np.array_equal(sent, decision.chunk):
+        trace[tp.LIMITS] = cv.multiarray_msg(sent - decision.chunk, ["step", "action"])
+    return trace
 
 
 class PolicyRuntime:
@@ -82,16 +90,19 @@ class PolicyRuntime:
     when that is negative, this node's p99 decision latency rounded up to steps."""
 
     def __init__(self, policy, seed: int = 0, strict_labels: bool = False, warn: Callable[[str], None] = print,
-                 execution: str = "naive", inference_delay: int = -1):
-        self.policy, self.strict_labels, self.warn = policy, strict_labels, warn
+                 execution: str = "naive", inference_delay: int = -1, limits: MotionLimits | None = None):
+        self.policy, self.seed, self.strict_labels, self.warn = policy, seed, strict_labels, warn
         self.execution, self.inference_delay = execution, inference_delay
+        low, high = policy.config["action_low"], policy.config["action_high"]
+        self.limits = limits or MotionLimits.build(policy.action_dim, low, high)
         self.expected_labels = observation_labels(policy.env, policy.obs_dim)
         self.joint_names = action_labels(policy.env, policy.action_dim)
         self.dt_ns = DEFAULT_DT_NS
         self.counts: Counter = Counter()
         self.latency = LatencyStats()
         self.episode: dict | None = None
-        self.last: Answer | None = None
+        self.last: Answer | None = None       # the last decision
+        self.sent: TimedChunk | None = None   # the last chunk sent (a decision or a hold): what runs now
         # observation stamps answered since the last event (bounded: a robot without events never clears it)
         self.answered_since_event: deque[int] = deque(maxlen=4096)
         self.last_start_ns: int | None = None  # stamp of the last start event
@@ -105,7 +116,7 @@ class PolicyRuntime:
         event = cv.event_from_msg(msg)  # every field validated (type, finiteness, range)
         if event["event"] == "start":
             self.policy.reset(event["seed"])
-            self.episode, self.last = event, None
+            self.episode, self.last, self.sent = event, None, None
             self.dt_ns = event.get("dt_ns", self.dt_ns)
             self.counts["episodes"] += 1
             start = event.get("stamp_ns")
@@ -122,6 +133,13 @@ class PolicyRuntime:
         self.answered_since_event.clear()
         return event
 
+    def forget_episode(self) -> None:
+        """The `~/reset` service: no episode, no previous chunk; the seed parameter rules until a start event."""
+        self.policy.reset(self.seed)
+        self.episode, self.last, self.sent, self.last_start_ns = None, None, None, None
+        self.answered_since_event.clear()
+        self.counts["resets"] += 1
+
     # ---- observations ----
     def check_labels(self, names) -> None:
         if list(names) == self.expected_labels:
@@ -134,13 +152,18 @@ class PolicyRuntime:
             self.warn(f"observation labels differ from the policy's (read by position anyway): got "
                       f"{list(names)[:4]}..., expected {self.expected_labels[:4]}...")
 
-    def answer(self, msg) -> Answer:
-        """Observation message -> Answer; raises MessageRejected for input the node must not act on."""
+    def parse(self, msg) -> tuple[int, np.ndarray]:
+        """Observation message -> (stamp, obs); raises MessageRejected for input the node must not act on."""
         stamp, obs = cv.observation_from_msg(msg, self.policy.obs_dim)
         if np.abs(obs).max() > OBS_ABS_LIMIT:
             bad = np.flatnonzero(np.abs(obs) > OBS_ABS_LIMIT)[:5].tolist()
             raise cv.MessageRejected("out_of_range", f"observation entries {bad} exceed |x| <= {OBS_ABS_LIMIT:g}")
         self.check_labels(msg.name)
+        return stamp, obs
+
+    def answer(self, msg) -> Answer:
+        """Observation message -> Answer; raises MessageRejected for input the node must not act on."""
+        stamp, obs = self.parse(msg)
         if self.last is not None and stamp == self.last.stamp_ns:
             # A re-sent observation: answering again would consume noise and diverge from evaluation.
             self.counts["repeated"] += 1
@@ -156,11 +179,39 @@ class PolicyRuntime:
         if not all(np.isfinite(a).all() for a in (decision.chunk, decision.proposals, decision.refinement)):
             raise NonFiniteDecision(f"the policy returned NaN/inf for the observation at stamp {stamp}; "
                                     "no chunk is published (the bridge holds, as for a late chunk)")
-        chunk = cv.chunk_msg(decision.chunk, stamp, self.dt_ns, self.joint_names)
-        self.last = Answer(stamp, obs, chunk, trace_messages(decision), decision)
+        sent, limited = self.limits.apply(decision.chunk, self.action_before(stamp))
+        self.count_limits(limited)
+        chunk = cv.chunk_msg(sent, stamp, self.dt_ns, self.joint_names)
+        self.last = Answer(stamp, obs, chunk, trace_messages(decision, sent), decision, sent=sent, limited=limited)
+        self.sent = TimedChunk(stamp, self.dt_ns, sent)
         self.answered_since_event.append(stamp)
         self.counts["chunks"] += 1
         return self.last
+
+    def hold(self, stamp_ns: int, reason: str):
+        """The hold chunk (zero action throughout) answering `stamp_ns`; it replaces what runs from then."""
+        actions = hold_chunk(self.policy.horizon, self.policy.action_dim)
+        self.sent = TimedChunk(stamp_ns, self.dt_ns, actions)
+        self.counts[reason] += 1
+        return cv.chunk_msg(actions, stamp_ns, self.dt_ns, self.joint_names)
+
+    def count_limits(self, limited: LimitCounts) -> None:
+        if limited.clipped:
+            self.counts["limited_chunks"] += 1
+            self.counts["limited_bound_values"] += limited.bound
+            self.counts["limited_rate_values"] += limited.rate
+
+    def schedule(self) -> RealtimeSchedule:
+        schedule = RealtimeSchedule()
+        if self.sent is not None:
+            schedule.add(self.sent)
+        return schedule
+
+    def action_before(self, stamp_ns: int) -> np.ndarray:
+        """The action that runs in the tick before `stamp_ns` (the rate limit's reference for point 0): the
+        last sent chunk's point scheduled then, the zero action (hold) where it has none."""
+        zero = np.zeros(self.policy.action_dim, dtype=np.float32)
+        return committed_actions(self.schedule(), stamp_ns - self.dt_ns, 1, zero, self.dt_ns)[0]
 
     def delay_steps(self) -> int:
         """d for `replace`/`rtc`: the fixed parameter, else the p99 decision latency in whole control steps."""
@@ -172,13 +223,10 @@ class PolicyRuntime:
         return int(min(max(d, 0), self.policy.horizon - 1))
 
     def committed(self, stamp_ns: int) -> np.ndarray:
-        """(d, A): what runs at the d ticks from `stamp_ns` on: the previous chunk's points scheduled then
+        """(d, A): what runs at the d ticks from `stamp_ns` on: the last sent chunk's points scheduled then
         (the bridge's rule, trainer/execution.py), the zero action (hold) where it has none."""
-        schedule = RealtimeSchedule()
-        if self.last is not None and self.last.decision is not None:
-            schedule.add(TimedChunk(self.last.stamp_ns, self.dt_ns, self.last.decision.chunk))
         zero = np.zeros(self.policy.action_dim, dtype=np.float32)
-        return committed_actions(schedule, stamp_ns, self.delay_steps(), zero, self.dt_ns)
+        return committed_actions(self.schedule(), stamp_ns, self.delay_steps(), zero, self.dt_ns)
 
     def diagnostics(self) -> dict:
         lat = {f"latency_{k}": v for k, v in self.latency.summary().items()}

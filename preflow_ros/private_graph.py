@@ -45,7 +45,9 @@ class Observer:
         self.events: list[dict] = []
         self.diagnostics: dict[str, dict] = {}  # status name -> its latest {key: value}
         self.diagnostics_stamp_ns: dict[str, int] = {}  # status name -> its latest header stamp
+        self.diagnostics_level: dict[str, tuple[int, str]] = {}  # status name -> (level, message), latest
         self._publishers: dict = {}
+        self._clients: dict = {}
 
     # ---- subscriptions ----
     def subscribe(self, topic: str, msg_type, callback, qos=None):
@@ -82,6 +84,7 @@ class Observer:
         def received(msg) -> None:
             values = cv.diagnostics_values(msg)
             self.diagnostics.update(values)
+            self.diagnostics_level.update({st.name: (st.level[0], st.message) for st in msg.status})
             self.diagnostics_stamp_ns.update(dict.fromkeys(values, cv.stamp_to_ns(msg.header.stamp)))
 
         self.subscribe(tp.DIAGNOSTICS, DiagnosticArray, received)
@@ -108,15 +111,19 @@ class Observer:
         pub = self.publisher(topic, msg_type)
         return self.spin_until(lambda: pub.get_subscription_count() > 0, timeout)
 
+    def call(self, srv_type, name: str, request=None, timeout: float = 30.0):
+        """Call service `name` and return its response (AssertionError when it does not answer)."""
+        client = self._clients.get(name) or self._clients.setdefault(name, self.node.create_client(srv_type, name))
+        assert client.wait_for_service(timeout_sec=timeout), f"{name} not available"
+        future = client.call_async(srv_type.Request() if request is None else request)
+        assert self.spin_until(future.done, timeout), f"{name} did not answer"
+        return future.result()
+
     def call_reset(self, timeout: float = 30.0):
         """Call the bridge's ~/reset (std_srvs/Trigger); returns the response."""
         from std_srvs.srv import Trigger
 
-        client = self.node.create_client(Trigger, "/sim_bridge/reset")
-        assert client.wait_for_service(timeout_sec=timeout), "sim_bridge ~/reset not available"
-        future = client.call_async(Trigger.Request())
-        assert self.spin_until(future.done, timeout), "~/reset did not answer"
-        return future.result()
+        return self.call(Trigger, "/sim_bridge/reset", timeout=timeout)
 
     # ---- spinning ----
     def spin_once(self, timeout: float) -> None:

@@ -24,7 +24,8 @@ from pathlib import Path
 import numpy as np
 
 from preflow_ros import rerun_view as rv
-from preflow_ros.mujoco_scene import TaskScene, planned_path, scene_for_task
+from preflow_ros.decision_paths import decision_paths, planned_path
+from preflow_ros.mujoco_scene import TaskScene, scene_for_task
 
 DEFAULT_URL = "rerun+http://127.0.0.1:9876/proxy"
 MODES = ("off", "live", "file")
@@ -188,16 +189,15 @@ def log_decision(rec, proposals, q_values, selected: int, refinement, chunk, act
         rec.log(rv.LATENCY, rr.Scalars(float(latency_ms)))
     if effector is None:
         return
-    paths = [planned_path(effector, p, scale) for p in proposals]
-    order = np.argsort(q)  # low Q first, so the better proposals are drawn on top
-    rec.log(rv.PROPOSALS, rr.LineStrips3D([paths[k] for k in order], colors=colors[order],
-                                          radii=[rv.PROPOSAL_RADIUS] * len(paths)))
-    refined = planned_path(effector, chunk, scale)
-    rec.log(rv.SELECTED, rr.LineStrips3D([paths[selected]], colors=[rv.SELECTED_RGBA], radii=[rv.SELECTED_RADIUS]))
-    rec.log(rv.REFINED, rr.LineStrips3D([refined], colors=[rv.REFINED_RGBA], radii=[rv.REFINED_RADIUS]))
-    rec.log(rv.WAYPOINTS, rr.Points3D(np.vstack([paths[selected][1:], refined[1:]]), radii=[-3.0],
-                                      colors=[rv.SELECTED_RGBA] * (len(refined) - 1) +
-                                             [rv.REFINED_RGBA] * (len(refined) - 1)))
+    dp = decision_paths(effector, proposals, q, selected, chunk, scale)
+    order = dp.draw_order
+    rec.log(rv.PROPOSALS, rr.LineStrips3D([dp.proposals[k] for k in order], colors=dp.colors[order],
+                                          radii=[rv.PROPOSAL_RADIUS] * len(dp.proposals)))
+    rec.log(rv.SELECTED, rr.LineStrips3D([dp.selected], colors=[rv.SELECTED_RGBA], radii=[rv.SELECTED_RADIUS]))
+    rec.log(rv.REFINED, rr.LineStrips3D([dp.sent], colors=[rv.REFINED_RGBA], radii=[rv.REFINED_RADIUS]))
+    n = len(dp.sent) - 1
+    rec.log(rv.WAYPOINTS, rr.Points3D(np.vstack([dp.selected[1:], dp.sent[1:]]), radii=[-3.0],
+                                      colors=[rv.SELECTED_RGBA] * n + [rv.REFINED_RGBA] * n))
     if executed is not None and len(executed) > 1:
         rec.log(rv.EXECUTED, rr.LineStrips3D([np.asarray(executed)], colors=[rv.EXECUTED_RGBA],
                                              radii=[rv.EXECUTED_RADIUS]))

@@ -1,9 +1,12 @@
 """Node parameters declared from one table per node, with descriptions, bounds and choices.
 
-Each node lists its parameters once as `Param` rows; `declare` declares them read-only (the
-nodes read them at start-up; changing the checkpoint or the env mid-run is a restart) and
-validates choices and bounds, so a bad YAML value stops the node with one clear message.
-The YAML files under `config/` mirror these tables; a test keeps the two in sync.
+Each node lists its parameters once as `Param` rows. `declare` declares them and validates choices and
+bounds. The sim bridge declares them read-only and reads them at start-up (a bad YAML value stops it
+with one clear message); the lifecycle policy node keeps them writable while unconfigured and reads
+them at configure (`read`), so a supervisor can fix a value and configure again. A row with
+`numbers=True` is a list of numbers (a YAML list, or one number): it defaults to unset (None), as ROS
+parameter files cannot hold an empty list. The YAML files under `config/` mirror these tables; a test
+keeps the two in sync.
 """
 from __future__ import annotations
 
@@ -24,10 +27,23 @@ class Param:
     choices: tuple = ()
     min: float | None = None
     max: float | None = None
+    numbers: bool = False  # a list of numbers; default None (unset)
+    fixed: bool = False    # read once at start-up, read-only even where the others are not
+
+
+def _numbers(spec: Param, value: Any) -> tuple[float, ...]:
+    if value is None:
+        return ()
+    values = list(value) if isinstance(value, (list, tuple)) else [value]
+    if not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in values):
+        raise ParameterError(f"parameter {spec.name}={value!r} must be a number or a list of numbers")
+    return tuple(float(v) for v in values)
 
 
 def check(spec: Param, value: Any) -> Any:
-    """Validate one value against its row; returns it unchanged."""
+    """Validate one value against its row; returns it (a `numbers` row as a tuple of floats)."""
+    if spec.numbers:
+        return _numbers(spec, value)
     if spec.choices and value not in spec.choices:
         raise ParameterError(f"parameter {spec.name}={value!r} must be one of {list(spec.choices)}")
     if spec.min is not None and value < spec.min:
@@ -37,17 +53,26 @@ def check(spec: Param, value: Any) -> Any:
     return value
 
 
-def declare(node, table: Sequence[Param]) -> SimpleNamespace:
-    """Declare every row on `node` (read-only, described) and return the validated values."""
+def declare(node, table: Sequence[Param], read_only: bool = True, validate: bool = True) -> SimpleNamespace:
+    """Declare every row on `node` (described; read-only unless asked) and return the values, validated
+    unless `validate` is False (the lifecycle node validates at configure, where a failure is not fatal)."""
     from rcl_interfaces.msg import ParameterDescriptor
 
     values = {}
     for spec in table:
         extra = f" (one of {', '.join(map(str, spec.choices))})" if spec.choices else ""
-        descriptor = ParameterDescriptor(description=spec.description + extra, read_only=True)
-        values[spec.name] = check(spec, node.declare_parameter(spec.name, spec.default, descriptor).value)
+        descriptor = ParameterDescriptor(description=spec.description + extra, read_only=read_only or spec.fixed,
+                                         dynamic_typing=spec.numbers)
+        value = node.declare_parameter(spec.name, spec.default, descriptor).value
+        values[spec.name] = check(spec, value) if validate or spec.fixed else value
     return SimpleNamespace(**values)
 
 
+def read(node, table: Sequence[Param]) -> SimpleNamespace:
+    """The current, validated values of every row (ParameterError on the first bad one)."""
+    return SimpleNamespace(**{spec.name: check(spec, node.get_parameter(spec.name).value) for spec in table})
+
+
 def defaults(table: Sequence[Param]) -> dict[str, Any]:
-    return {spec.name: spec.default for spec in table}
+    """The defaults a parameter file can state (unset number lists are left out: YAML lists cannot be empty)."""
+    return {spec.name: spec.default for spec in table if spec.default is not None}

@@ -21,14 +21,22 @@ REFINEMENT = "policy/refinement"
 # std_msgs/Float32, ms from observation received to chunk published (beyond DESIGN's table: the
 # node's own timing, recorded so replay and Rerun can show latency over time).
 LATENCY = "policy/latency"
+# std_msgs/Float32MultiArray [h, A], only for a chunk the motion limits changed: sent minus refined.
+LIMITS = "policy/limits"
+# std_msgs/String (JSON) per hold chunk sent without a decision: {"reason", "stamp_ns", "silence_ms"?}.
+HOLD = "policy/hold"
+# visualization_msgs/MarkerArray per decision: the K proposals' gripper paths, the pick, the chunk sent.
+PROPOSAL_MARKERS = "policy/proposal_markers"
 # Standard ROS health topic; both nodes publish their counters and latency here.
 DIAGNOSTICS = "diagnostics"
-RESET_SERVICE = "~/reset"
+RESET_SERVICE = "~/reset"      # sim_bridge: start a new episode; policy_node: forget the episode state
+ENABLE_SERVICE = "~/enable"    # policy_node (std_srvs/SetBool): false = hold chunks, no decisions
 
 # depth per topic; all RELIABLE. Observation depth 1: only the newest state matters.
 # action_chunk 100: a flood of bad chunks must not push the one valid answer out of the queue.
 DEPTH = {OBSERVATION: 1, ACTION_CHUNK: 100, JOINT_STATES: 10, EXECUTED_ACTION: 10, REWARD: 50, EPISODE_EVENT: 10,
-         PROPOSALS: 10, Q_VALUES: 10, REFINEMENT: 10, LATENCY: 10, DIAGNOSTICS: 10}
+         PROPOSALS: 10, Q_VALUES: 10, REFINEMENT: 10, LATENCY: 10, LIMITS: 10, HOLD: 10, PROPOSAL_MARKERS: 5,
+         DIAGNOSTICS: 10}
 # The event publisher keeps only the latest event for late joiners: a node that starts mid-run
 # must learn the current episode, not replay old starts (which would reseed it wrongly).
 EVENT_PUBLISHER_DEPTH = 1

@@ -4,6 +4,7 @@ the console scripts after `pip install`. ros2cli is not on PyPI, so the test doe
 from __future__ import annotations
 
 import os
+import signal
 import shutil
 import subprocess
 import sys
@@ -113,9 +114,28 @@ def test_pip_install_puts_console_scripts_on_path_and_the_ament_marker_in_share(
         assert os.access(prefix / "bin" / exe, os.X_OK), exe
     assert (prefix / "share" / "ament_index" / "resource_index" / "packages" / "preflow_ros").is_file()
     assert (prefix / "share" / "preflow_ros" / "config" / "policy_node.yaml").is_file()
-    # The script runs the installed code: a bad checkpoint is one clear line and exit code 2.
-    env = {**os.environ, "PYTHONPATH": str(prefix / "lib" / PYVER / "site-packages")}
-    run = subprocess.run([str(prefix / "bin" / "policy_node"), "--ros-args", "-p", "checkpoint:=/nonexistent/ckpt"],
-                         env=env, capture_output=True, text=True, timeout=120)
+    # The script runs the installed code: a bad checkpoint fails configure with one clear line and the
+    # node stays up, unconfigured (a lifecycle node is fixed and reconfigured, not restarted); a bad
+    # start-up parameter is one clear line and exit code 2.
+    from preflow_ros.processes import DomainLease, localhost_env
+
+    lease = DomainLease()  # localhost only, on a domain of its own
+    env = {**localhost_env(lease.domain_id), "PYTHONPATH": str(prefix / "lib" / PYVER / "site-packages")}
+    exe = str(prefix / "bin" / "policy_node")
+    node = subprocess.Popen([exe, "--ros-args", "-p", "checkpoint:=/nonexistent/ckpt"], env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    lines = []
+    for line in node.stdout:
+        lines.append(line)
+        if "configure failed" in line:
+            break
+    node.send_signal(signal.SIGINT)
+    rest, _ = node.communicate(timeout=60)
+    log = "".join(lines) + rest
+    assert "configure failed, staying unconfigured: not a checkpoint: /nonexistent/ckpt" in log, log
+    assert node.returncode == 0 and "Traceback" not in log, log
+    run = subprocess.run([exe, "--ros-args", "-p", "diagnostics_period:=0.0"], env=env, capture_output=True,
+                         text=True, timeout=120)
+    lease.close()
     assert run.returncode == 2 and "policy_node: error:" in run.stderr and "Traceback" not in run.stderr
     assert own_script.exists() == had_own_script  # the venv's own install is intact

@@ -1,0 +1,123 @@
+"""What stands between a decision and the robot, without ROS: motion limits and the freshness watchdog.
+
+Both are the node's, not the policy's: the policy (trainer/policy.py) proposes, these bound what is sent
+and decide when nothing fresh enough came in to decide on. Rules in docs/ros.md#safe-stop-rules.
+
+- `MotionLimits`: per-dimension bounds [lower, upper] and a bound on the change between consecutive
+  actions, applied to a chunk after refinement: inside the chunk (point k against k - 1) and across the
+  chunk switch (point 0 against the action that runs just before it). Bounds are applied first, then the
+  rate, point by point, so the sent chunk satisfies both (the rate bound can only pull a point towards
+  the previous one, which lies inside the bounds). Every clipped entry is counted.
+- `Watchdog`: armed by a fresh observation, it trips once when none follows within the timeout.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+class LimitsError(ValueError):
+    """Limits that cannot be applied (NaN, inverted, negative, wrong length): refused at configure."""
+
+
+def _per_dim(name: str, values, dim: int, default: float) -> np.ndarray:
+    """[] -> default everywhere; one value -> every dimension; else exactly one per action dimension."""
+    values = [float(v) for v in (values or ())]
+    if not values:
+        return np.full(dim, default, dtype=np.float64)
+    if len(values) == 1:
+        values = values * dim
+    if len(values) != dim:
+        raise LimitsError(f"{name} has {len(values)} values; give 1 or one per action dimension ({dim})")
+    out = np.asarray(values, dtype=np.float64)
+    if np.isnan(out).any():
+        raise LimitsError(f"{name} contains NaN: {values}")
+    return out
+
+
+@dataclass
+class LimitCounts:
+    """What one application changed: entries moved by the bounds and by the rate bound."""
+
+    bound: int = 0
+    rate: int = 0
+
+    @property
+    def clipped(self) -> bool:
+        return bool(self.bound or self.rate)
+
+
+@dataclass
+class MotionLimits:
+    lower: np.ndarray       # (A,)
+    upper: np.ndarray       # (A,)
+    max_change: np.ndarray  # (A,), inf = unbounded
+
+    @classmethod
+    def build(cls, action_dim: int, env_low: float, env_high: float, lower=(), upper=(), max_change=()):
+        """The limits from node parameters; empty ones default to the env's bounds and no rate bound."""
+        lo = _per_dim("action_lower", lower, action_dim, env_low)
+        hi = _per_dim("action_upper", upper, action_dim, env_high)
+        rate = _per_dim("max_action_change", max_change, action_dim, math.inf)
+        if (bad := np.flatnonzero(lo > hi)).size:
+            raise LimitsError(f"action_lower > action_upper in dimension(s) {bad.tolist()}: "
+                              f"{lo[bad].tolist()} > {hi[bad].tolist()}")
+        if (bad := np.flatnonzero(rate < 0)).size:
+            raise LimitsError(f"max_action_change must be >= 0, got {rate[bad].tolist()} in dimension(s) "
+                              f"{bad.tolist()}")
+        return cls(lo, hi, rate)
+
+    def describe(self) -> dict:
+        return {"action_lower": self.lower.tolist(), "action_upper": self.upper.tolist(),
+                "max_action_change": [None if math.isinf(v) else v for v in self.max_change.tolist()]}
+
+    def apply(self, chunk: np.ndarray, previous: np.ndarray) -> tuple[np.ndarray, LimitCounts]:
+        """(h, A) chunk, (A,) the action before its first point -> the limited chunk (float32) and counts."""
+        chunk = np.asarray(chunk, dtype=np.float64)
+        bounded = np.clip(chunk, self.lower, self.upper)
+        counts = LimitCounts(bound=int(np.count_nonzero(bounded != chunk)))
+        if np.isinf(self.max_change).all():
+            return bounded.astype(np.float32), counts
+        out, prev = np.empty_like(bounded), np.asarray(previous, dtype=np.float64)
+        for k in range(len(bounded)):  # h points: each is bounded against the one sent before it
+            out[k] = np.clip(bounded[k], prev - self.max_change, prev + self.max_change)
+            prev = out[k]
+        counts.rate = int(np.count_nonzero(out != bounded))
+        return out.astype(np.float32), counts
+
+
+@dataclass
+class Watchdog:
+    """Trips once when `timeout_ns` pass after the last fresh observation; disarmed until the next one.
+
+    Armed only inside an episode (between a fresh observation and an end event, a deactivation or a
+    disable): between episodes silence is expected, not a fault."""
+
+    timeout_ns: int
+    last_ns: int | None = None   # monotonic time of the last fresh observation while armed
+    tripped_at: list[int] = field(default_factory=list)
+
+    @property
+    def armed(self) -> bool:
+        return self.last_ns is not None
+
+    def fresh(self, now_ns: int) -> None:
+        self.last_ns = now_ns
+
+    def disarm(self) -> None:
+        self.last_ns = None
+
+    def check(self, now_ns: int) -> int | None:
+        """The silence in ns when it trips now (then disarmed), else None."""
+        if self.timeout_ns <= 0 or self.last_ns is None or now_ns - self.last_ns < self.timeout_ns:
+            return None
+        silence, self.last_ns = now_ns - self.last_ns, None
+        self.tripped_at.append(now_ns)
+        return silence
+
+
+def hold_chunk(horizon: int, action_dim: int) -> np.ndarray:
+    """The safe chunk: the zero action throughout (OGBench's relative control: stay, keep the gripper)."""
+    return np.zeros((horizon, action_dim), dtype=np.float32)

@@ -1,0 +1,195 @@
+"""The policy node as a managed node, over DDS: every lifecycle transition driven by a lifecycle_msgs
+client, the watchdog's hold when the observation stream stops mid-episode, enable/disable and reset,
+motion limits on the sent chunks, the markers read back, and the per-concern diagnostics."""
+from __future__ import annotations
+
+import functools
+import json
+
+import numpy as np
+import pytest
+from lifecycle_msgs.srv import ChangeState, GetState
+from rcl_interfaces.msg import Parameter as ParameterMsg
+from rcl_interfaces.msg import ParameterType, ParameterValue
+from rcl_interfaces.srv import SetParameters
+from sensor_msgs.msg import JointState
+from std_msgs.msg import String
+from std_srvs.srv import SetBool, Trigger
+from trajectory_msgs.msg import JointTrajectory
+from visualization_msgs.msg import MarkerArray
+
+from preflow_ros import conversions as cv
+from preflow_ros import topics as tp
+from preflow_ros.bench_watchdog import DT_NS, episode_start, stall_trials, summary
+from preflow_ros.decision_paths import ACTION_POSITION_SCALE_M, effector_from_observation, planned_path
+from preflow_ros.labels import observation_labels
+from preflow_ros.lifecycle_client import transition_id
+from preflow_ros.markers import paths_from_markers
+from preflow_ros.node_health import ERROR, WARN
+from ros_helpers import ENV, RosGraph, chunk_array, tiny_checkpoint
+
+LABELS = observation_labels(ENV, 28)
+NODE = "/policy_node"
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory):
+    return tiny_checkpoint(tmp_path_factory.mktemp("ckpt") / "tiny", num_proposals=4)
+
+
+def state(g) -> str:
+    return g.observer.call(GetState, f"{NODE}/get_state").current_state.label
+
+
+def change(g, name: str) -> bool:
+    request = ChangeState.Request()
+    request.transition.id = transition_id(name, state(g))
+    return g.observer.call(ChangeState, f"{NODE}/change_state", request).success
+
+
+def set_string(g, name: str, value: str):
+    param = ParameterMsg(name=name, value=ParameterValue(type=ParameterType.PARAMETER_STRING, string_value=value))
+    return g.observer.call(SetParameters, f"{NODE}/set_parameters", SetParameters.Request(parameters=[param]))
+
+
+@functools.cache
+def pool() -> list:
+    from preflow_ros.bench_latency import observation_pool
+
+    return observation_pool(16)
+
+
+def observation(i: int, stamp_ns: int) -> JointState:
+    msg = JointState(name=LABELS, position=pool()[i % 16].tolist())
+    msg.header.stamp = cv.ns_to_stamp(stamp_ns)
+    return msg
+
+
+def answer(g, chunks: list, msg, timeout: float = 30.0):
+    seen = len(chunks)
+    g.observer.publish(tp.OBSERVATION, msg)
+    assert g.observer.spin_until(lambda: len(chunks) > seen, timeout), g.log("policy_node")[-2000:]
+    return chunks[-1]
+
+
+def is_hold(msg) -> bool:
+    return not np.any(chunk_array(msg))
+
+
+def test_every_lifecycle_transition_over_dds(tmp_path, checkpoint):
+    with RosGraph(tmp_path) as g:
+        chunks = g.observer.collect(tp.ACTION_CHUNK, JointTrajectory)
+        g.start("policy_node", checkpoint="/nonexistent/ckpt", autostart=False, record_dir=str(tmp_path / "bags"))
+        assert state(g) == "unconfigured"
+        # a failed configure: still alive, unconfigured, the reason in diagnostics
+        assert not change(g, "configure") and state(g) == "unconfigured" and g.alive("policy_node")
+        assert g.observer.spin_until(lambda: g.observer.diagnostics_level.get("policy_node: decisions", (0, ""))[0]
+                                     == ERROR, 10)
+        assert "/nonexistent/ckpt" in g.observer.diagnostics_level["policy_node: decisions"][1]
+        assert set_string(g, "checkpoint", str(checkpoint)).results[0].successful
+        assert change(g, "configure") and state(g) == "inactive"
+        refused = set_string(g, "checkpoint", "elsewhere").results[0]
+        assert not refused.successful and "configure" in refused.reason
+        # inactive: observations are not answered
+        assert g.observer.wait_for_subscriber(tp.OBSERVATION, JointState)
+        g.observer.publish(tp.OBSERVATION, observation(0, 0))
+        g.observer.spin_for(1.0)
+        assert chunks == []
+        assert change(g, "activate") and state(g) == "active"
+        assert not is_hold(answer(g, chunks, observation(1, 5 * DT_NS)))
+        # deactivate: one hold chunk, then silence
+        assert change(g, "deactivate") and state(g) == "inactive"
+        assert g.observer.spin_until(lambda: len(chunks) == 2, 10) and is_hold(chunks[-1])
+        assert change(g, "activate") and change(g, "deactivate") and change(g, "cleanup")
+        assert state(g) == "unconfigured"
+        # cleanup closed the open bag: finalised (an episode without an end event is kept as incomplete)
+        from preflow_ros.bag_reader import episode_files, read_episode
+
+        bags = episode_files(tmp_path / "bags")
+        assert [b.name for b in bags] == ["episode_0000.incomplete.mcap"]
+        assert len(read_episode(bags[0]).chunks) == 1
+        assert change(g, "configure") and change(g, "activate") and change(g, "shutdown")
+        assert state(g) == "finalized" and g.alive("policy_node")
+        assert g.stop("policy_node") == 0
+
+
+def test_watchdog_holds_within_the_timeout_plus_one_control_period(tmp_path, checkpoint):
+    timeout = 0.3
+    with RosGraph(tmp_path) as g:
+        g.start("policy_node", checkpoint=str(checkpoint), observation_timeout=timeout)
+        results = stall_trials(g.observer, trials=8, timeout_s=timeout, labels=LABELS)
+        s = summary(results, timeout)
+        print("watchdog:", json.dumps(s))
+        assert s["holds"] == 8, results
+        assert all(r["beyond_timeout_ms"] >= 0 for r in results), results  # never early
+        assert s["within_timeout_plus_one_period"] == 8, results
+        assert g.observer.wait_for_diagnostics("policy_node")
+        assert int(g.observer.diagnostics["policy_node"]["watchdog_holds"]) == 8
+
+
+def test_enable_reset_limits_and_markers(tmp_path, checkpoint):
+    limit = 0.05
+    with RosGraph(tmp_path) as g:
+        chunks = g.observer.collect(tp.ACTION_CHUNK, JointTrajectory)
+        markers = g.observer.collect(tp.PROPOSAL_MARKERS, MarkerArray)
+        holds = g.observer.collect(tp.HOLD, String)
+        limited = g.observer.collect(tp.LIMITS, __import__("std_msgs.msg", fromlist=["x"]).Float32MultiArray)
+        g.start("policy_node", checkpoint=str(checkpoint), max_action_change=limit, action_upper=[0.5],
+                record_dir=str(tmp_path / "bags"), observation_timeout=5.0)  # no watchdog hold between steps here
+        pool()
+        assert g.observer.wait_for_subscriber(tp.OBSERVATION, JointState)
+        g.observer.publish(tp.EPISODE_EVENT, episode_start(0, 3, 0))
+        g.observer.spin_for(0.3)
+        previous, sent = np.zeros(5), []
+        for i in range(6):
+            chunk = chunk_array(answer(g, chunks, observation(i, i * 5 * DT_NS)))
+            steps = np.diff(np.vstack([previous, chunk]), axis=0)
+            assert np.all(np.abs(steps) <= limit + 1e-6) and np.all(chunk <= 0.5 + 1e-7), chunk
+            previous = chunk[-1]
+            sent.append(chunk)
+        assert limited, "a random-init policy's chunks must hit a 0.05 rate bound"
+        # markers: K proposals, the pick and the sent chunk, from the gripper in the observation
+        assert g.observer.spin_until(lambda: len(markers) >= 6, 10)
+        paths = paths_from_markers(markers[5])
+        assert len(paths["proposals"]) == 4 and markers[5].markers[1].header.frame_id == "world"
+        start = effector_from_observation(ENV, np.asarray(observation(5, 0).position))
+        np.testing.assert_allclose(paths["sent"][0], planned_path(start, sent[5], np.full(3, ACTION_POSITION_SCALE_M)),
+                                   atol=1e-6)
+        # disable: a hold at once, then every observation answered with a hold and no decision
+        assert g.observer.call(SetBool, f"{NODE}/enable", SetBool.Request(data=False)).success
+        assert g.observer.spin_until(lambda: len(chunks) == 7, 10) and is_hold(chunks[-1])
+        held = answer(g, chunks, observation(6, 6 * 5 * DT_NS))
+        assert is_hold(held) and cv.stamp_to_ns(held.header.stamp) == 6 * 5 * DT_NS
+        assert g.observer.call(SetBool, f"{NODE}/enable", SetBool.Request(data=True)).success
+        assert not is_hold(answer(g, chunks, observation(7, 7 * 5 * DT_NS)))
+        assert g.observer.spin_until(lambda: len(holds) == 2, 10)
+        assert [json.loads(h.data)["reason"] for h in holds] == ["disabled", "disabled"]
+        reset = g.observer.call(Trigger, f"{NODE}/reset")
+        assert reset.success and "seed 0" in reset.message
+        assert g.observer.wait_for_diagnostics("policy_node")
+        values = g.observer.diagnostics["policy_node"]
+        assert int(values["chunks"]) == 7 and int(values["disabled_holds"]) == 2 and int(values["resets"]) == 1
+        assert int(values["limited_chunks"]) >= 1
+        names = {n for n in g.observer.diagnostics_level if n.startswith("policy_node: ")}
+        assert names == {f"policy_node: {c}" for c in ("decisions", "input", "limits", "recording")}
+        assert g.stop("policy_node") == 0
+    # the bag holds the limits and the holds (read by the independent mcap reader)
+    from mcap.reader import make_reader
+
+    from preflow_ros.bag_reader import episode_files
+
+    topics = set()
+    for path in episode_files(tmp_path / "bags"):
+        with open(path, "rb") as f:
+            topics |= {c.topic for c in make_reader(f).get_summary().channels.values()}
+    assert {tp.LIMITS, tp.HOLD} <= {t.lstrip("/") for t in topics}, topics
+
+
+def test_limits_that_cannot_be_applied_leave_the_node_unconfigured(tmp_path, checkpoint):
+    with RosGraph(tmp_path) as g:
+        g.start("policy_node", checkpoint=str(checkpoint), action_lower=[0.5], action_upper=[0.1])
+        assert g.observer.spin_until(lambda: g.observer.diagnostics_level.get("policy_node: decisions", (0, ""))[0]
+                                     == ERROR, 30), g.log("policy_node")[-2000:]
+        assert "action_lower > action_upper" in g.observer.diagnostics_level["policy_node: decisions"][1]
+        assert state(g) == "unconfigured" and g.alive("policy_node")
+        assert WARN < ERROR
