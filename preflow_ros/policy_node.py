@@ -91,6 +91,7 @@ FIXED = {spec.name for spec in PARAMS if spec.fixed}
 class PolicyNode(LifecycleNode):
     def __init__(self, qos: dict):
         super().__init__("policy_node")
+        self.guard_change_state()
         self.qos = qos
         self.p = declare(self, PARAMS, read_only=False, validate=False)  # validated at configure
         self.add_on_set_parameters_callback(self.on_set_parameters)
@@ -163,12 +164,32 @@ class PolicyNode(LifecycleNode):
                                                                 "configure)")
         return SetParametersResult(successful=True)
 
+    def guard_change_state(self) -> None:
+        """rclpy's ~/change_state raises out of the executor for a transition the current state does not
+        have (activate while unconfigured: a supervisor's ordinary mistake), which would end the process.
+        Answered here as rclcpp does: success = false, the node as it was."""
+        from rclpy._rclpy_pybind11 import RCLError
+
+        service = self._service_change_state
+        original = service.callback
+
+        def change_state(request, response):
+            try:
+                return original(request, response)
+            except RCLError as e:
+                self.get_logger().warn(f"refused transition {request.transition.id} "
+                                       f"{request.transition.label!r} in state {self.state}: {e}")
+                response.success = False
+                return response
+
+        service.callback = change_state
+
     # ---- construction (configure) and release (cleanup) ----
     def load_runtime(self):
         import torch
 
         from preflow_ros.policy_runtime import PolicyRuntime
-        from preflow_ros.safety import MotionLimits
+        from preflow_ros.safety import limits_for
         from trainer.policy import Policy
 
         if self.p.torch_threads:
@@ -176,8 +197,7 @@ class PolicyNode(LifecycleNode):
         policy = Policy.load(self.p.checkpoint or None, device=self.p.device,
                              num_proposals=self.p.num_proposals or None, selection=self.p.selection or None,
                              delta=self.p.delta if self.p.delta >= 0 else None, precision=self.p.precision)
-        limits = MotionLimits.build(policy.action_dim, policy.config["action_low"], policy.config["action_high"],
-                                    self.p.action_lower, self.p.action_upper, self.p.max_action_change)
+        limits = limits_for(policy, vars(self.p))
         return PolicyRuntime(policy, self.p.seed, self.p.strict_labels, warn=self.get_logger().warn,
                              execution=self.p.execution, inference_delay=self.p.inference_delay, limits=limits)
 

@@ -17,7 +17,7 @@ import numpy as np
 from preflow_ros import conversions as cv
 from preflow_ros import topics as tp
 from preflow_ros.labels import action_labels, observation_labels
-from preflow_ros.safety import LimitCounts, MotionLimits, hold_chunk
+from preflow_ros.safety import LimitCounts, MotionLimits, action_before, hold_chunk
 from trainer.execution import RTC_GUIDANCE, RealtimeSchedule, TimedChunk, committed_actions
 
 DEFAULT_DT_NS = 50_000_000  # OGBench manipulation control period; episode start events carry the env's own
@@ -208,10 +208,7 @@ class PolicyRuntime:
         return schedule
 
     def action_before(self, stamp_ns: int) -> np.ndarray:
-        """The action that runs in the tick before `stamp_ns` (the rate limit's reference for point 0): the
-        last sent chunk's point scheduled then, the zero action (hold) where it has none."""
-        zero = np.zeros(self.policy.action_dim, dtype=np.float32)
-        return committed_actions(self.schedule(), stamp_ns - self.dt_ns, 1, zero, self.dt_ns)[0]
+        return action_before(self.sent, stamp_ns, self.dt_ns, self.policy.action_dim)
 
     def delay_steps(self) -> int:
         """d for `replace`/`rtc`: the fixed parameter, else the p99 decision latency in whole control steps."""

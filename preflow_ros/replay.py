@@ -27,6 +27,8 @@ import numpy as np
 import torch
 
 from preflow_ros.bag_format import PARTIAL_SUFFIX, SUFFIX, BagError
+from preflow_ros.safety import action_before, limits_for
+from trainer.execution import TimedChunk
 from trainer.machine import describe, machine_info, same_kernels
 
 HELP = "re-check, re-publish (like ros2 bag play) or export to Rerun a recorded episode bag"
@@ -102,12 +104,17 @@ def reproduce(ep, checkpoint: str | None = None, seed: int | None = None, loaded
     if seed is None:
         raise BagError(f"{ep.path}: no seed recorded; pass --seed")
     policy.reset(int(seed))
-    steps, previous, decision = [], None, None
+    # The node's motion limits, as recorded: the chunk it sent is the decision bounded against the chunk
+    # it sent before (preflow_ros/safety.py; hold chunks are not in the action_chunk topic).
+    limits, dt_ns = limits_for(policy, ep.run.get("params", {})), round(ep.chunk_dt * 1e9) if ep.chunk_dt else 50_000_000
+    steps, previous, decision, sent = [], None, None, None
     for i, (stamp, obs) in enumerate(zip(ep.chunk_stamp_ns, ep.decision_obs())):
         if stamp != previous:  # a repeated observation was answered with the same chunk, no new decision
             decision = policy.decide(obs)
+            chunk, _ = limits.apply(decision.chunk, action_before(sent, int(stamp), dt_ns, policy.action_dim))
+            sent = TimedChunk(int(stamp), dt_ns, chunk)
         previous = stamp
-        row = {"decision": i, "stamp_ns": int(stamp), "chunk_max_abs_diff": _max_diff(decision.chunk, ep.chunks[i]),
+        row = {"decision": i, "stamp_ns": int(stamp), "chunk_max_abs_diff": _max_diff(chunk, ep.chunks[i]),
                "selected": decision.selected}
         if i < len(ep.proposals):
             row["proposals_max_abs_diff"] = _max_diff(decision.proposals, ep.proposals[i])

@@ -17,6 +17,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from trainer.execution import RealtimeSchedule, TimedChunk, committed_actions
+
 
 class LimitsError(ValueError):
     """Limits that cannot be applied (NaN, inverted, negative, wrong length): refused at configure."""
@@ -116,6 +118,24 @@ class Watchdog:
         silence, self.last_ns = now_ns - self.last_ns, None
         self.tripped_at.append(now_ns)
         return silence
+
+
+def limits_for(policy, params: dict) -> MotionLimits:
+    """The node's limits from its parameters (as recorded in a bag's run meta, or read at configure)."""
+    low, high = policy.config["action_low"], policy.config["action_high"]
+    return MotionLimits.build(policy.action_dim, low, high, params.get("action_lower") or (),
+                              params.get("action_upper") or (), params.get("max_action_change") or ())
+
+
+def action_before(sent: TimedChunk | None, stamp_ns: int, dt_ns: int, action_dim: int) -> np.ndarray:
+    """The action that runs in the tick before `stamp_ns` (the rate limit's reference for a chunk's point
+    0): the last sent chunk's point scheduled then (trainer/execution.py's rule), the zero action (hold)
+    where it has none."""
+    schedule = RealtimeSchedule()
+    if sent is not None:
+        schedule.add(sent)
+    zero = np.zeros(action_dim, dtype=np.float32)
+    return committed_actions(schedule, stamp_ns - dt_ns, 1, zero, dt_ns)[0]
 
 
 def hold_chunk(horizon: int, action_dim: int) -> np.ndarray:

@@ -1,6 +1,7 @@
 """Bounded fuzzing of the running nodes over DDS (a few thousand messages, about a minute).
 
-Malformed episode events and observations go to a live policy_node, malformed chunks to a live
+Malformed episode events and observations go to a live policy_node, then lifecycle transitions, enable,
+reset and parameter calls at random (`fuzz_node_services`), malformed chunks to a live
 sim_bridge during an episode; then a clean episode must run to its end, no published chunk may hold
 NaN/inf, and both processes must still be alive. The event fields that once killed the node
 (string/list stamps, NaN/inf/huge dt, 2**70 seeds) are in the mix; the event topic is
@@ -66,6 +67,65 @@ def fuzz_chunks(rng: np.random.Generator, n: int) -> list[JointTrajectory]:
     return out
 
 
+def fuzz_node_services(p, rng: random.Random, nrng: np.random.Generator, n: int) -> str:
+    """Lifecycle transitions at random (valid or not in the state, unknown ids and labels), enable and
+    reset calls, parameter sets with bad values (NaN or inverted limits, wrong types), each followed by a
+    few fuzzed observations. The calls go from a node of their own, destroyed afterwards; returns the
+    policy node's state at the end."""
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+    from lifecycle_msgs.srv import ChangeState
+    from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
+    from rcl_interfaces.srv import SetParameters
+    from std_srvs.srv import SetBool, Trigger
+
+    values = [ParameterValue(type=ParameterType.PARAMETER_DOUBLE_ARRAY, double_array_value=[math.nan]),
+              ParameterValue(type=ParameterType.PARAMETER_DOUBLE_ARRAY, double_array_value=[2.0, -2.0]),
+              ParameterValue(type=ParameterType.PARAMETER_DOUBLE, double_value=-1.0),
+              ParameterValue(type=ParameterType.PARAMETER_STRING, string_value="abc"),
+              ParameterValue(type=ParameterType.PARAMETER_INTEGER, integer_value=2 ** 62)]
+    names = ["action_lower", "action_upper", "max_action_change", "observation_timeout", "num_proposals",
+             "checkpoint", "autostart", "no_such_parameter"]
+    node = rclpy.create_node("fuzz_services", context=p.node.context)
+    executor = SingleThreadedExecutor(context=p.node.context)
+    executor.add_node(node)
+    clients = {}
+
+    def call(srv_type, name, request):
+        client = clients.setdefault(name, node.create_client(srv_type, name))
+        assert client.wait_for_service(timeout_sec=30), name
+        future = client.call_async(request)
+        executor.spin_until_future_complete(future, timeout_sec=30)
+        assert future.done(), f"{name} did not answer"
+        return future.result()
+
+    for _ in range(n):
+        kind = rng.choice(["transition", "transition", "label", "enable", "reset", "parameter"])
+        if kind in ("transition", "label"):
+            request = ChangeState.Request()
+            if kind == "label":
+                request.transition.label = rng.choice(["configure", "activate", "deactivate", "bogus", ""])
+            else:
+                request.transition.id = rng.choice([1, 2, 3, 4, 3, 1, 0, 99, 255])  # not 5-7 (shutdown: the end, tested apart)
+            call(ChangeState, "/policy_node/change_state", request)
+        elif kind == "enable":
+            call(SetBool, "/policy_node/enable", SetBool.Request(data=rng.random() < 0.5))
+        elif kind == "reset":
+            call(Trigger, "/policy_node/reset", Trigger.Request())
+        else:
+            param = Parameter(name=rng.choice(names), value=rng.choice(values))
+            call(SetParameters, "/policy_node/set_parameters", SetParameters.Request(parameters=[param]))
+        for msg in fuzz_observations(nrng, 5):
+            p.publish("observation", msg)
+            p.executor.spin_once(timeout_sec=0.0)
+    from lifecycle_msgs.srv import GetState
+
+    state = call(GetState, "/policy_node/get_state", GetState.Request()).current_state.label
+    executor.shutdown()
+    node.destroy_node()
+    return state
+
+
 def rejected_enough(policy: dict) -> bool:
     """The policy node has counted the fuzzed events and observations as rejected."""
     events = int(policy.get("rejected_bad_event", 0)) + int(policy.get("rejected_bad_json", 0))
@@ -93,6 +153,9 @@ def test_fuzzed_events_observations_and_chunks_never_stop_a_node_or_reach_the_wi
         p.spin_until(lambda: rejected_enough(p.diagnostics.get("policy_node", {})), timeout=30)
         assert g.alive("policy_node"), g.log("policy_node")[-3000:]
         assert rejected_enough(p.diagnostics["policy_node"]), p.diagnostics["policy_node"]
+        final_state = fuzz_node_services(p, rng, nrng, 150)
+        assert g.alive("policy_node"), g.log("policy_node")[-3000:]
+        assert final_state in ("unconfigured", "inactive", "active")
 
         # The node restarts and meets the last bad event again (TRANSIENT_LOCAL): it must keep serving.
         assert g.stop("policy_node") == 0
@@ -110,7 +173,7 @@ def test_fuzzed_events_observations_and_chunks_never_stop_a_node_or_reach_the_wi
         assert g.alive("policy_node") and g.alive("sim_bridge")
         bridge = p.diagnostics["sim_bridge"]
         logs = g.log("policy_node") + g.log("sim_bridge")
-    assert started
+    assert started, logs[-6000:]
     assert p.ends()[0]["length"] == 200  # the clean episode ran to its end
     assert sum(int(v) for k, v in bridge.items() if k.startswith("rejected_")) >= 100
     assert not any(k.endswith("_errors") for k in bridge), bridge

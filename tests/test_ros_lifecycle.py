@@ -81,6 +81,8 @@ def test_every_lifecycle_transition_over_dds(tmp_path, checkpoint):
         chunks = g.observer.collect(tp.ACTION_CHUNK, JointTrajectory)
         g.start("policy_node", checkpoint="/nonexistent/ckpt", autostart=False, record_dir=str(tmp_path / "bags"))
         assert state(g) == "unconfigured"
+        # a transition the state does not have is refused, not fatal (rclpy would raise out of the executor)
+        assert not change(g, "activate") and not change(g, "cleanup") and g.alive("policy_node")
         # a failed configure: still alive, unconfigured, the reason in diagnostics
         assert not change(g, "configure") and state(g) == "unconfigured" and g.alive("policy_node")
         assert g.observer.spin_until(lambda: g.observer.diagnostics_level.get("policy_node: decisions", (0, ""))[0]
@@ -183,6 +185,12 @@ def test_enable_reset_limits_and_markers(tmp_path, checkpoint):
         with open(path, "rb") as f:
             topics |= {c.topic for c in make_reader(f).get_summary().channels.values()}
     assert {tp.LIMITS, tp.HOLD} <= {t.lstrip("/") for t in topics}, topics
+    # replay applies the recorded limits: the six limited chunks before the disable are reproduced exactly
+    from preflow_ros.bag_reader import read_episode
+    from preflow_ros.replay import reproduce
+
+    rows = reproduce(read_episode(episode_files(tmp_path / "bags")[0]))["steps"]
+    assert [r["chunk_max_abs_diff"] for r in rows[:6]] == [0.0] * 6, rows[:6]
 
 
 def test_limits_that_cannot_be_applied_leave_the_node_unconfigured(tmp_path, checkpoint):
