@@ -201,3 +201,34 @@ def test_limits_that_cannot_be_applied_leave_the_node_unconfigured(tmp_path, che
         assert "action_lower > action_upper" in g.observer.diagnostics_level["policy_node: decisions"][1]
         assert state(g) == "unconfigured" and g.alive("policy_node")
         assert WARN < ERROR
+
+
+def test_a_frozen_simulator_mid_episode_gets_a_hold_and_the_episode_goes_on(tmp_path, checkpoint):
+    """Real time, the real bridge: SIGSTOP freezes it mid-episode (a hung camera driver); the node sends
+    one hold within the timeout plus a control period of its last observation, then serves again."""
+    import signal
+    import time
+
+    timeout = 0.5
+    with RosGraph(tmp_path) as g:
+        arrivals = []
+        g.observer.subscribe(tp.OBSERVATION, JointState, lambda m: arrivals.append(time.perf_counter_ns()))
+        chunks = []
+        g.observer.subscribe(tp.ACTION_CHUNK, JointTrajectory, lambda m: chunks.append((time.perf_counter_ns(), m)))
+        g.start("policy_node", checkpoint=str(checkpoint), observation_timeout=timeout)
+        g.start("sim_bridge", episodes=1, mode="realtime")
+        assert g.observer.spin_until(lambda: len(arrivals) >= 10, 90), g.log("sim_bridge")[-2000:]
+        g.procs["sim_bridge"].send_signal(signal.SIGSTOP)
+        try:
+            frozen_at = len(arrivals)
+            assert g.observer.spin_until(lambda: any(is_hold(m) for _, m in chunks), timeout + 2.0)
+        finally:
+            g.procs["sim_bridge"].send_signal(signal.SIGCONT)
+        hold_ns = next(t for t, m in chunks if is_hold(m))
+        last_obs_ns = arrivals[frozen_at - 1]
+        waited_ms = (hold_ns - last_obs_ns) / 1e6
+        assert timeout * 1e3 <= waited_ms <= timeout * 1e3 + 50, waited_ms  # the timeout plus one control period
+        assert g.observer.spin_until(g.observer.finished, 60), g.log("sim_bridge")[-2000:]
+        assert g.observer.ends()[0]["length"] == 200
+        assert g.observer.wait_for_diagnostics("policy_node")
+        assert int(g.observer.diagnostics["policy_node"]["watchdog_holds"]) == 1
