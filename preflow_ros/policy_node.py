@@ -98,6 +98,9 @@ class PolicyNode(LifecycleNode):
         self.state, self.configure_error, self.enabled = "unconfigured", "", True
         self.runtime = self.recording = self.viz = None
         self.watchdog, self.watchdog_tripped, self.last_obs_stamp = Watchdog(0), False, None
+        # Inside an episode? None: no episode events seen (a robot without them: every answer arms the
+        # watchdog); True between a start and its end event; False after an end (silence is expected).
+        self.in_episode: bool | None = None
         self.entities: list = []  # what configure creates and cleanup destroys
         self.health = HealthReport("policy_node")
         # Health, enable and reset exist in every state: a supervisor sees why a node is not active.
@@ -271,7 +274,7 @@ class PolicyNode(LifecycleNode):
                 self.destroy_timer(entity)
         self.entities.clear()
         self.runtime = self.recording = self.viz = None
-        self.state, self.watchdog_tripped, self.last_obs_stamp = "unconfigured", False, None
+        self.state, self.watchdog_tripped, self.last_obs_stamp, self.in_episode = "unconfigured", False, None, None
         self.watchdog.disarm()
 
     def close_outputs(self) -> None:
@@ -310,7 +313,9 @@ class PolicyNode(LifecycleNode):
             return
         if event["event"] in ("end", "finished"):  # between episodes silence is expected
             self.watchdog.disarm()
-            self.watchdog_tripped = False
+            self.watchdog_tripped, self.in_episode = False, False
+        elif event["event"] == "start":
+            self.in_episode = True
         if self.recording is not None:
             self.guard("recording", lambda: self.recording.on_event(event, msg, self.now_ns()))
         if self.viz is not None:
@@ -341,7 +346,8 @@ class PolicyNode(LifecycleNode):
             time.sleep(wait_s)
         self.chunk_pub.publish(answer.chunk)
         if not answer.repeated:
-            self.watchdog.fresh(time.monotonic_ns())  # waiting for the next state starts now
+            if self.in_episode is not False:
+                self.watchdog.fresh(time.monotonic_ns())  # waiting for the next state starts now
             self.watchdog_tripped = False
             self.publish_decision(answer, msg, time.perf_counter_ns() - received)
 
@@ -372,7 +378,7 @@ class PolicyNode(LifecycleNode):
             return f"the node is {self.state}: nothing to reset"
         self.runtime.forget_episode()
         self.watchdog.disarm()
-        self.watchdog_tripped, self.last_obs_stamp = False, None
+        self.watchdog_tripped, self.last_obs_stamp, self.in_episode = False, None, None
         return f"episode state cleared; seed {self.runtime.seed} until the next start event"
 
     # ---- safety ----
