@@ -161,9 +161,12 @@ def test_fuzzed_events_observations_and_chunks_never_stop_a_node_or_reach_the_wi
         assert g.stop("policy_node") == 0
         p.events.clear()  # the probe hears its own fuzz too (two are valid "finished"): the bridge's from here on
         p.publish("episode/event", String(data=KNOWN_KILLERS[0]))
-        g.start("policy_node", checkpoint=str(checkpoint), record_dir=str(tmp_path / "bags"))
+        # The bridge first, and the probe matched with its event publisher, before a policy makes it start:
+        # the event topic keeps only the latest event, so a start published before the match is missed.
         g.start("sim_bridge", episodes=1, seed=0)
         assert p.wait_for_subscriber("action_chunk", JointTrajectory)
+        assert p.spin_until(lambda: p.node.count_publishers("episode/event") >= 2, timeout=60)
+        g.start("policy_node", checkpoint=str(checkpoint), record_dir=str(tmp_path / "bags"))
         started = p.spin_until(lambda: any(e["event"] == "start" for e in p.events), timeout=60)
         for msg in fuzz_chunks(nrng, 1200):  # during the episode, at the bridge
             p.publish("action_chunk", msg)
