@@ -35,7 +35,7 @@ setup(
         "tensorboard",
         "matplotlib",
     ],
-    extras_require={"test": ["pytest", "rosbags", "catkin_pkg", "colcon-core", "colcon-ros",
+    extras_require={"test": ["pytest", "ruff>=0.8,<0.9", "rosbags", "catkin_pkg", "colcon-core", "colcon-ros",
                              "colcon-python-setup-py", "colcon-package-information",
                              "colcon-package-selection"], "sweep": ["ray"]},
     zip_safe=False,

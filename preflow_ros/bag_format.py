@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 
 from preflow_ros import topics as tp
+from trainer.errors import UserError
 
 PROFILE = "ros2"  # MCAP header profile of rosbag2's MCAP plugin
 
@@ -52,7 +53,7 @@ EPISODE_FIELDS: dict[str, tuple[str, ...]] = {
 RECORD_FIELDS = ("complete", "run", "episode", "outcome", "rosbag2")
 
 
-class BagError(ValueError):
+class BagError(UserError, ValueError):
     """A bag that cannot be written or read: missing, corrupt, not rosbag2 MCAP, or misused recorder."""
 
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 import time
 
 from preflow_ros import ros2msg
+from trainer.errors import ConfigError
 
 
 def qos_profile(profiles: list[dict]):
@@ -40,7 +41,7 @@ def play(raw, rate: float = 1.0, topics: list[str] | None = None, wait_for_subsc
     import rclpy
 
     if rate <= 0:
-        raise ValueError(f"--rate must be positive, got {rate}")
+        raise ConfigError(f"--rate must be positive, got {rate}")
     messages = [m for m in raw.messages if not topics or m.topic in topics or m.topic.lstrip("/") in topics]
     owns_context = not rclpy.ok()
     if owns_context:

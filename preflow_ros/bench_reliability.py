@@ -23,8 +23,8 @@ from pathlib import Path
 from preflow_ros import conversions as cv
 from preflow_ros.bench_latency import DRIVER, ENV, _percentiles, finish, observation_pool
 from preflow_ros.private_graph import PrivateGraph
-from trainer.machine import describe, machine_info
 from trainer.bench import busy_process
+from trainer.machine import describe, machine_info
 
 
 def measure_threads(threads: int, contention: bool, seconds: float, rate: float, workdir: Path) -> dict:
@@ -97,7 +97,8 @@ def measure_flood(flood_rate: float, episodes: int, workdir: Path, flood_resend_
     ends = [(t, e) for t, e in events if e["event"] == "end"]
     steps = sum(e["length"] for _, e in ends)
     bridge = diag.get("sim_bridge", {})
-    return {"flood_rate": flood_rate, "flood_resend_timeout": flood_resend_timeout, "episodes": len(ends), "steps_per_s": round(steps / (ends[-1][0] - starts[0]), 1),
+    return {"flood_rate": flood_rate, "flood_resend_timeout": flood_resend_timeout, "episodes": len(ends),
+            "steps_per_s": round(steps / (ends[-1][0] - starts[0]), 1),
             "flood_chunks_sent": sent, "resends": int(bridge.get("resends", 0)),
             "rejected_stale": int(bridge.get("rejected_stale", 0))}
 

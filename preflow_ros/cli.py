@@ -9,9 +9,11 @@ import importlib
 import importlib.util
 import sys
 
-from trainer.cli import LazyCommand, main as trainer_main
+from trainer.cli import LazyCommand
+from trainer.cli import main as trainer_main
 
-ROS_COMMANDS = {"demo": "preflow_ros.demo", "replay": "preflow_ros.replay", "improve": "preflow_ros.improve"}
+ROS_COMMANDS = {"demo": "preflow_ros.demo", "replay": "preflow_ros.replay", "improve": "preflow_ros.improve",
+                "finetune": "preflow_ros.finetune"}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -12,11 +12,13 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
+from trainer.errors import ConfigError, UserError
+
 HELP = "run sim_bridge + policy_node over ROS 2 (lockstep episodes, bags + .rrd written)"
 STARTUP_TIMEOUT_S = 120.0
 
 
-class DemoError(ValueError):
+class DemoError(UserError, ValueError):
     """The demo could not complete (a node died or stalled); the message points at its log."""
 
 
@@ -89,7 +91,7 @@ def run(args) -> dict:
     from preflow_ros.private_graph import PrivateGraph
 
     if args.episodes < 1:
-        raise ValueError("--episodes must be >= 1")
+        raise ConfigError("--episodes must be >= 1")
     out = Path(args.out).resolve()
     (out / "logs").mkdir(parents=True, exist_ok=True)
     env_name = args.env or _policy_env(args.checkpoint)
@@ -127,7 +129,7 @@ def realtime_params(policy: dict, bridge: dict, delay: int, execution: str,
     policy answers half a period before the delay-th tick, and the bridge asks for the next chunk `delay`
     points early (`hold`: when its chunk is done), as trainer/execution.py's strategies do."""
     if delay < 0:
-        raise ValueError(f"--inference-delay must be >= 0, got {delay}")
+        raise ConfigError(f"--inference-delay must be >= 0, got {delay}")
     policy = {**policy, "execution": execution if execution in ("replace", "rtc") else "naive",
               "inference_delay": delay, "min_decision_ms": max(0.0, (delay - 0.5) * period_ms)}
     bridge = {**bridge, "mode": "realtime", "request_lead": 0 if execution == "hold" else delay}

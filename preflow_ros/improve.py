@@ -21,6 +21,8 @@ import csv
 import json
 from pathlib import Path
 
+from trainer.errors import ConfigError
+
 HELP = "deploy, record episode bags, fine-tune on them, redeploy (R rounds), with success per round"
 EVAL_SEED = 700_000  # held-out seeds: far from demo/eval defaults and from the served seeds
 
@@ -58,22 +60,22 @@ def _serve(checkpoint: str | None, out: Path, episodes: int, seed: int) -> list[
 
 
 def _finetune(start: str | None, bag_dirs: list[Path], args, out: Path) -> Path:
-    from trainer.cli import cmd_train
+    from preflow_ros.finetune import BagOptions, finetune
+    from trainer.cli import train_config
     from trainer.policy import EMBEDDED_POLICY
+    from trainer.train import train
 
     ckpt = out / "checkpoint"
     if (out / "summary.json").exists():
         return ckpt
-    ns = argparse.Namespace(method=None, env=None, config=None, dataset_path=args.dataset_path, dataset_dir=None,
-                            out=str(out), steps=args.steps, seed=0, online_steps=None, resume=ckpt.exists(),
-                            no_progress=True, json=None, precision=None,
-                            checkpoint=start or str(EMBEDDED_POLICY), bags=",".join(map(str, bag_dirs)) or None,
-                            bags_incomplete=False, bags_skip_bad=False, bags_any_checkpoint=False)
-    extra = ["--eval_episodes", "0", "--threads", str(args.threads), "--log_interval", "100",
-             "--save_interval", "500", "--snapshot_interval", "0"]
-    if bag_dirs and args.dataset_path:
-        extra += ["--bags_share", str(args.bags_share)]
-    cmd_train(ns, extra)
+    cfg = train_config(checkpoint=start or str(EMBEDDED_POLICY), dataset_path=args.dataset_path, out=str(out),
+                       steps=args.steps, seed=0, eval_episodes=0, threads=args.threads, log_interval=100,
+                       save_interval=500, snapshot_interval=0)
+    if bag_dirs:
+        share = args.bags_share if args.dataset_path else None
+        finetune(cfg, BagOptions(",".join(map(str, bag_dirs)), share=share), resume=ckpt.exists(), progress=False)
+    else:  # the control: the offline data alone
+        train(cfg, resume=ckpt.exists(), progress=False)
     return ckpt
 
 
@@ -94,9 +96,9 @@ def _evaluate(checkpoint: str | None, args, path: Path) -> dict:
 
 def run(args) -> dict:
     if args.control and not args.dataset_path:
-        raise ValueError("--control fine-tunes on the offline data alone: give --dataset-path")
+        raise ConfigError("--control fine-tunes on the offline data alone: give --dataset-path")
     if args.rounds < 1 or args.episodes < 1 or args.steps < 1:
-        raise ValueError("--rounds, --episodes and --steps must be >= 1")
+        raise ConfigError("--rounds, --episodes and --steps must be >= 1")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     rows = [_row(0, "start", args.checkpoint, 0, None, _evaluate(args.checkpoint, args, out / "eval_start.json"))]

@@ -12,6 +12,8 @@ from __future__ import annotations
 import argparse
 import sys
 
+from trainer.errors import ConfigError
+
 # Transition ids of lifecycle_msgs/msg/Transition; shutdown depends on the state it leaves.
 TRANSITIONS = {"configure": 1, "cleanup": 2, "activate": 3, "deactivate": 4}
 SHUTDOWN_FROM = {"unconfigured": 5, "inactive": 6, "active": 7}
@@ -20,10 +22,10 @@ SHUTDOWN_FROM = {"unconfigured": 5, "inactive": 6, "active": 7}
 def transition_id(name: str, current: str) -> int:
     if name == "shutdown":
         if current not in SHUTDOWN_FROM:
-            raise ValueError(f"no shutdown transition from {current!r}")
+            raise ConfigError(f"no shutdown transition from {current!r}")
         return SHUTDOWN_FROM[current]
     if name not in TRANSITIONS:
-        raise ValueError(f"unknown transition {name!r}; one of {[*TRANSITIONS, 'shutdown']}")
+        raise ConfigError(f"unknown transition {name!r}; one of {[*TRANSITIONS, 'shutdown']}")
     return TRANSITIONS[name]
 
 

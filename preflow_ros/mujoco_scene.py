@@ -20,6 +20,7 @@ import numpy as np
 
 from preflow_ros.labels import num_cubes
 from trainer.envs import mujoco_model_data
+from trainer.errors import ConfigError
 from trainer.rollout import chunk_steps
 
 VISIBLE_GROUPS = (0, 1, 2)    # MuJoCo's viewer default: group 3+ are collision-only geoms here
@@ -197,7 +198,7 @@ def scene_for_task(task: str, env=None) -> TaskScene:
         env = make_env(task)
     model = mujoco_model_data(env)[0]
     if model is None:
-        raise ValueError(f"{task}: not a MuJoCo env, no scene to draw")
+        raise ConfigError(f"{task}: not a MuJoCo env, no scene to draw")
     return TaskScene(task, MujocoScene(model), action_position_scale(env), num_cubes(task))
 
 

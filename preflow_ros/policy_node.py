@@ -23,7 +23,6 @@ import time
 from pathlib import Path
 
 import numpy as np
-
 from diagnostic_msgs.msg import DiagnosticArray
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.lifecycle import LifecycleNode, TransitionCallbackReturn

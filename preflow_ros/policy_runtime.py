@@ -227,5 +227,7 @@ class PolicyRuntime:
 
     def diagnostics(self) -> dict:
         lat = {f"latency_{k}": v for k, v in self.latency.summary().items()}
-        timing = {} if self.execution == "naive" else {"execution": self.execution, "inference_delay_steps": self.delay_steps()}
-        return {"episode": (self.episode or {}).get("episode", -1), **lat, **timing, **dict(sorted(self.counts.items()))}
+        timing = {} if self.execution == "naive" else {"execution": self.execution,
+                                                       "inference_delay_steps": self.delay_steps()}
+        episode = (self.episode or {}).get("episode", -1)
+        return {"episode": episode, **lat, **timing, **dict(sorted(self.counts.items()))}

@@ -34,7 +34,8 @@ def message_types() -> dict:
     from trajectory_msgs.msg import JointTrajectory
 
     return {tp.EPISODE_EVENT: String, tp.OBSERVATION: JointState, tp.ACTION_CHUNK: JointTrajectory,
-            tp.JOINT_STATES: JointState, tp.EXECUTED_ACTION: JointState, tp.REWARD: Float32, tp.PROPOSALS: Float32MultiArray,
+            tp.JOINT_STATES: JointState, tp.EXECUTED_ACTION: JointState, tp.REWARD: Float32,
+            tp.PROPOSALS: Float32MultiArray,
             tp.Q_VALUES: Float32MultiArray, tp.REFINEMENT: Float32MultiArray, tp.LATENCY: Float32,
             tp.DIAGNOSTICS: DiagnosticArray}
 

@@ -23,7 +23,6 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-
 import torch
 
 from preflow_ros.bag_format import PARTIAL_SUFFIX, SUFFIX, BagError
@@ -106,7 +105,8 @@ def reproduce(ep, checkpoint: str | None = None, seed: int | None = None, loaded
     policy.reset(int(seed))
     # The node's motion limits, as recorded: the chunk it sent is the decision bounded against the chunk
     # it sent before (preflow_ros/safety.py; hold chunks are not in the action_chunk topic).
-    limits, dt_ns = limits_for(policy, ep.run.get("params", {})), round(ep.chunk_dt * 1e9) if ep.chunk_dt else 50_000_000
+    limits = limits_for(policy, ep.run.get("params", {}))
+    dt_ns = round(ep.chunk_dt * 1e9) if ep.chunk_dt else 50_000_000
     steps, previous, decision, sent = [], None, None, None
     for i, (stamp, obs) in enumerate(zip(ep.chunk_stamp_ns, ep.decision_obs())):
         if stamp != previous:  # a repeated observation was answered with the same chunk, no new decision

@@ -26,6 +26,7 @@ import numpy as np
 from preflow_ros import rerun_view as rv
 from preflow_ros.decision_paths import decision_paths, planned_path
 from preflow_ros.mujoco_scene import TaskScene, scene_for_task
+from trainer.errors import ConfigError
 
 DEFAULT_URL = "rerun+http://127.0.0.1:9876/proxy"
 MODES = ("off", "live", "file")
@@ -37,12 +38,12 @@ def open_stream(mode: str, path: str | Path | None = None, url: str | None = Non
     import rerun as rr
 
     if mode not in ("live", "file"):
-        raise ValueError(f"rerun mode must be live or file, got {mode!r}")
+        raise ConfigError(f"rerun mode must be live or file, got {mode!r}")
     rec = rr.RecordingStream(application_id, recording_id=recording_id)
     layout = rv.blueprint()
     if mode == "file":
         if not path:
-            raise ValueError("rerun mode 'file' needs a path for the .rrd")
+            raise ConfigError("rerun mode 'file' needs a path for the .rrd")
         Path(path).parent.mkdir(parents=True, exist_ok=True)
         rec.save(str(path), default_blueprint=layout)
     else:
@@ -414,7 +415,7 @@ def open_live_view(mode: str, path: str | Path | None = None, url: str | None = 
                    task: str | None = None) -> LiveView | None:
     """The node's view, or None for `off`."""
     if mode not in MODES:
-        raise ValueError(f"rerun mode must be one of {MODES}, got {mode!r}")
+        raise ConfigError(f"rerun mode must be one of {MODES}, got {mode!r}")
     return None if mode == "off" else LiveView(mode, path, url, task)
 
 
@@ -440,7 +441,7 @@ def export_episode(ep, out: str | Path, env=None) -> dict:
     from trainer.envs import make_env
 
     if not ep.env:
-        raise ValueError(f"{ep.path}: the bag names no env/task, cannot rebuild the scene")
+        raise ConfigError(f"{ep.path}: the bag names no env/task, cannot rebuild the scene")
     env = env or make_env(ep.env)
     ts = scene_for_task(ep.env, env)
     seed = ep.episode.get("seed", ep.policy_seed)

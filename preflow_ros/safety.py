@@ -17,10 +17,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from trainer.errors import UserError
 from trainer.execution import RealtimeSchedule, TimedChunk, committed_actions
 
 
-class LimitsError(ValueError):
+class LimitsError(UserError, ValueError):
     """Limits that cannot be applied (NaN, inverted, negative, wrong length): refused at configure."""
 
 

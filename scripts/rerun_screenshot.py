@@ -47,9 +47,9 @@ def wait_port(port: int, proc: subprocess.Popen, what: str, timeout: float = 60.
             return
         except OSError:
             if proc.poll() is not None:
-                raise SystemExit(f"{what} exited with code {proc.returncode}")
+                raise SystemExit(f"{what} exited with code {proc.returncode}") from None
             if time.monotonic() > deadline:
-                raise SystemExit(f"{what} did not open 127.0.0.1:{port} in {timeout:.0f} s")
+                raise SystemExit(f"{what} did not open 127.0.0.1:{port} in {timeout:.0f} s") from None
             time.sleep(0.2)
 
 

@@ -38,7 +38,8 @@ class RosGraph(PrivateGraph):
     """A PrivateGraph with the tests' settings: torch on one thread in every node, diagnostics
     every 0.5 s, and an observer ("test_probe") that follows episode events and diagnostics."""
 
-    DEFAULTS = {"policy_node": {"torch_threads": 1, "stats_period": 0.5, "diagnostics_period": 0.5}, "sim_bridge": {"diagnostics_period": 0.5}}
+    DEFAULTS = {"policy_node": {"torch_threads": 1, "stats_period": 0.5, "diagnostics_period": 0.5},
+                "sim_bridge": {"diagnostics_period": 0.5}}
 
     def __init__(self, workdir: Path):
         super().__init__(workdir, node_name="test_probe", spin_period=0.05)

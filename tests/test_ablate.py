@@ -46,6 +46,7 @@ def test_ablate_over_training_writes_a_row_per_snapshot_and_setting(tiny_dataset
     import csv
 
     from conftest import tiny_config
+
     from trainer.train import train
 
     run = tmp_path / "run"

@@ -52,17 +52,24 @@ def test_no_import_cycle_between_project_modules():
 
 
 @pytest.mark.unit
-def test_the_trainer_runs_without_ros():
-    """The trainer may read bags (pure-Python MCAP modules of preflow_ros) but never imports rclpy or message
-    packages, so `preflow train` works on a machine without ROS."""
+def test_the_trainer_imports_nothing_of_preflow_ros_or_sim_bridge():
+    """The trainer owns the method and learns from any sampler (`trainer.train.TrainingData`); turning
+    bags into transitions is preflow_ros's job. No trainer module imports the ROS side, lazily or not."""
     mods = _modules()
-    trainer_mods = sorted(m for m in mods if m.startswith("trainer"))
-    lazy = sorted({d for m in trainer_mods for d in _imports(mods[m]) if d in mods and not d.startswith("trainer")})
+    up = sorted(f"{m} -> {d}" for m in mods if m.startswith("trainer") for d in _imports(mods[m])
+                if d.split(".")[0] in ("preflow_ros", "sim_bridge"))
+    assert not up, "the trainer imports the ROS side: " + "; ".join(up)
+
+
+@pytest.mark.unit
+def test_the_trainer_runs_without_ros():
+    """Importing every trainer module loads no rclpy or message package, so `preflow train` works on a
+    machine without ROS."""
+    trainer_mods = sorted(m for m in _modules() if m.startswith("trainer"))
     code = ("import importlib, sys\n"
-            f"for m in {trainer_mods + lazy!r}: importlib.import_module(m)\n"
+            f"for m in {trainer_mods!r}: importlib.import_module(m)\n"
             "print(sorted({n.split('.')[0] for n in sys.modules} & {'rclpy', 'std_msgs', 'diagnostic_msgs', "
-            "'rosidl_runtime_py'}))")
+            "'rosidl_runtime_py', 'preflow_ros', 'sim_bridge'}))")
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr[-2000:]
-    assert lazy, "expected the trainer's lazy bag imports to be found"
-    assert out.stdout.strip() == "[]", f"importing the trainer loaded ROS: {out.stdout}"
+    assert out.stdout.strip() == "[]", f"importing the trainer loaded ROS or the ROS side: {out.stdout}"

@@ -1,4 +1,4 @@
-"""Episode bags -> chunk transitions -> a fine-tuned checkpoint (`preflow train --checkpoint --bags`),
+"""Episode bags -> chunk transitions -> a fine-tuned checkpoint (`preflow finetune --checkpoint --bags`),
 and the deploy/record/fine-tune loop (`preflow improve`) over real ROS."""
 from __future__ import annotations
 
@@ -9,9 +9,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from bag_helpers import record_inprocess
 from ros_helpers import ENV, tiny_checkpoint
+
 from trainer.data.episodes import RecordedEpisode, decision_transitions
 
 DT = 50_000_000
@@ -32,7 +32,8 @@ def test_lockstep_transitions_follow_the_online_buffer_semantics():
     t, stats = decision_transitions(ep, horizon=3, discount=GAMMA)
     assert stats.transitions == 3 and stats.executed_from == "action_chunk"
     assert np.allclose(t["rewards"], [-(1 + GAMMA + GAMMA ** 2)] * 2 + [-(1 + GAMMA)])
-    assert t["valid"].tolist() == [1, 1, 0] and t["masks"].tolist() == [1, 1, 0] and t["terminals"].tolist() == [0, 0, 1]
+    assert t["valid"].tolist() == [1, 1, 0] and t["masks"].tolist() == [1, 1, 0]
+    assert t["terminals"].tolist() == [0, 0, 1]
     assert np.allclose(t["next_observations"][:2], ep.decision_obs[1:])
     assert np.allclose(t["actions"][2].reshape(3, 2)[:2], ep.chunks[2][:2]) and not t["actions"][2][4:].any()
 
@@ -97,10 +98,11 @@ def test_real_bags_become_transitions_from_the_executed_actions(recorded):
 
 
 def test_unfit_bags_are_refused_by_name_or_skipped_when_asked(recorded, tmp_path):
+    from bag_helpers import observation_msg, scalar_msg
+
     from preflow_ros.bag_dataset import load_bag_transitions
     from preflow_ros.bag_format import BagError
     from preflow_ros.bag_writer import EpisodeRecorder
-    from bag_helpers import observation_msg, scalar_msg
 
     ckpt, bags = recorded
     other = _expect(ckpt)
@@ -135,7 +137,7 @@ def test_finetune_from_bags_records_the_bags_and_resumes(recorded, tiny_dataset,
     ckpt, bags = recorded
     hashes = {p.name: sha256_file(p) for p in bags.iterdir()}
     out = tmp_path / "ft"
-    base = [sys.executable, "-m", "preflow_ros.cli", "train", "--checkpoint", str(ckpt), "--bags", str(bags),
+    base = [sys.executable, "-m", "preflow_ros.cli", "finetune", "--checkpoint", str(ckpt), "--bags", str(bags),
             "--bags-incomplete", "--dataset-path", str(tiny_dataset), "--out", str(out), "--no-progress",
             "--eval_episodes", "0", "--threads", "1", "--save_interval", "5", "--log_interval", "5"]
     r = subprocess.run(base + ["--steps", "10"], capture_output=True, text=True, timeout=600)
@@ -151,10 +153,23 @@ def test_finetune_from_bags_records_the_bags_and_resumes(recorded, tiny_dataset,
 
 def test_finetune_refuses_to_change_the_networks(recorded, tmp_path):
     ckpt, bags = recorded
-    r = subprocess.run([sys.executable, "-m", "preflow_ros.cli", "train", "--checkpoint", str(ckpt), "--bags",
+    r = subprocess.run([sys.executable, "-m", "preflow_ros.cli", "finetune", "--checkpoint", str(ckpt), "--bags",
                         str(bags), "--bags-incomplete", "--out", str(tmp_path / "x"), "--steps", "1",
                         "--agent.hidden", "64,64"], capture_output=True, text=True, timeout=300)
     assert r.returncode == 2 and "changes the networks" in r.stderr and "Traceback" not in r.stderr
+
+
+@pytest.mark.parametrize("argv,message", [
+    (["finetune", "--bags", "bags/sample", "--steps", "5"], "needs --checkpoint"),
+    (["train", "--bags", "bags/sample", "--steps", "5"], "unknown config key 'bags'"),
+])
+def test_bags_without_a_checkpoint_are_one_error_line(tmp_path, argv, message):
+    """Once an UnboundLocalError traceback (no dataset, no checkpoint): now one line, exit 2, no run dir."""
+    out = tmp_path / "x"
+    r = subprocess.run([sys.executable, "-m", "preflow_ros.cli", *argv, "--out", str(out)], capture_output=True,
+                       text=True, timeout=300, cwd=Path(__file__).resolve().parents[1])
+    assert r.returncode == 2 and message in r.stderr and "Traceback" not in r.stderr, r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1 and not out.exists()
 
 
 @pytest.mark.ros

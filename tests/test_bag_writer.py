@@ -4,13 +4,13 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import bag_helpers as bh
 import numpy as np
 import pytest
 import yaml
 
 from preflow_ros.bag_format import BagError
 from preflow_ros.bag_writer import EpisodeRecorder
-import bag_helpers as bh
 
 K, H, A, D = 3, 4, 5, 7
 RUN_META = {"checkpoint": {"path": "/ckpt", "sha256": "ab" * 32, "config": {"env": "cube-single", "horizon": H}},

@@ -10,8 +10,16 @@ import gymnasium
 import numpy as np
 import pytest
 
-from trainer.diagnose import (aggregate, copy_env, diagnose, reward_fn, rollout_return, spearman, start_states,
-                              state_metrics)
+from trainer.diagnose import (
+    aggregate,
+    copy_env,
+    diagnose,
+    reward_fn,
+    rollout_return,
+    spearman,
+    start_states,
+    state_metrics,
+)
 
 ENV = "cube-single-play-singletask-task1-v0"
 

@@ -93,6 +93,7 @@ def test_nan_in_batch_is_reported_by_field():
 
 def test_nan_in_dataset_stops_training_with_clear_error(tiny_dataset, tmp_path):
     from conftest import tiny_config
+
     from trainer.train import train
 
     with np.load(tiny_dataset) as f:

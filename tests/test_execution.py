@@ -113,7 +113,8 @@ def test_the_env_receives_the_scheduled_points_and_zeros_while_holding(policy, e
         expected = np.zeros(5, np.float32) if d < 0 else rec.chunks[d][k]
         assert np.array_equal(action, expected)
     jumps = [np.linalg.norm(np.float64(a) - np.float64(b)) for a, b in zip(logged.actions[1:], logged.actions)]
-    assert np.isclose(sum(ep.switch_jumps) + sum(ep.inner_deltas), sum(jumps[ep.executed.index((0, 2)):]))  # after start-up
+    after_start_up = jumps[ep.executed.index((0, 2)):]
+    assert np.isclose(sum(ep.switch_jumps) + sum(ep.inner_deltas), sum(after_start_up))
 
 
 def test_strategies_and_delays_are_checked():

@@ -7,8 +7,13 @@ import torch
 from trainer.agents.base import expectile_loss, pessimistic_value
 from trainer.agents.preflow import PReFlowAgent
 from trainer.config import AgentConfig
-from trainer.flows import reference_bridge, reference_variance, reference_velocity, refinement_velocity_target
-from trainer.flows import euler_rollout
+from trainer.flows import (
+    euler_rollout,
+    reference_bridge,
+    reference_variance,
+    reference_velocity,
+    refinement_velocity_target,
+)
 from trainer.networks import CriticEnsemble, VelocityField
 
 F64 = torch.float64
@@ -44,7 +49,8 @@ def test_velocity_target_matches_autograd_lean_adjoint(t):
     lam_t = lean_adjoint_autograd(t, lam1)
     assert torch.allclose(lam_t, t / reference_variance(torch.tensor(t, dtype=F64)) * lam1, rtol=1e-3, atol=1e-5)
     sigma2 = 2 * (1 - t) / t
-    v_from_adjoint = reference_velocity(y_t, torch.tensor(t, dtype=F64)) - sigma2 / 2 * lam_t   # v0 - sigma^2 lambda / 2
+    # v0 - sigma^2 lambda / 2
+    v_from_adjoint = reference_velocity(y_t, torch.tensor(t, dtype=F64)) - sigma2 / 2 * lam_t
     v_closed = refinement_velocity_target(y_t, torch.tensor(t, dtype=F64), grad_q, tau, delta)
     assert torch.allclose(v_closed, v_from_adjoint, rtol=1e-3, atol=1e-5)
 

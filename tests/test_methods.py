@@ -4,8 +4,8 @@ import json
 
 import pytest
 import torch
-
 from conftest import tiny_config
+
 from trainer.agents import METHODS
 from trainer.agents.qam import qam_adjoint_targets
 from trainer.checkpoint import load_checkpoint, load_train_state

@@ -16,8 +16,7 @@ from trainer.agents import make_agent
 from trainer.bench_step import synthetic_batch
 from trainer.config import AgentConfig
 from trainer.networks import MLP, CriticEnsemble, VelocityField, linear_gelu
-from trainer.precision import (PrecisionError, bf16_supported, compute_precision, gradient_cosines,
-                               resolve_precision)
+from trainer.precision import PrecisionError, bf16_supported, compute_precision, gradient_cosines, resolve_precision
 from trainer.update import make_optimizer, update_step
 
 needs_bf16 = pytest.mark.skipif(not bf16_supported("cpu"), reason="this CPU has no bf16 matmul kernels")
@@ -240,6 +239,7 @@ def test_bf16_training_step_is_finite_and_learns_the_same_direction():
 @pytest.mark.slow
 def test_compare_runs_overlays_two_runs(tiny_dataset, tmp_path):
     from conftest import tiny_config
+
     from trainer.compare_runs import main as compare
     from trainer.train import train
 

@@ -12,10 +12,9 @@ import sys
 import time
 from pathlib import Path
 
+import bag_helpers as bh
 import numpy as np
 import pytest
-
-import bag_helpers as bh
 
 ROOT = Path(__file__).resolve().parents[1]
 HELPERS = Path(bh.__file__)

@@ -95,10 +95,9 @@ def _decision(k: int, rng, selected=None):
 
 @pytest.mark.unit
 def test_live_view_logs_k_bars_episodes_and_the_decision(tmp_path):
-    from trainer.envs import make_env
-
     from preflow_ros import rerun_view as rv
     from preflow_ros.rerun_viz import open_live_view
+    from trainer.envs import make_env
 
     assert open_live_view("off", tmp_path / "off.rrd", task=TASK) is None and not (tmp_path / "off.rrd").exists()
     obs, _ = make_env(TASK).reset(seed=0)

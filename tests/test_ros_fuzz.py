@@ -15,6 +15,7 @@ import random
 
 import numpy as np
 import pytest
+from ros_helpers import ENV, RosGraph, chunk_array, tiny_checkpoint
 from sensor_msgs.msg import JointState
 from std_msgs.msg import String
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
@@ -22,7 +23,6 @@ from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 from preflow_ros import conversions as cv
 from preflow_ros.bag_reader import episode_files, read_episode
 from preflow_ros.labels import observation_labels
-from ros_helpers import ENV, RosGraph, chunk_array, tiny_checkpoint
 
 LABELS = observation_labels(ENV, 28)
 KNOWN_KILLERS = ['{"event": "start", "seed": 1, "stamp_ns": "abc"}', '{"event": "start", "seed": 1, "stamp_ns": [1]}',
@@ -73,10 +73,10 @@ def fuzz_node_services(p, rng: random.Random, nrng: np.random.Generator, n: int)
     few fuzzed observations. The calls go from a node of their own, destroyed afterwards; returns the
     policy node's state at the end."""
     import rclpy
-    from rclpy.executors import SingleThreadedExecutor
     from lifecycle_msgs.srv import ChangeState
     from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
     from rcl_interfaces.srv import SetParameters
+    from rclpy.executors import SingleThreadedExecutor
     from std_srvs.srv import SetBool, Trigger
 
     values = [ParameterValue(type=ParameterType.PARAMETER_DOUBLE_ARRAY, double_array_value=[math.nan]),
@@ -106,7 +106,8 @@ def fuzz_node_services(p, rng: random.Random, nrng: np.random.Generator, n: int)
             if kind == "label":
                 request.transition.label = rng.choice(["configure", "activate", "deactivate", "bogus", ""])
             else:
-                request.transition.id = rng.choice([1, 2, 3, 4, 3, 1, 0, 99, 255])  # not 5-7 (shutdown: the end, tested apart)
+                # not 5-7: shutdown is the end, tested apart
+                request.transition.id = rng.choice([1, 2, 3, 4, 3, 1, 0, 99, 255])
             call(ChangeState, "/policy_node/change_state", request)
         elif kind == "enable":
             call(SetBool, "/policy_node/enable", SetBool.Request(data=rng.random() < 0.5))

@@ -4,14 +4,13 @@ the console scripts after `pip install`. ros2cli is not on PyPI, so the test doe
 from __future__ import annotations
 
 import os
-import signal
 import shutil
+import signal
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
-
 from ros_helpers import RosGraph, tiny_checkpoint
 
 REPO = Path(__file__).resolve().parents[1]

@@ -12,6 +12,7 @@ from lifecycle_msgs.srv import ChangeState, GetState
 from rcl_interfaces.msg import Parameter as ParameterMsg
 from rcl_interfaces.msg import ParameterType, ParameterValue
 from rcl_interfaces.srv import SetParameters
+from ros_helpers import ENV, RosGraph, chunk_array, tiny_checkpoint
 from sensor_msgs.msg import JointState
 from std_msgs.msg import String
 from std_srvs.srv import SetBool, Trigger
@@ -26,7 +27,6 @@ from preflow_ros.labels import observation_labels
 from preflow_ros.lifecycle_client import transition_id
 from preflow_ros.markers import paths_from_markers
 from preflow_ros.node_health import ERROR, WARN
-from ros_helpers import ENV, RosGraph, chunk_array, tiny_checkpoint
 
 LABELS = observation_labels(ENV, 28)
 NODE = "/policy_node"

@@ -4,9 +4,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from ros_helpers import ENV, RosGraph, tiny_checkpoint
 
 from preflow_ros.bag_reader import episode_files, read_episode
-from ros_helpers import ENV, RosGraph, tiny_checkpoint
 from trainer.evaluation import evaluate
 from trainer.policy import Policy
 

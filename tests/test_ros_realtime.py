@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from ros_helpers import RosGraph, tiny_checkpoint
 
 from preflow_ros.bag_reader import read_episode
-from ros_helpers import RosGraph, tiny_checkpoint
 
 DELAY, DT_MS = 2, 50
 

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from ros_helpers import ENV, RosGraph, tiny_checkpoint
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float32, String
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
@@ -16,7 +17,6 @@ from preflow_ros import conversions as cv
 from preflow_ros.bag_reader import read_episode
 from preflow_ros.bag_writer import recover_partial
 from preflow_ros.labels import observation_labels
-from ros_helpers import ENV, RosGraph, tiny_checkpoint
 
 LABELS = observation_labels(ENV, 28)
 

@@ -8,12 +8,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
+from ros_helpers import ENV, tiny_checkpoint
 from std_msgs.msg import Float32, String
 
 from preflow_ros import conversions as cv
 from preflow_ros.labels import action_labels, observation_labels
 from preflow_ros.ros_params import ParameterError, check, defaults
-from ros_helpers import ENV, tiny_checkpoint
 from sim_bridge.schedule import ChunkGate, RealtimeSchedule, TimedChunk
 
 REPO = Path(__file__).resolve().parents[1]

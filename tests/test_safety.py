@@ -75,9 +75,9 @@ def test_health_rules_judge_the_last_period_per_concern():
 
 
 def test_markers_and_the_rerun_view_share_one_geometry():
+    from builtin_interfaces.msg import Time
     from visualization_msgs.msg import Marker
 
-    from builtin_interfaces.msg import Time
     from preflow_ros.decision_paths import decision_paths, effector_from_observation, planned_path
     from preflow_ros.markers import paths_from_markers, proposal_markers
 

@@ -26,6 +26,7 @@ def test_the_chosen_setting_is_at_least_both_of_its_ablations():
 @pytest.mark.slow  # a whole command end to end: a tiny run with snapshots, every stage, the export
 def test_select_command_evaluates_snapshots_grid_and_exports(tiny_dataset, tmp_path):
     from conftest import tiny_config
+
     from trainer.train import train
 
     run = tmp_path / "run"

@@ -4,8 +4,8 @@ from __future__ import annotations
 import json
 
 import pytest
-
 from ros_helpers import RosGraph
+
 from trainer.checkpoint import SHIPPED_POLICIES, read_config
 from trainer.cli import main
 from trainer.envs import parse_env_name

@@ -5,7 +5,6 @@ import subprocess
 import sys
 
 import pytest
-
 from conftest import TINY_AGENT, TINY_ENV
 
 # Ray binds its servers to the machine's IP (it resolves 127.0.0.1 to it), so the sweep runs in a

@@ -9,8 +9,19 @@ import pytest
 import torch
 
 from trainer.cli import main
-from trainer.toy import (DELTA, PROPOSAL, TAU, ToyConfig, behavior_velocity, critic_grad, gaussian_log_prob,
-                         memoryless_sigma, ode_sample_with_log_prob, qam_adjoint_targets, train_toy)
+from trainer.toy import (
+    DELTA,
+    PROPOSAL,
+    TAU,
+    ToyConfig,
+    behavior_velocity,
+    critic_grad,
+    gaussian_log_prob,
+    memoryless_sigma,
+    ode_sample_with_log_prob,
+    qam_adjoint_targets,
+    train_toy,
+)
 
 F64 = torch.float64
 

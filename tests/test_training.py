@@ -9,9 +9,9 @@ import time
 import numpy as np
 import pytest
 import torch
+from conftest import TINY_AGENT, TINY_ENV, tiny_config
 from safetensors.torch import load_file
 
-from conftest import TINY_AGENT, TINY_ENV, tiny_config
 from trainer.checkpoint import load_checkpoint
 from trainer.evaluation import evaluate
 from trainer.policy import Policy

@@ -20,6 +20,7 @@ import math
 from pathlib import Path
 
 from trainer.checkpoint import SHIPPED_POLICIES, read_config, resolve_checkpoint, run_checkpoints
+from trainer.errors import ConfigError
 from trainer.evaluation import evaluate
 from trainer.policy import Policy
 
@@ -158,7 +159,7 @@ def run_over_training(args) -> dict:
 def run(args) -> dict:
     if args.all_snapshots:
         if not args.checkpoint:
-            raise ValueError("--all-snapshots needs --checkpoint RUN (a run directory with snapshots/)")
+            raise ConfigError("--all-snapshots needs --checkpoint RUN (a run directory with snapshots/)")
         return run_over_training(args)
     also = [(int(k), float(d)) for k, d in (item.split(":") for item in args.also.split(",") if item)]
     result = run_ablation(args.checkpoint or EMBEDDED_POLICY_NAME, args.episodes, args.seed, args.num_proposals,

@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from trainer.errors import ConfigError
 from trainer.machine import describe, machine_info
 from trainer.precision import compute_precision, fastest_kernels, gradient_cosines
 
@@ -408,7 +409,8 @@ def add_arguments(p) -> None:
     p.add_argument("--contention", action="store_true",
                    help="repeat each update row beside one busy process of its own and report the slowdown")
     p.add_argument("--train-loop", type=int, default=0, metavar="STEPS",
-                   help="also time STEPS steps of `preflow train` (embedded config) per precision; needs --dataset-path")
+                   help="also time STEPS steps of `preflow train` (embedded config) per precision; "
+                        "needs --dataset-path")
     p.add_argument("--dataset-path", default=None, help="dataset for --train-loop and --equivalence")
     p.add_argument("--equivalence", nargs="?", const="embedded", default=None, metavar="CHECKPOINT",
                    help="also compare fp32 and bf16 on a checkpoint (default the embedded policy) and dataset "
@@ -426,11 +428,11 @@ def run(args) -> dict:
     sizes = args.size.split(",")
     unknown = [s for s in sizes if s not in SIZES]
     if unknown:
-        raise ValueError(f"unknown --size {unknown}; choose from {', '.join(SIZES)}")
+        raise ConfigError(f"unknown --size {unknown}; choose from {', '.join(SIZES)}")
     for p in args.precision.split(","):
         resolve_precision(p, args.device)  # a one-line error for an unknown or unsupported precision
     if (args.train_loop or args.equivalence) and not args.dataset_path:
-        raise ValueError("--train-loop and --equivalence need --dataset-path (a cube-single play dataset)")
+        raise ConfigError("--train-loop and --equivalence need --dataset-path (a cube-single play dataset)")
     threads = _ints(args.threads)
     if threads[0]:
         torch.set_num_threads(threads[0])

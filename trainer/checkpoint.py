@@ -24,12 +24,13 @@ from safetensors.torch import load_file, save_file
 from trainer.agents import make_agent
 from trainer.agents.base import ActorCritic
 from trainer.config import agent_config_from_dict, to_dict
+from trainer.errors import ConfigError, UserError
 
 SCHEMA_VERSION = 1
 FORMAT = "preflow-checkpoint"
 
 
-class CheckpointError(ValueError):
+class CheckpointError(UserError, ValueError):
     """A checkpoint is missing, corrupt, from another schema version, or does not fit its config."""
 
 
@@ -198,7 +199,7 @@ def run_checkpoints(name_or_path: str, all_snapshots: bool) -> list[Path]:
     path = resolve_checkpoint(name_or_path)
     if (path / "config.json").exists():
         if all_snapshots:
-            raise ValueError(f"--all-snapshots needs a run directory (with snapshots/), {path} is one checkpoint")
+            raise ConfigError(f"--all-snapshots needs a run directory (with snapshots/), {path} is one checkpoint")
         return [path]
     found = sorted(path.glob("snapshots/step_*")) if all_snapshots else []
     found += [path / "checkpoint"] if (path / "checkpoint" / "config.json").exists() else []

@@ -21,17 +21,17 @@ import importlib
 import json
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from trainer.agents import METHODS
-from trainer.checkpoint import CheckpointError
 from trainer.config import SELECTIONS
-from trainer.data.dataset import DatasetError
-from trainer.envs import GENERATABLE, UnknownEnvError
+from trainer.envs import GENERATABLE
+from trainer.errors import ConfigError, UserError
 from trainer.execution import STRATEGIES
 from trainer.precision import PRECISIONS, resolve_precision
-from trainer.update import NonFiniteBatchError
 
-USER_ERRORS = (UnknownEnvError, DatasetError, CheckpointError, NonFiniteBatchError, FileNotFoundError, ValueError)
+# Exactly the project's own errors (trainer/errors.py): anything else is a bug and keeps its traceback.
+USER_ERRORS = (UserError,)
 
 
 def _write_json(path: str | None, payload: dict) -> None:
@@ -46,11 +46,11 @@ def _parse_overrides(extra: list[str]) -> dict[str, str]:
     while i < len(extra):
         arg = extra[i]
         if not arg.startswith("--"):
-            raise ValueError(f"unexpected argument {arg!r}")
+            raise ConfigError(f"unexpected argument {arg!r}")
         key, eq, value = arg[2:].partition("=")
         if not eq:
             if i + 1 >= len(extra):
-                raise ValueError(f"{arg} needs a value")
+                raise ConfigError(f"{arg} needs a value")
             value, i = extra[i + 1], i + 1
         out[key.replace("-", "_")] = value
         i += 1
@@ -67,32 +67,48 @@ def cmd_data_generate(args) -> dict:
     return result
 
 
-def cmd_train(args, extra: list[str]) -> dict:
-    from trainer.config import build_config
-    from trainer.train import train
+if TYPE_CHECKING:
+    from trainer.config import TrainConfig
 
-    overrides = {**METHODS[args.method], **_parse_overrides(extra)} if args.method else _parse_overrides(extra)
-    env = args.env
-    if args.checkpoint:  # fine-tune: the checkpoint's own agent config and task, under the user's overrides
+
+def train_config(env: str | None = None, config: str | None = None, method: str | None = None,
+                 checkpoint: str | None = None, precision: str | None = None,
+                 overrides: dict[str, str] | None = None, **fields) -> "TrainConfig":
+    """A run's config, by precedence: the domain YAML < `config` < the `checkpoint`'s agent config (a
+    fine-tune starts from it, on its task) < `method` < `overrides` (`{'agent.delta': '0.2'}`) < `fields`
+    given (dataset_path, out, steps, seed, ...; None = not given). A `precision` asked for here (or in
+    the overrides) is a requirement: refused where this machine cannot run it."""
+    from trainer.config import build_config
+
+    asked = precision or (overrides or {}).get("agent.precision")
+    overrides = {**(METHODS[method] if method else {}), **(overrides or {})}
+    if checkpoint:  # fine-tune: the checkpoint's own agent config and task, under the user's overrides
         from trainer.checkpoint import read_config
 
-        ckpt = read_config(args.checkpoint)
-        overrides = {**{f"agent.{k}": v for k, v in ckpt["agent"].items()}, "init_checkpoint": args.checkpoint,
+        ckpt = read_config(checkpoint)
+        overrides = {**{f"agent.{k}": v for k, v in ckpt["agent"].items()}, "init_checkpoint": checkpoint,
                      **overrides}
         env = env or ckpt["env"]
-    for key in ("bags", "bags_incomplete", "bags_skip_bad", "bags_any_checkpoint"):
-        if getattr(args, key):
-            overrides[key] = getattr(args, key) if key == "bags" else True
-    for key in ("dataset_path", "dataset_dir", "out", "steps", "seed", "online_steps"):
-        if getattr(args, key) is not None:
-            overrides[key] = str(getattr(args, key))
-    if args.precision is not None:
-        overrides["agent.precision"] = args.precision
-    asked = args.precision or _parse_overrides(extra).get("agent.precision")
-    if asked:  # asked for on the command line: a requirement (a config file or checkpoint only prefers it)
+    overrides.update({k: str(v) for k, v in fields.items() if v is not None})
+    if precision is not None:
+        overrides["agent.precision"] = precision
+    if asked:  # asked for by the user: a requirement (a config file or checkpoint only prefers it)
         resolve_precision(asked)
-    cfg = build_config(env, args.config, overrides)
-    summary = train(cfg, resume=args.resume, progress=not args.no_progress)
+    return build_config(env, config, overrides)
+
+
+def config_from_args(args, extra: list[str]) -> "TrainConfig":
+    """`train_config` from the `train` arguments (`add_train_arguments`) and `--agent.x V` overrides."""
+    return train_config(args.env, args.config, getattr(args, "method", None), args.checkpoint, args.precision,
+                        _parse_overrides(extra), dataset_path=args.dataset_path, dataset_dir=args.dataset_dir,
+                        out=args.out, steps=args.steps, seed=args.seed,
+                        online_steps=getattr(args, "online_steps", None))
+
+
+def cmd_train(args, extra: list[str]) -> dict:
+    from trainer.train import train
+
+    summary = train(config_from_args(args, extra), resume=args.resume, progress=not args.no_progress)
     print(json.dumps(summary, indent=2))
     return summary
 
@@ -141,6 +157,24 @@ def cmd_toy(args) -> dict:
     return result
 
 
+def add_train_arguments(t) -> None:
+    """The arguments `train` shares with the commands that train (preflow_ros's `finetune`)."""
+    t.add_argument("--env", default=None, help="OGBench single-task env (default cube-single task1)")
+    t.add_argument("--config", default=None, help="YAML config file (domain YAML is applied first)")
+    t.add_argument("--dataset-path", default=None, help="train .npz (its -val.npz must sit beside it)")
+    t.add_argument("--dataset-dir", default=None, help="directory with <dataset>.npz files")
+    t.add_argument("--out", default=None, help="run directory (default runs/preflow)")
+    t.add_argument("--steps", type=int, default=None, help="offline gradient steps")
+    t.add_argument("--seed", type=int, default=None)
+    t.add_argument("--precision", default=None, choices=PRECISIONS,
+                   help="compute precision of hidden layers (default: the config's, else fp32). Given here it is a "
+                        "requirement: bf16 needs AMX/AVX512-BF16 or a GPU, auto picks bf16 where supported. A "
+                        "config file's or checkpoint's bf16 runs in fp32 where bf16 cannot (one warning)")
+    t.add_argument("--resume", action="store_true", help="continue from <out>/checkpoint")
+    t.add_argument("--no-progress", action="store_true")
+    t.add_argument("--json", help="write the run summary here")
+
+
 def build_parser():
     """(parser, its subcommand group): `main` adds the lazily imported commands to the group."""
     p = argparse.ArgumentParser(prog="preflow", description="PReFlow trainer and ROS 2 tools.")
@@ -157,31 +191,13 @@ def build_parser():
 
     t = sub.add_parser("train", help="offline training with periodic evaluation",
                        epilog="Any config field can be overridden: --agent.delta 0.2 --eval_interval 5000.")
-    t.add_argument("--env", default=None, help="OGBench single-task env (default cube-single task1)")
-    t.add_argument("--config", default=None, help="YAML config file (domain YAML is applied first)")
+    add_train_arguments(t)
     t.add_argument("--method", default=None, choices=list(METHODS), help="method or ablation (default preflow)")
-    t.add_argument("--dataset-path", default=None, help="train .npz (its -val.npz must sit beside it)")
-    t.add_argument("--dataset-dir", default=None, help="directory with <dataset>.npz files")
-    t.add_argument("--out", default=None, help="run directory (default runs/preflow)")
-    t.add_argument("--steps", type=int, default=None, help="offline gradient steps")
-    t.add_argument("--seed", type=int, default=None)
     t.add_argument("--online-steps", type=int, default=None,
                    help="online env steps after the offline phase (with --resume: fine-tune a finished run)")
-    t.add_argument("--precision", default=None, choices=PRECISIONS,
-                   help="compute precision of hidden layers (default: the config's, else fp32). Given here it is a "
-                        "requirement: bf16 needs AMX/AVX512-BF16 or a GPU, auto picks bf16 where supported. A "
-                        "config file's or checkpoint's bf16 runs in fp32 where bf16 cannot (one warning)")
     t.add_argument("--checkpoint", default=None,
-                   help="start from this checkpoint's weights and config (fine-tuning; e.g. with --bags)")
-    t.add_argument("--bags", default=None, help="episode bags (a directory or one .mcap) to fine-tune on, in union "
-                                                "with --dataset-path when given")
-    t.add_argument("--bags-incomplete", action="store_true", help="also use crashed episodes (.incomplete.mcap)")
-    t.add_argument("--bags-skip-bad", action="store_true", help="skip unusable bags (listed in bags.json)")
-    t.add_argument("--bags-any-checkpoint", action="store_true",
-                   help="keep episodes recorded by a checkpoint of another family (method, sizes, horizon)")
-    t.add_argument("--resume", action="store_true", help="continue from <out>/checkpoint")
-    t.add_argument("--no-progress", action="store_true")
-    t.add_argument("--json", help="write the run summary here")
+                   help="start from this checkpoint's weights and config (fine-tuning on the dataset; on "
+                        "recorded episodes: preflow finetune)")
 
     e = sub.add_parser("eval", help="evaluate a checkpoint (default: the embedded policy)")
     e.add_argument("--checkpoint", default=None,
@@ -247,11 +263,14 @@ def main(argv: list[str] | None = None, extra_commands: dict | None = None) -> i
     extra_commands = {**TRAINER_COMMANDS, **(extra_commands or {})}
     parser, sub = build_parser()
     for name, module in extra_commands.items():
-        module.add_arguments(sub.add_parser(name, help=module.HELP.replace("%", "%%"), description=module.load().__doc__,
+        module.add_arguments(sub.add_parser(name, help=module.HELP.replace("%", "%%"),
+                                            description=module.load().__doc__,
                                             formatter_class=argparse.RawDescriptionHelpFormatter))
     args, extra = parser.parse_known_args(argv)
-    if extra and args.command != "train":
+    takes_overrides = args.command == "train" or getattr(extra_commands.get(args.command), "ACCEPTS_OVERRIDES", False)
+    if extra and not takes_overrides:
         parser.error(f"unrecognised arguments: {' '.join(extra)}")
+    args.overrides = extra  # `--agent.x V` for the commands that train
     try:
         if args.command == "data":
             result = cmd_data_generate(args)

@@ -11,6 +11,8 @@ from typing import Any
 
 import yaml
 
+from trainer.errors import ConfigError
+
 CONFIG_DIR = Path(__file__).parent / "configs"
 REFINEMENTS = ("flow", "gaussian", "none")
 METHOD_NAMES = ("preflow", "qam", "editor")
@@ -50,26 +52,26 @@ class AgentConfig:
     def __post_init__(self):
         self.hidden = tuple(int(h) for h in self.hidden)
         if self.method not in METHOD_NAMES:
-            raise ValueError(f"method must be one of {METHOD_NAMES}, got {self.method!r}")
+            raise ConfigError(f"method must be one of {METHOD_NAMES}, got {self.method!r}")
         if self.method == "editor" and self.edit_scale <= 0:
-            raise ValueError(f"the editor method needs edit_scale > 0, got {self.edit_scale}")
+            raise ConfigError(f"the editor method needs edit_scale > 0, got {self.edit_scale}")
         if self.activation not in ACTIVATION_NAMES:
-            raise ValueError(f"activation must be one of {ACTIVATION_NAMES}, got {self.activation!r}")
+            raise ConfigError(f"activation must be one of {ACTIVATION_NAMES}, got {self.activation!r}")
         if self.precision not in PRECISIONS:
-            raise ValueError(f"precision must be one of {PRECISIONS}, got {self.precision!r}")
+            raise ConfigError(f"precision must be one of {PRECISIONS}, got {self.precision!r}")
         if self.refinement not in REFINEMENTS:
-            raise ValueError(f"refinement must be one of {REFINEMENTS}, got {self.refinement!r}")
+            raise ConfigError(f"refinement must be one of {REFINEMENTS}, got {self.refinement!r}")
         if self.selection not in SELECTIONS:
-            raise ValueError(f"selection must be one of {SELECTIONS}, got {self.selection!r}")
+            raise ConfigError(f"selection must be one of {SELECTIONS}, got {self.selection!r}")
         for name in ("num_critics", "flow_steps", "horizon", "num_proposals"):
             if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+                raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
         if not 0 < self.kappa < 1:
-            raise ValueError(f"kappa must be in (0, 1), got {self.kappa}")
+            raise ConfigError(f"kappa must be in (0, 1), got {self.kappa}")
         if self.tau <= 0:
-            raise ValueError(f"tau must be > 0, got {self.tau}")
+            raise ConfigError(f"tau must be > 0, got {self.tau}")
         if self.delta < 0:
-            raise ValueError(f"delta must be >= 0, got {self.delta}")
+            raise ConfigError(f"delta must be >= 0, got {self.delta}")
 
 
 @dataclass
@@ -94,12 +96,8 @@ class TrainConfig:
     snapshot_interval: int = 0        # also keep a policy-only copy every N steps in snapshots/ (0 = never),
                                       # so a checkpoint can be chosen afterwards on validation seeds
     threads: int = 0                  # torch intra-op threads (0 = torch default)
-    init_checkpoint: str | None = None  # start from this checkpoint's weights and agent config (fine-tune)
-    bags: str | None = None           # episode bags (file or directory) to fine-tune on (preflow_ros.bag_dataset)
-    bags_incomplete: bool = False     # also use crashed episodes (.incomplete.mcap, .mcap.partial)
-    bags_skip_bad: bool = False       # skip unusable bags (counted in bags.json) instead of stopping
-    bags_any_checkpoint: bool = False  # keep episodes recorded by a checkpoint of another family
-    bags_share: float | None = None   # fraction of each batch from the bags (RLPD); None = uniform over the union
+    init_checkpoint: str | None = None  # start from this checkpoint's weights and agent config (fine-tune;
+                                        # from recorded episodes: `preflow finetune`, preflow_ros/finetune.py)
     agent: AgentConfig = field(default_factory=AgentConfig)
 
 
@@ -109,7 +107,7 @@ def _cast(value: str, like: Any) -> Any:
             return True
         if value.lower() in ("0", "false", "no", "off"):
             return False
-        raise ValueError(f"expected a boolean, got {value!r}")
+        raise ConfigError(f"expected a boolean, got {value!r}")
     if isinstance(like, tuple):
         return tuple(int(v) for v in value.strip("()[] ").split(",") if v)
     if isinstance(like, (int, float)) and not isinstance(like, bool):
@@ -130,11 +128,11 @@ def apply_overrides(cfg: TrainConfig, overrides: dict[str, Any]) -> TrainConfig:
             agent_updates[name] = _cast(value, like) if isinstance(value, str) else value
         elif section == "" and name in top and name != "agent":
             like = getattr(cfg, name)
-            if name in ("online_delta", "online_share", "bags_share") and isinstance(value, str):
+            if name in ("online_delta", "online_share") and isinstance(value, str):
                 like = 0.0
             top_updates[name] = _cast(value, like) if isinstance(value, str) and like is not None else value
         else:
-            raise ValueError(f"unknown config key {key!r}; valid: {sorted(top - {'agent'})} and "
+            raise ConfigError(f"unknown config key {key!r}; valid: {sorted(top - {'agent'})} and "
                              f"agent.{{{', '.join(sorted(agent_fields))}}}")
     agent = dataclasses.replace(cfg.agent, **agent_updates)
     return dataclasses.replace(cfg, agent=agent, **top_updates)
@@ -160,6 +158,8 @@ def build_config(env: str | None = None, config_file: str | None = None,
     from trainer.envs import parse_env_name
 
     overrides = dict(overrides or {})
+    if config_file and not Path(config_file).is_file():
+        raise ConfigError(f"config file not found: {config_file}")
     file_values = _flatten(yaml.safe_load(Path(config_file).read_text()) or {}) if config_file else {}
     env = env or file_values.get("env") or TrainConfig.env
     spec = parse_env_name(env)
@@ -180,5 +180,5 @@ def agent_config_from_dict(d: dict[str, Any]) -> AgentConfig:
     known = {f.name for f in dataclasses.fields(AgentConfig)}
     unknown = set(d) - known
     if unknown:
-        raise ValueError(f"unknown agent config keys {sorted(unknown)}")
+        raise ConfigError(f"unknown agent config keys {sorted(unknown)}")
     return AgentConfig(**d)

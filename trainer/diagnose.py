@@ -60,6 +60,7 @@ from tqdm import tqdm
 from trainer.agents.base import pessimistic_value
 from trainer.checkpoint import resolve_checkpoint, run_checkpoints
 from trainer.envs import make_env, parse_env_name
+from trainer.errors import ConfigError
 from trainer.policy import EMBEDDED_POLICY, Policy
 from trainer.precision import compute_precision, fastest_kernels
 from trainer.rollout import chunk_steps
@@ -70,8 +71,8 @@ TIE_TOL = 1e-9  # returns this close are the same outcome (the same reward seque
 
 # ---- env copies ----
 def _constant(value) -> bool:
-    from dm_control import mjcf
     import mujoco
+    from dm_control import mjcf
 
     if isinstance(value, (mujoco.MjModel, mjcf.Element)):
         return True
@@ -91,7 +92,7 @@ def copy_env(env):
     try:
         return copy.deepcopy(env, _shared(env))
     except (NotImplementedError, TypeError) as e:  # an env holding something copy cannot copy
-        raise ValueError(f"preflow diagnose cannot copy a {type(env.unwrapped).__name__} env's state: {e}") from e
+        raise ConfigError(f"preflow diagnose cannot copy a {type(env.unwrapped).__name__} env's state: {e}") from e
 
 
 # ---- returns ----
@@ -209,9 +210,9 @@ def score_proposals(policy: Policy, obs: np.ndarray, num_proposals: int, seed: i
 def diagnose(policy: Policy, env_name: str | None = None, states: int = 20, episodes: int = 20, every: int = 10,
              seed: int = 10_000, num_proposals: int = 8, horizon_steps: int = 100, progress: bool = True) -> dict:
     if num_proposals < 2:
-        raise ValueError(f"--num-proposals must be at least 2 to rank proposals (got {num_proposals})")
+        raise ConfigError(f"--num-proposals must be at least 2 to rank proposals (got {num_proposals})")
     if min(states, episodes, every) < 1 or horizon_steps < 0:
-        raise ValueError("--states, --episodes and --every must be positive and --horizon-steps non-negative")
+        raise ConfigError("--states, --episodes and --every must be positive and --horizon-steps non-negative")
     env_name, t0 = env_name or policy.env, time.time()
     env, reward, discount = make_env(env_name), reward_fn(env_name), policy.agent.cfg.discount
     # The continuation has its own noise stream, so the start-state episodes stay those of `preflow eval`.

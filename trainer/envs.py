@@ -10,6 +10,8 @@ from __future__ import annotations
 import re
 from dataclasses import dataclass
 
+from trainer.errors import UserError
+
 # domain -> (default dataset type, singletask episode length)
 DOMAINS: dict[str, tuple[str, int]] = {
     "cube-single": ("play", 200),
@@ -33,7 +35,7 @@ SPARSE_DOMAINS = ("scene", "puzzle-3x3", "puzzle-4x4")
 _NAME = re.compile(r"^(?P<domain>.+?)-(?P<dtype>[a-z]+)-singletask-task(?P<task>[1-5])-v0$")
 
 
-class UnknownEnvError(ValueError):
+class UnknownEnvError(UserError, ValueError):
     """Raised for an env name that is not an OGBench single-task manipulation/navigation task."""
 
 

@@ -43,6 +43,7 @@ import numpy as np
 from tqdm import tqdm
 
 from trainer.envs import make_env
+from trainer.errors import ConfigError
 from trainer.rollout import chunk_steps
 
 STRATEGIES = ("hold", "naive", "replace", "rtc")
@@ -100,7 +101,7 @@ def request_lead(strategy: str, delay: int) -> int:
     """Points left when the next observation is taken: `hold` waits for the chunk to end, `naive` asks d
     steps early so the answer arrives as the old chunk runs out."""
     if strategy not in STRATEGIES:
-        raise ValueError(f"unknown execution strategy {strategy!r}; choose one of {', '.join(STRATEGIES)}")
+        raise ConfigError(f"unknown execution strategy {strategy!r}; choose one of {', '.join(STRATEGIES)}")
     return 0 if strategy == "hold" else delay
 
 
@@ -127,7 +128,7 @@ def run_delayed_episode(env, policy, seed: int, delay: int, strategy: str) -> De
     """One episode on a virtual clock in control steps: the decision for the observation at step T becomes
     available at step T + delay. Env and policy noise are seeded with `seed`, as `run_episode` does."""
     if delay < 0:
-        raise ValueError(f"inference delay must be >= 0 control steps, got {delay}")
+        raise ConfigError(f"inference delay must be >= 0 control steps, got {delay}")
     obs, _ = env.reset(seed=seed)
     policy.reset(seed)
     schedule = RealtimeSchedule(request_lead(strategy, delay))

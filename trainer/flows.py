@@ -53,7 +53,8 @@ def guidance_weight(t: float, beta: float) -> float:
     return beta if t <= 0.0 or t >= 1.0 else min(beta, (t * t + (1.0 - t) ** 2) / (t * (1.0 - t)))
 
 
-def guided_inpainting_rollout(velocity: Velocity, x0: torch.Tensor, steps: int, prefix: CommittedPrefix) -> torch.Tensor:
+def guided_inpainting_rollout(velocity: Velocity, x0: torch.Tensor, steps: int,
+                              prefix: CommittedPrefix) -> torch.Tensor:
     """Real-time chunking's guided sampler (Black et al., 2025) in this project's time convention (t = 0 noise,
     1 data): at each Euler step the velocity is corrected towards the committed actions by the gradient of
     the weighted error of the predicted endpoint, x1_hat = x_t + (1 - t) v(x_t, t):

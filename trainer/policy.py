@@ -13,6 +13,7 @@ import numpy as np
 import torch
 
 from trainer.checkpoint import SHIPPED_POLICIES, load_checkpoint
+from trainer.errors import ConfigError
 from trainer.flows import CommittedPrefix
 from trainer.precision import compute_precision, fastest_kernels, resolve_precision
 
@@ -46,10 +47,10 @@ class Policy:
     def _prefix(self, committed: np.ndarray, guidance: float) -> CommittedPrefix:
         committed = np.asarray(committed, dtype=np.float32)
         if committed.ndim != 2 or committed.shape[1] != self.action_dim or len(committed) > self.horizon:
-            raise ValueError(f"committed actions have shape {committed.shape}; expected (d <= {self.horizon}, "
+            raise ConfigError(f"committed actions have shape {committed.shape}; expected (d <= {self.horizon}, "
                              f"{self.action_dim})")
         if self.agent.method != "preflow":
-            raise ValueError(f"committed-prefix decisions are implemented for PReFlow, not {self.agent.method!r}")
+            raise ConfigError(f"committed-prefix decisions are implemented for PReFlow, not {self.agent.method!r}")
         D, n = self.horizon * self.action_dim, committed.size
         actions = torch.zeros(1, D, device=self.device)
         actions[0, :n] = torch.from_numpy(committed.reshape(-1)).to(self.device)
@@ -87,9 +88,9 @@ class Policy:
     def _decide(self, obs: np.ndarray, committed: np.ndarray | None, guidance: float) -> Decision:
         obs = np.asarray(obs, dtype=np.float32)
         if obs.shape != (self.obs_dim,):
-            raise ValueError(f"observation has shape {obs.shape}, policy expects ({self.obs_dim},)")
+            raise ConfigError(f"observation has shape {obs.shape}, policy expects ({self.obs_dim},)")
         if not np.isfinite(obs).all():
-            raise ValueError("observation contains NaN or inf")
+            raise ConfigError("observation contains NaN or inf")
         o = torch.from_numpy(obs).to(self.device).unsqueeze(0)
         prefix = None if committed is None else self._prefix(committed, guidance)
         with fastest_kernels(self.precision, self.device), compute_precision(self.precision, self.device):

@@ -20,6 +20,7 @@ import torch
 from torch.nn import functional as F
 
 from trainer.config import PRECISIONS  # the names live with the other config choices
+from trainer.errors import UserError
 
 __all__ = ["PRECISIONS", "PrecisionError", "bf16_supported", "compute_precision", "fastest_kernels", "gradient_cosines",
            "preferred_precision", "resolve_precision"]
@@ -28,7 +29,7 @@ __all__ = ["PRECISIONS", "PrecisionError", "bf16_supported", "compute_precision"
 NO_BF16_ENV = "PREFLOW_NO_BF16"
 
 
-class PrecisionError(ValueError):
+class PrecisionError(UserError, ValueError):
     """An unknown precision, or bf16 asked for on a machine that cannot run it."""
 
 

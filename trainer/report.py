@@ -20,6 +20,7 @@ from pathlib import Path
 import yaml
 
 from trainer.envs import parse_env_name
+from trainer.errors import ConfigError
 
 HELP = "aggregate runs into success tables with 95% CIs and learning curves"
 
@@ -93,7 +94,7 @@ def find_runs(paths: list[str]) -> list[RunResult]:
     for p in paths:
         root = Path(p)
         if not root.exists():
-            raise FileNotFoundError(f"no such run directory: {root}")
+            raise ConfigError(f"no such run directory: {root}")
         for cfg in sorted([root / "config.yaml", *root.rglob("config.yaml")]):
             if cfg.exists() and (r := load_run(cfg.parent)) is not None and r.path not in {x.path for x in runs}:
                 runs.append(r)
@@ -215,7 +216,7 @@ def add_arguments(p) -> None:
 def run(args) -> dict:
     runs = find_runs(args.paths)
     if not runs:
-        raise FileNotFoundError(f"no runs (config.yaml + eval.csv) under {args.paths}")
+        raise ConfigError(f"no runs (config.yaml + eval.csv) under {args.paths}")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     text, data = tables(runs)

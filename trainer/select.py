@@ -21,6 +21,7 @@ from pathlib import Path
 
 from trainer.ablate import print_table, settings
 from trainer.checkpoint import load_checkpoint, read_config, run_checkpoints, save_checkpoint
+from trainer.errors import ConfigError
 from trainer.evaluation import evaluate
 from trainer.policy import Policy
 
@@ -42,7 +43,7 @@ def best_checkpoint(run: str, episodes: int, seed: int, min_step: int, progress:
             rows.append(_row(Policy.load(path), episodes, seed, progress, step=step, checkpoint=str(path)))
             print(f"step {step}: {rows[-1]['success']:.2f}", flush=True)
     if not rows:
-        raise ValueError(f"no checkpoint of {run} at step >= {min_step}")
+        raise ConfigError(f"no checkpoint of {run} at step >= {min_step}")
     return rows
 
 

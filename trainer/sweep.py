@@ -28,6 +28,8 @@ from pathlib import Path
 
 import yaml
 
+from trainer.errors import ConfigError
+
 HELP = "run a grid of training runs as Ray tasks (local Ray or a cluster)"
 
 
@@ -36,7 +38,7 @@ def parse_assignments(items: list[str] | None) -> dict[str, list[str]]:
     for item in items or []:
         key, eq, values = item.partition("=")
         if not eq or not values:
-            raise ValueError(f"expected key=v1,v2,..., got {item!r}")
+            raise ConfigError(f"expected key=v1,v2,..., got {item!r}")
         out[key.strip()] = [v.strip() for v in values.split(",")]
     return out
 
@@ -152,11 +154,12 @@ def run(args) -> dict:
         spec = yaml.safe_load(Path(args.grid_file).read_text()) or {}
         grid.update({k: list(v) for k, v in (spec.get("grid") or {}).items()})
         base.update(spec.get("base") or {})
-        per_value = {k: {str(v): o for v, o in (table or {}).items()} for k, table in (spec.get("per_value") or {}).items()}
+        per_value = {k: {str(v): o for v, o in (table or {}).items()}
+                     for k, table in (spec.get("per_value") or {}).items()}
     grid.update(parse_assignments(args.grid))
     base.update({k: v[0] for k, v in parse_assignments(args.set).items()})
     if not grid:
-        raise ValueError("nothing to sweep: give --grid key=v1,v2 or --grid-file")
+        raise ConfigError("nothing to sweep: give --grid key=v1,v2 or --grid-file")
     results = sweep(expand_grid(grid, base, per_value), list(grid), Path(args.out), args.workers, args.address)
     failed = [r["name"] for r in results if r["status"] != "done"]
     print(f"[sweep] {len(results) - len(failed)}/{len(results)} trials done" +

@@ -30,6 +30,7 @@ import torch
 from torch import nn
 
 from trainer.agents.qam import memoryless_sigma, qam_adjoint_targets
+from trainer.errors import ConfigError
 from trainer.flows import euler_rollout
 from trainer.networks import VelocityField
 from trainer.refinement import FlowRefinement, GaussianRefinement
@@ -70,9 +71,9 @@ class ToyConfig:
 
     def __post_init__(self):
         if self.method not in METHODS:
-            raise ValueError(f"unknown toy method {self.method!r}; choose one of {', '.join(METHODS)}")
+            raise ConfigError(f"unknown toy method {self.method!r}; choose one of {', '.join(METHODS)}")
         if self.steps < 0 or min(self.eval_samples, self.curve_samples) < 2:
-            raise ValueError(f"need steps >= 0 and at least 2 KL samples, got {self.steps=} {self.eval_samples=} "
+            raise ConfigError(f"need steps >= 0 and at least 2 KL samples, got {self.steps=} {self.eval_samples=} "
                              f"{self.curve_samples=}")
         if self.batch_size is None:
             self.batch_size = DEFAULT_BATCH[self.method]

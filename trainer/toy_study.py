@@ -28,11 +28,25 @@ import numpy as np
 import torch
 from torch import nn
 
+from trainer.errors import ConfigError
 from trainer.flows import euler_rollout, reference_bridge, reference_velocity, refinement_velocity_target
 from trainer.networks import VelocityField
-from trainer.toy import (ACT_DIM, DELTA, PROPOSAL, TAU, critic, critic_grad, estimate_kl, eval_steps,
-                         gaussian_log_prob, lr_factor, mode_fractions, ode_sample_with_log_prob, sample_target,
-                         target_mode_fractions)
+from trainer.toy import (
+    ACT_DIM,
+    DELTA,
+    PROPOSAL,
+    TAU,
+    critic,
+    critic_grad,
+    estimate_kl,
+    eval_steps,
+    gaussian_log_prob,
+    lr_factor,
+    mode_fractions,
+    ode_sample_with_log_prob,
+    sample_target,
+    target_mode_fractions,
+)
 
 HELP = "the toy's mode-collapse investigation: variants of the refinement-flow update, several seeds"
 
@@ -127,7 +141,7 @@ def draw_endpoints(kind: str, flow: StudyFlow, n: int, tau: float) -> tuple[torc
         return y1, tau * critic(refined(y1))
     if kind == "target":
         return ((sample_target(n, tau) - PROPOSAL) / DELTA).float(), None
-    raise ValueError(f"unknown endpoints {kind!r}; choose one of {', '.join(ENDPOINTS)}")
+    raise ConfigError(f"unknown endpoints {kind!r}; choose one of {', '.join(ENDPOINTS)}")
 
 
 class EndpointBuffer:
@@ -178,7 +192,8 @@ def train_variant(name: str, variant: Variant, seed: int, steps: int, eval_sampl
     opt = torch.optim.Adam(flow.parameters(), lr=variant.lr)
     warm = lambda s: min(1.0, (s + 1) / variant.warmup) if variant.warmup else 1.0
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: lr_factor(s / max(steps, 1)) * warm(s))
-    buffer, rows, evals, start = EndpointBuffer(variant.buffer_batches), [], set(eval_steps(steps, eval_points)), time.time()
+    buffer, rows, start = EndpointBuffer(variant.buffer_batches), [], time.time()
+    evals = set(eval_steps(steps, eval_points))
     for step in range(steps + 1):
         if step in evals:
             m = measure(flow, eval_samples if step == steps else max(eval_samples // 5, 2), variant.tau)
@@ -227,8 +242,9 @@ def plot_study(rows: list[dict], out: Path) -> None:
 
     names = list(dict.fromkeys(r["variant"] for r in rows))
     cols = min(len(names), 4)
-    fig, axes = plt.subplots(math.ceil(len(names) / cols), cols, figsize=(3.6 * cols, 2.9 * math.ceil(len(names) / cols)),
-                             squeeze=False, sharey=True)
+    rows_of_panels = math.ceil(len(names) / cols)
+    fig, axes = plt.subplots(rows_of_panels, cols, figsize=(3.6 * cols, 2.9 * rows_of_panels), squeeze=False,
+                             sharey=True)
     colors = ("tab:blue", "tab:green", "tab:red")
     last = max(r["step"] for r in rows)
     for ax, name in zip(axes.flat, names):
@@ -256,10 +272,12 @@ def plot_study(rows: list[dict], out: Path) -> None:
     for k, name in enumerate(names):
         for seed in sorted({r["seed"] for r in rows if r["variant"] == name}):
             run = [r for r in rows if r["variant"] == name and r["seed"] == seed]
-            ax.plot(np.maximum([r["step"] for r in run], 1), [r["kl_euler"] for r in run], "o-", ms=2.5, lw=1, color=f"C{k}",
-                    label=name if seed == run[0]["seed"] and seed == min(x["seed"] for x in rows) else None)
+            first = seed == run[0]["seed"] and seed == min(x["seed"] for x in rows)
+            ax.plot(np.maximum([r["step"] for r in run], 1), [r["kl_euler"] for r in run], "o-", ms=2.5, lw=1,
+                    color=f"C{k}", label=name if first else None)
     ax.axhline(-math.log(target_mode_fractions()[2]), ls=":", color="k", lw=0.8, label="one-mode bound (tau=2)")
-    ax.set(xscale="log", yscale="log", xlabel="step (0 drawn at 1)", ylabel="kl_euler  KL(q || q*)  (weak-tilt: its own q*)")
+    ax.set(xscale="log", yscale="log", xlabel="step (0 drawn at 1)",
+           ylabel="kl_euler  KL(q || q*)  (weak-tilt: its own q*)")
     ax.grid(alpha=0.3, which="both")
     ax.legend(fontsize=7, ncol=2)
     fig.tight_layout()
@@ -275,7 +293,7 @@ def run_study(names: list[str], seeds: list[int], steps: int, out: Path, jobs: i
               log=print) -> dict:
     unknown = [n for n in names if n not in VARIANTS]
     if unknown:
-        raise ValueError(f"unknown variant(s) {', '.join(unknown)}; choose from {', '.join(VARIANTS)}")
+        raise ConfigError(f"unknown variant(s) {', '.join(unknown)}; choose from {', '.join(VARIANTS)}")
     out.mkdir(parents=True, exist_ok=True)
     work = [(n, VARIANTS[n], s, steps, eval_samples) for n in names for s in seeds]
     rows = []

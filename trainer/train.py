@@ -2,7 +2,7 @@ r"""Offline training, then optional online fine-tuning, with periodic evaluation
 
     preflow train --env cube-single-play-singletask-task1-v0 --dataset-path data/cube-single-play-v0.npz \
         --steps 20000 --out runs/cs1                      # offline
-    preflow train ... --steps 20000 --online-steps 10000   # offline, then online (QAM protocol, docs/qam-reference.md §6)
+    preflow train ... --steps 20000 --online-steps 10000   # offline, then online (QAM: docs/qam-reference.md §6)
 
 The run directory holds `config.yaml` (resolved), `metrics.csv` (losses), `eval.csv` (success with
 95% CI), `tensorboard/`, `checkpoint/` (the latest, atomic, with optimizer, RNG state and the
@@ -14,7 +14,7 @@ import csv
 import dataclasses
 import json
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -25,11 +25,17 @@ from tqdm import tqdm
 
 from trainer.agents import make_agent
 from trainer.agents.base import ActorCritic
-from trainer.checkpoint import (load_checkpoint, load_train_state, optimizer_from_tensors, optimizer_to_tensors,
-                                save_checkpoint)
+from trainer.checkpoint import (
+    load_checkpoint,
+    load_train_state,
+    optimizer_from_tensors,
+    optimizer_to_tensors,
+    save_checkpoint,
+)
 from trainer.config import TrainConfig, to_dict
 from trainer.data.dataset import ChunkSampler, load_task_datasets
 from trainer.envs import make_env, parse_env_name
+from trainer.errors import ConfigError
 from trainer.evaluation import evaluate
 from trainer.policy import Policy
 from trainer.precision import compute_precision, preferred_precision
@@ -148,7 +154,7 @@ def _restore(run: Run) -> None:
     ckpt = run.run_dir / "checkpoint"
     state = load_train_state(ckpt)
     if state is None:
-        raise FileNotFoundError(f"--resume: no resumable checkpoint in {ckpt}")
+        raise ConfigError(f"--resume: no resumable checkpoint in {ckpt}")
     loaded, _ = load_checkpoint(ckpt)
     run.agent.load_state_dict(loaded.state_dict())
     optimizer_from_tensors(run.optimizer, state["tensors"], state["meta"])
@@ -168,33 +174,39 @@ def _check_same_networks(run_cfg, ckpt_cfg, path) -> None:
     diff = {k: (getattr(run_cfg, k), getattr(ckpt_cfg, k)) for k in STRUCTURAL_FIELDS
             if getattr(run_cfg, k) != getattr(ckpt_cfg, k)}
     if diff:
-        raise ValueError(f"fine-tuning {path}: the run config changes the networks ("
+        raise ConfigError(f"fine-tuning {path}: the run config changes the networks ("
                          + ", ".join(f"{k} {r!r} vs the checkpoint's {c!r}" for k, (r, c) in diff.items())
                          + "); drop those overrides")
 
 
-def _bag_replay(cfg: TrainConfig, agent: ActorCritic, offline, val):
-    """The recorded episodes as chunk transitions, in union with the offline data when given (the
-    online phase's rule). Returns (replay, val sampler, dataset id part, provenance for the checkpoint)."""
-    from preflow_ros.bag_dataset import FAMILY_KEYS, Expectation, load_bag_transitions
-    from trainer.checkpoint import policy_config
-    from trainer.data.episodes import DecisionBuffer, UnionSampler
+@dataclass
+class TrainingData:
+    """What a run learns from. `replay`: any sampler with `sample(batch_size, generator)`, `size` (and,
+    for an online phase, `add`/`extend`/`sample_split`); `val`: a held-out sampler for the critic's
+    validation loss; `offline_size`: how many of replay's rows existed before any online step. The
+    trainer does not care where the rows came from: an OGBench dataset (`dataset_training_data`) or
+    recorded episodes turned into chunk transitions (`preflow finetune`, in preflow_ros)."""
 
-    if cfg.online_steps:
-        raise ValueError("--bags fine-tunes offline on recorded episodes; it does not combine with --online-steps")
-    family = {k: v for k, v in policy_config(agent, cfg.env, 0, None).items() if k in FAMILY_KEYS}
-    expect = Expectation(cfg.env, agent.obs_dim, agent.action_dim, family, cfg.bags_any_checkpoint)
-    arrays, report = load_bag_transitions(cfg.bags, expect, agent.cfg.horizon, agent.cfg.discount,
-                                          cfg.bags_incomplete, cfg.bags_skip_bad)
-    recorded = DecisionBuffer(arrays)
-    provenance = {"bags": {"paths": cfg.bags.split(","), "content_sha256": report.content_hash,
-                           "transitions": report.transitions, "used": report.used, "skipped": report.skipped},
-                  "init_checkpoint": cfg.init_checkpoint}
-    return (UnionSampler(offline, recorded, cfg.bags_share), val or recorded, f"bags-{report.content_hash[:12]}:{report.transitions}",
-            provenance)
+    replay: object
+    val: object | None
+    obs_dim: int
+    action_dim: int
+    offline_size: int
+    dataset_id: str
+    provenance: dict = field(default_factory=dict)  # recorded into the checkpoint
 
 
-def _setup(cfg: TrainConfig, resume: bool) -> Run:
+def dataset_training_data(cfg: TrainConfig) -> TrainingData:
+    """The task's offline dataset as chunk transitions, with room for the online phase's."""
+    a = cfg.agent
+    train_data, val_data = load_task_datasets(cfg.env, cfg.dataset_path, cfg.dataset_dir)
+    offline = ChunkSampler.from_arrays(train_data, a.horizon, a.discount, extra_capacity=cfg.online_steps)
+    dataset_id = f"{Path(cfg.dataset_path).name if cfg.dataset_path else 'ogbench'}:{offline.size}"
+    return TrainingData(offline, ChunkSampler.from_arrays(val_data, a.horizon, a.discount),
+                        train_data["observations"].shape[1], train_data["actions"].shape[1], offline.size, dataset_id)
+
+
+def _setup(cfg: TrainConfig, resume: bool, data_source: Callable[[TrainConfig], TrainingData]) -> Run:
     # 'auto' becomes what this machine runs, so config.yaml and the checkpoint record the real precision. A
     # recorded bf16 (config file, checkpoint) runs in fp32 where bf16 cannot; the CLI checked explicit requests.
     source = f"checkpoint {cfg.init_checkpoint}" if cfg.init_checkpoint else "the run's config"
@@ -205,29 +217,17 @@ def _setup(cfg: TrainConfig, resume: bool) -> Run:
     torch.manual_seed(cfg.seed)
     np.random.seed(cfg.seed)
     # Data first: a missing or bad dataset must not leave an empty run directory behind.
-    a = cfg.agent
-    offline, val, dataset_id = None, None, None
-    if cfg.dataset_path or not cfg.bags:
-        train_data, val_data = load_task_datasets(cfg.env, cfg.dataset_path, cfg.dataset_dir)
-        offline = ChunkSampler.from_arrays(train_data, a.horizon, a.discount, extra_capacity=cfg.online_steps)
-        val = ChunkSampler.from_arrays(val_data, a.horizon, a.discount)
-        dataset_id = f"{Path(cfg.dataset_path).name if cfg.dataset_path else 'ogbench'}:{offline.size}"
+    data = data_source(cfg)
     if cfg.init_checkpoint:
         agent = load_checkpoint(cfg.init_checkpoint)[0]
-        _check_same_networks(a, agent.cfg, cfg.init_checkpoint)
-        agent.cfg = a  # the checkpoint's agent config with this run's overrides (lr, precision, ...)
+        _check_same_networks(cfg.agent, agent.cfg, cfg.init_checkpoint)
+        agent.cfg = cfg.agent  # the checkpoint's agent config with this run's overrides (lr, precision, ...)
     else:
-        agent = make_agent(train_data["observations"].shape[1], train_data["actions"].shape[1], a)
-    replay, provenance = offline, {}
-    if cfg.bags:
-        replay, val, bags_id, provenance = _bag_replay(cfg, agent, offline, val)
-        dataset_id = "+".join(x for x in (dataset_id, bags_id) if x)
+        agent = make_agent(data.obs_dim, data.action_dim, cfg.agent)
     run_dir = Path(cfg.out)
     run_dir.mkdir(parents=True, exist_ok=True)
-    if provenance:
-        (run_dir / "bags.json").write_text(json.dumps(provenance, indent=2))
-    run = Run(cfg, agent, make_optimizer(agent), replay, val, offline.size if offline is not None else replay.size,
-              dataset_id, run_dir, torch.Generator().manual_seed(cfg.seed), provenance=provenance)
+    run = Run(cfg, agent, make_optimizer(agent), data.replay, data.val, data.offline_size, data.dataset_id, run_dir,
+              torch.Generator().manual_seed(cfg.seed), provenance=data.provenance)
     if resume:
         _restore(run)
     (run_dir / "config.yaml").write_text(yaml.safe_dump(to_dict(cfg), sort_keys=False))
@@ -303,7 +303,7 @@ def online_phase(run: Run, progress: bool) -> None:
                desc="online", unit="env step", disable=not progress, dynamic_ncols=True)
     info: dict = {}
     # zip takes the bar's next step first, so the env is never stepped past cfg.online_steps.
-    for env_step, (obs, step) in zip(bar, _open_loop(env, policy, obs)):
+    for env_step, (obs, step) in zip(bar, _open_loop(env, policy, obs)):  # noqa: B020 - the first obs seeds the loop
         run.env_steps = env_step
         reward = -float(step.reward != 0) if sparse else step.reward
         run.replay.add({"observations": obs, "actions": step.action, "rewards": reward,
@@ -323,8 +323,11 @@ def online_phase(run: Run, progress: bool) -> None:
             run.snapshot()
 
 
-def train(cfg: TrainConfig, resume: bool = False, progress: bool = True) -> dict:
-    run = _setup(cfg, resume)
+def train(cfg: TrainConfig, resume: bool = False, progress: bool = True,
+          data_source: Callable[[TrainConfig], TrainingData] = dataset_training_data) -> dict:
+    """Offline, then (`online_steps`) online. `data_source(cfg)`: what to learn from (called once the
+    seeds and threads are set, before the run directory exists); default the task's dataset."""
+    run = _setup(cfg, resume, data_source)
     t0 = time.time()
     if run.env_steps == 0 and run.step < cfg.steps:
         offline_phase(run, progress)

@@ -4,10 +4,11 @@ from __future__ import annotations
 import torch
 
 from trainer.agents.base import ActorCritic
+from trainer.errors import UserError
 from trainer.precision import compute_precision, fastest_kernels
 
 
-class NonFiniteBatchError(ValueError):
+class NonFiniteBatchError(UserError, ValueError):
     """A training batch held NaN or inf: the dataset or replay buffer is corrupt."""
 
 

@@ -12,6 +12,7 @@ from torch import nn
 from torch.func import functional_call
 
 from trainer.config import AgentConfig
+from trainer.errors import ConfigError
 from trainer.flows import CommittedPrefix, flow_matching_loss
 from trainer.networks import CriticEnsemble, VelocityField
 
@@ -66,7 +67,7 @@ class ActorCritic(nn.Module):
         raise NotImplementedError
 
     def set_delta(self, delta: float) -> None:
-        raise ValueError(f"method {self.method!r} has no refinement scale delta to override")
+        raise ConfigError(f"method {self.method!r} has no refinement scale delta to override")
 
     def summary(self) -> dict:
         """Method-specific fields for the checkpoint's config.json."""

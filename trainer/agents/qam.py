@@ -61,9 +61,11 @@ class QAMAgent(ActorCritic):
     def __init__(self, obs_dim: int, action_dim: int, cfg: AgentConfig,
                  action_low: float = -1.0, action_high: float = 1.0):
         super().__init__(obs_dim, action_dim, cfg, action_low, action_high)
-        self.fast = VelocityField(obs_dim, self.chunk_dim, cfg.hidden, activation=cfg.activation)  # randomly initialised, as QAM
+        # randomly initialised, as QAM
+        self.fast = VelocityField(obs_dim, self.chunk_dim, cfg.hidden, activation=cfg.activation)
         self.target_behavior = copy.deepcopy(self.behavior).requires_grad_(False)  # the AM reference
-        self.editor = GaussianEditor(obs_dim, self.chunk_dim, cfg.hidden, cfg.activation) if cfg.edit_scale > 0 else None
+        self.editor = (GaussianEditor(obs_dim, self.chunk_dim, cfg.hidden, cfg.activation)
+                       if cfg.edit_scale > 0 else None)
 
     def actor_modules(self):
         groups = {"fast": list(self.fast.parameters())}

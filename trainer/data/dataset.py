@@ -14,12 +14,13 @@ import numpy as np
 import torch
 
 from trainer.envs import EnvSpec, parse_env_name
+from trainer.errors import ConfigError, UserError
 
 ACTION_CLIP = 1 - 1e-5  # QAM clips dataset actions to [-1 + 1e-5, 1 - 1e-5]
 REQUIRED_KEYS = ("observations", "actions", "terminals", "qpos", "qvel")
 
 
-class DatasetError(FileNotFoundError):
+class DatasetError(UserError, FileNotFoundError):
     """A dataset file is missing, truncated or malformed."""
 
 
@@ -136,7 +137,7 @@ class ChunkSampler:
     def sample(self, batch_size: int, generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
         h = self.horizon
         if self.size < h:
-            raise ValueError(f"dataset has {self.size} transitions, fewer than the chunk length {h}")
+            raise ConfigError(f"dataset has {self.size} transitions, fewer than the chunk length {h}")
         start = torch.randint(0, self.size - h + 1, (batch_size,), generator=generator)
         return self.chunks_at(start)
 
@@ -146,7 +147,7 @@ class ChunkSampler:
         the rows before it: RLPD's symmetric sampling (Ball et al., 2023). No chunk crosses `split`."""
         h = self.horizon
         if split < h or self.size - split < h:
-            raise ValueError(f"both sides of row {split} need at least {h} transitions (have {split}, "
+            raise ConfigError(f"both sides of row {split} need at least {h} transitions (have {split}, "
                              f"{self.size - split})")
         n_new = round(batch_size * share)
         start = torch.cat([torch.randint(0, split - h + 1, (batch_size - n_new,), generator=generator),

@@ -15,6 +15,8 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+from trainer.errors import ConfigError
+
 CHUNK_KEYS = ("observations", "actions", "rewards", "masks", "valid", "terminals", "next_observations")
 
 
@@ -57,7 +59,8 @@ def step_actions(ep: RecordedEpisode, steps: np.ndarray) -> tuple[np.ndarray, st
     return actions, "action_chunk"
 
 
-def decision_transitions(ep: RecordedEpisode, horizon: int, discount: float) -> tuple[dict[str, np.ndarray], DecisionStats]:
+def decision_transitions(ep: RecordedEpisode, horizon: int,
+                         discount: float) -> tuple[dict[str, np.ndarray], DecisionStats]:
     stats = DecisionStats(decisions=len(ep.decision_obs))
     D = ep.decision_obs.shape[1] if ep.decision_obs.ndim == 2 else 0
     steps = np.rint((ep.decision_stamp_ns - ep.decision_stamp_ns[0]) / ep.dt_ns).astype(np.int64) if stats.decisions \
@@ -144,4 +147,4 @@ class UnionSampler:
 
     def extend(self, rows) -> None:
         if rows:
-            raise ValueError("a fine-tune from bags has no online replay to restore")
+            raise ConfigError("a fine-tune from bags has no online replay to restore")

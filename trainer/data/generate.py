@@ -18,6 +18,7 @@ import numpy as np
 from tqdm import tqdm
 
 from trainer.envs import GENERATABLE, UnknownEnvError
+from trainer.errors import ConfigError
 
 EPISODE_STEPS = 1001
 
@@ -109,7 +110,7 @@ def generate_play_dataset(domain: str, num_episodes: int, out_dir: str | Path, s
     if domain not in GENERATABLE:
         raise UnknownEnvError(f"cannot generate data for {domain!r}; generatable domains: {list(GENERATABLE)}")
     if num_episodes < 1:
-        raise ValueError(f"num_episodes must be >= 1, got {num_episodes}")
+        raise ConfigError(f"num_episodes must be >= 1, got {num_episodes}")
     import gymnasium
     import ogbench.manipspace  # noqa: F401  (registers the envs)
 
