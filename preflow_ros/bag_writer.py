@@ -37,6 +37,7 @@ from preflow_ros import bag_format as bf
 from preflow_ros import ros2msg
 from preflow_ros.bag_format import BagError, metadata_record
 from preflow_ros.bag_raw import read_raw
+from trainer.atomic import publish
 
 LIBRARY = "preflow_ros.bag_writer (rosbag2-compatible MCAP)"
 ROSBAG2_VERSION = 9  # bag metadata version of Jazzy's rosbag2
@@ -84,14 +85,6 @@ def _absolute(topic: str, namespace: str) -> str:
     if topic.startswith("/"):
         return topic
     return "/" + "/".join(p for p in (namespace.strip("/"), topic) if p)
-
-
-def _fsync_dir(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
 
 
 class _McapEpisodeFile:
@@ -254,9 +247,7 @@ class EpisodeRecorder:
         self._file = None
         _write_closing_records(f, self.run_meta, self._meta, outcome, final.name)
         f.finish()
-        os.replace(f.path, final)
-        _fsync_dir(final.parent)
-        return final
+        return publish(f.path, final)
 
     def close(self) -> Path | None:
         """Finish; an episode still open is kept as `episode_NNNN.incomplete.mcap`. Returns its path."""
@@ -290,8 +281,7 @@ def recover_partial(partial: str | Path) -> Path:
     if raw.complete and raw.metadata.get(bf.OUTCOME_RECORD, {}).get("complete"):
         # Killed between writing the footer and the rename: the episode is whole, just publish it.
         final = partial.with_name(stem)
-        os.replace(partial, final)
-        return final
+        return publish(partial, final)
     base = stem[: -len(bf.SUFFIX)] if stem.endswith(bf.SUFFIX) else stem
     final = partial.with_name(base + bf.INCOMPLETE_SUFFIX)
     tmp = final.with_name(final.name + bf.PARTIAL_SUFFIX)
@@ -308,8 +298,7 @@ def recover_partial(partial: str | Path) -> Path:
                "messages_recovered": len(raw.messages)}
     _write_closing_records(f, run, episode, outcome, final.name)
     f.finish()
-    os.replace(tmp, final)
-    _fsync_dir(final.parent)
+    publish(tmp, final)
     return final
 
 

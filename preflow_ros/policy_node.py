@@ -34,6 +34,7 @@ from visualization_msgs.msg import MarkerArray
 
 from preflow_ros import conversions as cv
 from preflow_ros import topics as tp
+from preflow_ros.guard import CallbackGuard
 from preflow_ros.node_health import HealthReport, NodeState
 from preflow_ros.policy_runtime import NonFiniteDecision
 from preflow_ros.ros_params import Param, declare, read
@@ -102,6 +103,8 @@ class PolicyNode(LifecycleNode):
         self.in_episode: bool | None = None
         self.entities: list = []  # what configure creates and cleanup destroys
         self.health = HealthReport("policy_node")
+        self.guard = CallbackGuard(self.get_logger(), lambda: self.runtime.counts if self.runtime else None)
+        self.reject = self.guard.reject
         # Health, enable and reset exist in every state: a supervisor sees why a node is not active.
         self.diag_pub = self.create_publisher(DiagnosticArray, tp.DIAGNOSTICS, qos[tp.DIAGNOSTICS])
         self.create_service(SetBool, tp.ENABLE_SERVICE, self.on_enable)
@@ -438,25 +441,6 @@ class PolicyNode(LifecycleNode):
     def record(self, topic: str, msg) -> None:
         if self.recording is not None:
             self.guard("recording", lambda: self.recording.write(topic, msg, self.now_ns()))
-
-    def guard(self, what: str, call):
-        """Nothing may take the node down: validation rejects what it knows is bad (counted as
-        rejected_*); anything else that raises in a callback, in recording or in the Rerun view is
-        counted as <what>_errors, logged (throttled), and the node goes on serving."""
-        try:
-            return call()
-        except cv.MessageRejected as e:
-            self.reject(what, e)
-        except Exception as e:  # noqa: BLE001 - disk full, closed viewer, ...: all non-fatal here
-            if self.runtime is not None:
-                self.runtime.counts[f"{what}_errors"] += 1
-            self.get_logger().error(f"{what} failed: {e}", throttle_duration_sec=5.0)
-        return None
-
-    def reject(self, what: str, e: cv.MessageRejected) -> None:
-        if self.runtime is not None:
-            self.runtime.counts[e.counter] += 1
-        self.get_logger().warn(f"ignored {what}: {e}", throttle_duration_sec=1.0)
 
     def log_latency(self) -> None:
         lat = self.runtime.latency.summary() if self.runtime is not None else {"count": 0}

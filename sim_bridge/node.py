@@ -22,6 +22,7 @@ from trajectory_msgs.msg import JointTrajectory
 
 from preflow_ros import conversions as cv
 from preflow_ros import topics as tp
+from preflow_ros.guard import CallbackGuard
 from preflow_ros.ros_params import Param, declare
 from sim_bridge.episode import EpisodeRunner, StepResult
 from sim_bridge.schedule import ChunkGate, RealtimeSchedule, TimedChunk
@@ -54,6 +55,7 @@ class SimBridge(Node):
         self.runner = EpisodeRunner(self.p.env, self.p.seed)
         self.gate, self.schedule = ChunkGate(), RealtimeSchedule(self.p.request_lead)
         self.counts: Counter = Counter()
+        self.guard = CallbackGuard(self.get_logger(), lambda: self.counts)
         self.started = self.late_flagged = False
         self.last_obs_wall = 0.0
         self.rejected_since_obs = 0
@@ -74,15 +76,7 @@ class SimBridge(Node):
         self.get_logger().info(f"{self.runner.task}: {self.p.mode}, base seed {self.p.seed}, "
                                f"dt {self.runner.dt_ns / 1e6:.0f} ms")
 
-    # ---- callbacks (each wrapped by `guard`: nothing raises out of a callback) ----
-    def guard(self, what: str, call):
-        try:
-            return call()
-        except Exception as e:  # noqa: BLE001 - counted, logged, and the bridge goes on
-            self.counts[f"{what}_errors"] += 1
-            self.get_logger().error(f"{what} failed: {e}", throttle_duration_sec=5.0)
-            return None
-
+    # ---- callbacks (each wrapped by `guard`, preflow_ros/guard.py: nothing raises out of a callback) ----
     def on_chunk(self, msg: JointTrajectory) -> None:
         self.guard("chunk_callback", lambda: self.serve_chunk(msg))
 

@@ -11,9 +11,6 @@ then renamed over the old one, so a killed process leaves either the old or the 
 from __future__ import annotations
 
 import json
-import os
-import shutil
-import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -23,6 +20,7 @@ from safetensors.torch import load_file, save_file
 
 from trainer.agents import make_agent
 from trainer.agents.base import ActorCritic
+from trainer.atomic import atomic_dir, fsync_file
 from trainer.config import agent_config_from_dict, to_dict
 from trainer.errors import ConfigError, UserError
 
@@ -34,37 +32,14 @@ class CheckpointError(UserError, ValueError):
     """A checkpoint is missing, corrupt, from another schema version, or does not fit its config."""
 
 
-def _fsync_write(path: Path, write) -> None:
-    with open(path, "wb") as f:
-        write(f)
-        f.flush()
-        os.fsync(f.fileno())
-
-
 def _atomic_dir_write(target: Path, files: dict[str, Any]) -> None:
-    target.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{target.name}.", dir=target.parent))
-    try:
+    with atomic_dir(target) as tmp:
         for name, payload in files.items():
             if isinstance(payload, dict) and all(isinstance(v, torch.Tensor) for v in payload.values()):
                 save_file({k: v.contiguous() for k, v in payload.items()}, str(tmp / name))
-                with open(tmp / name, "rb") as f:
-                    os.fsync(f.fileno())
             else:
-                _fsync_write(tmp / name, lambda f, p=payload: f.write(json.dumps(p, indent=2).encode()))
-        old = target.with_name(target.name + ".old")
-        if target.exists():
-            shutil.rmtree(old, ignore_errors=True)
-            os.replace(target, old)
-        os.replace(tmp, target)
-        shutil.rmtree(old, ignore_errors=True)
-        dir_fd = os.open(target.parent, os.O_RDONLY)
-        try:
-            os.fsync(dir_fd)
-        finally:
-            os.close(dir_fd)
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
+                (tmp / name).write_bytes(json.dumps(payload, indent=2).encode())
+            fsync_file(tmp / name)
 
 
 def policy_config(agent: ActorCritic, env: str, step: int, dataset_id: str | None,

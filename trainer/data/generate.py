@@ -10,13 +10,13 @@ Files are written in OGBench's npz format, atomically (temp file, fsync, rename)
 """
 from __future__ import annotations
 
-import os
 from collections import defaultdict
 from pathlib import Path
 
 import numpy as np
 from tqdm import tqdm
 
+from trainer.atomic import atomic_file
 from trainer.envs import GENERATABLE, UnknownEnvError
 from trainer.errors import ConfigError
 
@@ -91,13 +91,8 @@ def _to_arrays(rows: dict[str, list]) -> dict[str, np.ndarray]:
 
 
 def save_npz_atomic(path: Path, arrays: dict[str, np.ndarray]) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as f:
+    with atomic_file(path) as f:
         np.savez_compressed(f, **arrays)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
 
 
 def generate_play_dataset(domain: str, num_episodes: int, out_dir: str | Path, seed: int = 0,
