@@ -11,7 +11,7 @@ setup(
     packages=find_packages(include=["preflow_ros", "preflow_ros.*", "trainer", "trainer.*",
                                     "sim_bridge", "sim_bridge.*"]),
     package_data={"trainer": ["configs/*.yaml", "configs/embedded/*.yaml", "policies/*/*"],
-                  "preflow_ros": ["fastdds_localhost.xml"]},
+                  "preflow_ros.graph": ["fastdds_localhost.xml"]},
     data_files=[
         ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
         (f"share/{PACKAGE}", ["package.xml"]),

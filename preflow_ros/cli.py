@@ -12,8 +12,8 @@ import sys
 from trainer.cli import LazyCommand
 from trainer.cli import main as trainer_main
 
-ROS_COMMANDS = {"demo": "preflow_ros.demo", "replay": "preflow_ros.replay", "improve": "preflow_ros.improve",
-                "finetune": "preflow_ros.finetune"}
+ROS_COMMANDS = {"demo": "preflow_ros.graph.demo", "replay": "preflow_ros.replay",
+                "improve": "preflow_ros.graph.improve", "finetune": "preflow_ros.bags.finetune"}
 
 
 def main(argv: list[str] | None = None) -> int:

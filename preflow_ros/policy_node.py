@@ -12,8 +12,8 @@ while unconfigured and take effect at the next configure.
 
 Thin adapter: decisions come from `trainer.policy.Policy` through `preflow_ros.policy_runtime`; limits and
 the watchdog from `preflow_ros.safety`; health from `preflow_ros.node_health`; episode bags through
-`preflow_ros.recording`; the Rerun view through `preflow_ros.rerun_viz.LiveView`; markers through
-`preflow_ros.markers`.
+`preflow_ros.bags.recording`; the Rerun view through `preflow_ros.viz.rerun_viz.LiveView`; markers through
+`preflow_ros.viz.markers`.
 """
 from __future__ import annotations
 
@@ -32,12 +32,12 @@ from std_srvs.srv import SetBool, Trigger
 from trajectory_msgs.msg import JointTrajectory
 from visualization_msgs.msg import MarkerArray
 
-from preflow_ros import conversions as cv
-from preflow_ros import topics as tp
-from preflow_ros.guard import CallbackGuard
+from preflow_ros.interface import conversions as cv
+from preflow_ros.interface import topics as tp
+from preflow_ros.interface.guard import CallbackGuard
+from preflow_ros.interface.params import Param, declare, read
 from preflow_ros.node_health import HealthReport, NodeState
 from preflow_ros.policy_runtime import NonFiniteDecision
-from preflow_ros.ros_params import Param, declare, read
 from preflow_ros.safety import Watchdog
 from trainer.config import PRECISIONS, SELECTIONS
 
@@ -210,11 +210,11 @@ class PolicyNode(LifecycleNode):
         if not self.p.record_dir:
             return None
         try:
-            from preflow_ros.bag_writer import EpisodeRecorder, make_run_meta
+            from preflow_ros.bags.writer import EpisodeRecorder, make_run_meta
         except ImportError as e:
             self.get_logger().error(f"record_dir is set but the recorder is unavailable ({e}); not recording")
             return None
-        from preflow_ros.recording import EpisodeRecording
+        from preflow_ros.bags.recording import EpisodeRecording
 
         params = {spec.name: getattr(self.p, spec.name) for spec in PARAMS}
         recorder = EpisodeRecorder(Path(self.p.record_dir), make_run_meta(self.p.checkpoint or None, params),
@@ -226,7 +226,7 @@ class PolicyNode(LifecycleNode):
         if self.p.rerun_mode == "off":
             return None
         try:
-            from preflow_ros.rerun_viz import open_live_view
+            from preflow_ros.viz.rerun_viz import open_live_view
         except ImportError as e:
             self.get_logger().error(f"rerun_mode={self.p.rerun_mode} but rerun_viz is unavailable ({e})")
             return None
@@ -426,8 +426,8 @@ class PolicyNode(LifecycleNode):
 
     # ---- helpers ----
     def markers(self, answer) -> MarkerArray:
-        from preflow_ros.decision_paths import ACTION_POSITION_SCALE_M, decision_paths, effector_from_observation
-        from preflow_ros.markers import proposal_markers
+        from preflow_ros.viz.decision_paths import ACTION_POSITION_SCALE_M, decision_paths, effector_from_observation
+        from preflow_ros.viz.markers import proposal_markers
 
         d = answer.decision
         start = effector_from_observation(self.runtime.policy.env, answer.obs)
@@ -475,8 +475,8 @@ class PolicyNode(LifecycleNode):
 def main(args=None) -> int:
     from rclpy.exceptions import InvalidParameterTypeException
 
-    from preflow_ros.ros_params import ParameterError
-    from preflow_ros.spin import run_node
+    from preflow_ros.interface.params import ParameterError
+    from preflow_ros.interface.spin import run_node
 
     # Only a bad start-up parameter (autostart, diagnostics_period, a value of the wrong type) stops the
     # process; everything configure checks leaves it running, unconfigured, with the reason logged.

@@ -14,9 +14,9 @@ from typing import Callable
 
 import numpy as np
 
-from preflow_ros import conversions as cv
-from preflow_ros import topics as tp
-from preflow_ros.labels import action_labels, observation_labels
+from preflow_ros.interface import conversions as cv
+from preflow_ros.interface import topics as tp
+from preflow_ros.interface.labels import action_labels, observation_labels
 from preflow_ros.safety import LimitCounts, MotionLimits, action_before, hold_chunk
 from trainer.execution import RTC_GUIDANCE, RealtimeSchedule, TimedChunk, committed_actions
 

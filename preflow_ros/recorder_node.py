@@ -2,8 +2,8 @@
 
     python -m preflow_ros.recorder_node --ros-args -p out_dir:=bags/run1 -p checkpoint:=embedded
 
-Subscribes to every topic of the interface (`preflow_ros.topics`), splits episodes on
-`episode/event` start/end exactly like the policy node's own recording (`preflow_ros.recording`),
+Subscribes to every topic of the interface (`preflow_ros.interface.topics`), splits episodes on
+`episode/event` start/end exactly like the policy node's own recording (`preflow_ros.bags.recording`),
 and writes one MCAP per episode through `EpisodeRecorder`. The checkpoint cannot be seen on the
 wire, so its identity comes from the `checkpoint` parameter; without it, replay needs --checkpoint.
 """
@@ -14,9 +14,9 @@ from pathlib import Path
 
 from rclpy.node import Node
 
-from preflow_ros import conversions as cv
-from preflow_ros import topics as tp
-from preflow_ros.ros_params import Param, declare
+from preflow_ros.interface import conversions as cv
+from preflow_ros.interface import topics as tp
+from preflow_ros.interface.params import Param, declare
 
 PARAMS = (
     Param("out_dir", "bags", "directory for one MCAP bag per episode"),
@@ -52,7 +52,7 @@ def recorder_qos() -> dict:
 
 
 def run_meta(checkpoint: str, params: dict) -> dict:
-    from preflow_ros.bag_writer import make_run_meta
+    from preflow_ros.bags.writer import make_run_meta
 
     if not checkpoint:
         return {"checkpoint": {}, "params": params, "source": "recorder_node"}
@@ -63,8 +63,8 @@ def run_meta(checkpoint: str, params: dict) -> dict:
 class RecorderNode(Node):
     def __init__(self, qos: dict):
         super().__init__("recorder_node")
-        from preflow_ros.bag_writer import EpisodeRecorder
-        from preflow_ros.recording import EpisodeRecording
+        from preflow_ros.bags.recording import EpisodeRecording
+        from preflow_ros.bags.writer import EpisodeRecorder
 
         self.p = declare(self, PARAMS)
         recorder = EpisodeRecorder(Path(self.p.out_dir), run_meta(self.p.checkpoint, vars(self.p)))
@@ -96,8 +96,8 @@ class RecorderNode(Node):
 
 
 def main(args=None) -> int:
-    from preflow_ros.ros_params import ParameterError
-    from preflow_ros.spin import run_node
+    from preflow_ros.interface.params import ParameterError
+    from preflow_ros.interface.spin import run_node
     from trainer.checkpoint import CheckpointError
 
     # run_node: a signal only sets a flag, so an episode being finalised is never interrupted mid-write

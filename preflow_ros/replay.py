@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from preflow_ros.bag_format import PARTIAL_SUFFIX, SUFFIX, BagError
+from preflow_ros.bags.layout import PARTIAL_SUFFIX, SUFFIX, BagError
 from preflow_ros.safety import action_before, limits_for
 from trainer.execution import TimedChunk
 from trainer.machine import describe, machine_info, same_kernels
@@ -59,7 +59,7 @@ def add_arguments(p) -> None:
 
 def _replay_policy(ep, checkpoint: str | None):
     """Load the checkpoint to re-run with the node's recorded overrides (K, delta, selection)."""
-    from preflow_ros.bag_writer import sha256_file
+    from preflow_ros.bags.writer import sha256_file
     from trainer.policy import EMBEDDED_POLICY, Policy
 
     recorded = ep.run.get("checkpoint", {})
@@ -177,9 +177,9 @@ def _rrd_path(out: str, bag: Path, many: bool) -> Path:
 
 
 def _replay_one(path: Path, args, many: bool) -> dict:
-    from preflow_ros.bag_raw import read_raw
-    from preflow_ros.bag_reader import read_episode
-    from preflow_ros.bag_writer import recover_partial
+    from preflow_ros.bags.raw import read_raw
+    from preflow_ros.bags.reader import read_episode
+    from preflow_ros.bags.writer import recover_partial
 
     if args.recover and path.name.endswith(PARTIAL_SUFFIX):
         path = recover_partial(path)
@@ -204,12 +204,12 @@ def _replay_one(path: Path, args, many: bool) -> dict:
                 print(f"  outcome {'unchanged' if o['unchanged'] else 'CHANGED'}: recorded success {rec['success']} "
                       f"in {rec['length']} steps, re-run success {now['success']} in {now['length']} steps")
     if args.rrd:
-        from preflow_ros.rerun_viz import export_episode
+        from preflow_ros.viz.rerun_viz import export_episode
 
         out["rerun"] = export_episode(ep, _rrd_path(args.rrd, path, many))
         print(f"{path.name}: Rerun -> {out['rerun']['rrd']}")
     if args.publish:
-        from preflow_ros.bag_player import play
+        from preflow_ros.bags.player import play
 
         out["publish"] = play(read_raw(path), rate=args.rate, topics=args.topics,
                               wait_for_subscribers_s=args.wait_for_subscribers)
@@ -218,7 +218,7 @@ def _replay_one(path: Path, args, many: bool) -> dict:
 
 
 def run(args) -> dict:
-    from preflow_ros.bag_reader import episode_files
+    from preflow_ros.bags.reader import episode_files
 
     torch.set_num_threads(max(1, min(2, torch.get_num_threads())))
     files = episode_files(args.bag)

@@ -12,5 +12,5 @@ OUT="${3:-$ROOT/runs/improve}"
 COMMON=(--checkpoint "$START" --rounds 3 --episodes 20 --steps 1500 --dataset-path "$DATA" --eval-episodes 50)
 preflow improve "${COMMON[@]}" --out "$OUT/loop"
 preflow improve "${COMMON[@]}" --out "$OUT/control" --control
-python -c "from pathlib import Path; from preflow_ros.improve import plot_rounds; \
+python -c "from pathlib import Path; from preflow_ros.graph.improve import plot_rounds; \
 plot_rounds([Path('$OUT/loop'), Path('$OUT/control')], Path('$ROOT/docs/images/improve_rounds.png'))"

@@ -14,4 +14,4 @@ for precision in bf16 fp32; do
     --dataset-path "$DATA" --out "$RUNS/$precision" --precision "$precision" --steps 10000 \
     --eval_interval 2500 --eval_episodes 50 --snapshot_interval 0 --no-progress
 done
-python -m trainer.compare_runs "$RUNS/fp32" "$RUNS/bf16" --out "$ROOT/docs/bench/precision"
+python -m trainer.studies.compare_runs "$RUNS/fp32" "$RUNS/bf16" --out "$ROOT/docs/bench/precision"

@@ -16,8 +16,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from preflow_ros.conversions import NS
-from preflow_ros.labels import action_labels, observation_labels
+from preflow_ros.interface.conversions import NS
+from preflow_ros.interface.labels import action_labels, observation_labels
 from trainer.envs import make_env, mujoco_model_data, parse_env_name
 from trainer.rollout import chunk_steps
 

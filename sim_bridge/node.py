@@ -3,7 +3,7 @@
     sim_bridge --ros-args --params-file config/sim_bridge.yaml -p mode:=realtime
 
 Thin adapter: env logic lives in `sim_bridge.episode`, chunk acceptance and the real-time rule in
-`sim_bridge.schedule`, message conversion in `preflow_ros.conversions`.
+`sim_bridge.schedule`, message conversion in `preflow_ros.interface.conversions`.
 """
 from __future__ import annotations
 
@@ -20,10 +20,10 @@ from std_msgs.msg import Float32, String
 from std_srvs.srv import Trigger
 from trajectory_msgs.msg import JointTrajectory
 
-from preflow_ros import conversions as cv
-from preflow_ros import topics as tp
-from preflow_ros.guard import CallbackGuard
-from preflow_ros.ros_params import Param, declare
+from preflow_ros.interface import conversions as cv
+from preflow_ros.interface import topics as tp
+from preflow_ros.interface.guard import CallbackGuard
+from preflow_ros.interface.params import Param, declare
 from sim_bridge.episode import EpisodeRunner, StepResult
 from sim_bridge.schedule import ChunkGate, RealtimeSchedule, TimedChunk
 
@@ -76,7 +76,7 @@ class SimBridge(Node):
         self.get_logger().info(f"{self.runner.task}: {self.p.mode}, base seed {self.p.seed}, "
                                f"dt {self.runner.dt_ns / 1e6:.0f} ms")
 
-    # ---- callbacks (each wrapped by `guard`, preflow_ros/guard.py: nothing raises out of a callback) ----
+    # ---- callbacks (each wrapped by `guard`, preflow_ros/interface/guard.py: nothing raises out of a callback) ----
     def on_chunk(self, msg: JointTrajectory) -> None:
         self.guard("chunk_callback", lambda: self.serve_chunk(msg))
 
@@ -216,8 +216,8 @@ class SimBridge(Node):
 
 
 def main(args=None) -> int:
-    from preflow_ros.ros_params import ParameterError
-    from preflow_ros.spin import run_node
+    from preflow_ros.interface.params import ParameterError
+    from preflow_ros.interface.spin import run_node
     from trainer.envs import UnknownEnvError
 
     return run_node(lambda: SimBridge(tp.qos_profiles()), "sim_bridge", (ParameterError, UnknownEnvError), args)

@@ -17,7 +17,7 @@ lockstep (and in-process evaluation) behaviour.
 """
 from __future__ import annotations
 
-from preflow_ros.conversions import MessageRejected
+from preflow_ros.interface.conversions import MessageRejected
 from trainer.execution import RealtimeSchedule, TimedChunk
 
 __all__ = ["ChunkGate", "RealtimeSchedule", "TimedChunk"]

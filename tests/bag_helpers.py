@@ -24,19 +24,19 @@ CONTROL_DT = 0.05  # OGBench manipulation control step (s)
 
 # Small builders for the synthetic unit tests; the in-process episodes use the nodes' own code.
 def observation_msg(ob: np.ndarray, sim_ns: int):
-    from preflow_ros import conversions as cv
+    from preflow_ros.interface import conversions as cv
 
     return cv.observation_msg(ob, [f"obs/{i:02d}" for i in range(len(ob))], sim_ns)
 
 
 def chunk_msg(chunk: np.ndarray, obs_ns: int):
-    from preflow_ros import conversions as cv
+    from preflow_ros.interface import conversions as cv
 
     return cv.chunk_msg(chunk, obs_ns, int(CONTROL_DT * 1e9), [f"action/{i:02d}" for i in range(chunk.shape[1])])
 
 
 def multiarray_msg(values: np.ndarray, labels: list[str]):
-    from preflow_ros import conversions as cv
+    from preflow_ros.interface import conversions as cv
 
     return cv.multiarray_msg(np.asarray(values, dtype=np.float32), labels)
 
@@ -53,7 +53,7 @@ def record_inprocess(rec, runtime, runner, max_steps: int | None = None) -> Path
     decisions), every message recorded like the node does: log time = this process's clock, header
     stamps = sim time. `max_steps` ends the episode at the first chunk boundary at or past it, as a
     reset (the bridge's reset service), so a chunk is never cut."""
-    from preflow_ros import conversions as cv
+    from preflow_ros.interface import conversions as cv
 
     start = runner.start()
     event = cv.event_msg(start)
@@ -87,7 +87,7 @@ def make_bags(out_dir, episodes: int = 1, seed: int = 0, max_steps: int | None =
               checkpoint=None, num_proposals: int | None = None) -> list[Path]:
     import torch
 
-    from preflow_ros.bag_writer import EpisodeRecorder, make_run_meta
+    from preflow_ros.bags.writer import EpisodeRecorder, make_run_meta
     from preflow_ros.policy_runtime import PolicyRuntime
     from sim_bridge.episode import EpisodeRunner
     from trainer.policy import Policy
@@ -105,7 +105,7 @@ def make_bags(out_dir, episodes: int = 1, seed: int = 0, max_steps: int | None =
 
 def crash_writer(out_dir: str) -> None:
     """For the SIGKILL test: one finished episode, then an open one written until killed."""
-    from preflow_ros.bag_writer import EpisodeRecorder
+    from preflow_ros.bags.writer import EpisodeRecorder
 
     rec = EpisodeRecorder(out_dir, {"checkpoint": {"sha256": "00"}, "params": {}}, flush_interval_s=0.02)
     rng = np.random.default_rng(0)
@@ -130,7 +130,7 @@ def listen(topics: list[str], types: list[str], count: int, out: str, timeout_s:
     import rclpy
     from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 
-    from preflow_ros.ros2msg import message_class
+    from preflow_ros.bags.ros2msg import message_class
 
     rclpy.init()
     node = rclpy.create_node("bag_test_listener")

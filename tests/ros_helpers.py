@@ -8,7 +8,7 @@
 
 No mocks: real rclpy over Fast DDS, real torch and MuJoCo in the node processes (torch pinned to
 one thread, as the machine has two cores). Each graph leases its own ROS_DOMAIN_ID
-(`preflow_ros/private_graph.py`).
+(`preflow_ros/graph/private_graph.py`).
 """
 from __future__ import annotations
 
@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from preflow_ros.private_graph import PrivateGraph
+from preflow_ros.graph.private_graph import PrivateGraph
 
 ENV = "cube-single-play-singletask-task1-v0"
 

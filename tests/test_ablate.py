@@ -4,9 +4,9 @@ import json
 import numpy as np
 import pytest
 
-from trainer.ablate import paired_difference, settings
 from trainer.cli import main
 from trainer.policy import Policy
+from trainer.studies.ablate import paired_difference, settings
 
 
 @pytest.mark.unit

@@ -1,5 +1,6 @@
 """The module graph stays a tree of owners: no import cycle anywhere in the project (function-level imports
-included), and the trainer, which owns the policy math, imports no ROS (it runs on a machine without it)."""
+included), the import directions of docs/design.md#rooms-and-import-directions hold, and the trainer, which owns
+the policy math, imports no ROS (it runs on a machine without it)."""
 import ast
 import subprocess
 import sys
@@ -73,3 +74,44 @@ def test_the_trainer_runs_without_ros():
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr[-2000:]
     assert out.stdout.strip() == "[]", f"importing the trainer loaded ROS or the ROS side: {out.stdout}"
+
+
+# The rooms of docs/design.md and what each may import (function-level imports included). A module's room is
+# the longest prefix listed; the entry points (the two `cli` modules) may import anything.
+ROOMS = {
+    "trainer": {"trainer"},                                  # the algorithm: never a study, never the ROS side
+    "trainer.studies": {"trainer", "trainer.studies"},
+    "preflow_ros.interface": {"trainer", "preflow_ros.interface"},
+    "preflow_ros.bags": {"trainer", "preflow_ros.interface", "preflow_ros.bags"},
+    "preflow_ros.viz": {"trainer", "preflow_ros.interface", "preflow_ros.viz"},
+    "preflow_ros": {"trainer", "preflow_ros.interface", "preflow_ros.bags", "preflow_ros.viz", "preflow_ros"},
+    "preflow_ros.graph": {"trainer", "preflow_ros.interface", "preflow_ros.bags", "preflow_ros.viz", "preflow_ros",
+                          "preflow_ros.graph", "sim_bridge"},
+    "preflow_ros.bench": {"trainer", "trainer.studies", "preflow_ros.interface", "preflow_ros.bags",
+                          "preflow_ros.viz", "preflow_ros", "preflow_ros.graph", "preflow_ros.bench", "sim_bridge"},
+    "sim_bridge": {"trainer", "preflow_ros.interface", "sim_bridge"},
+}
+ENTRY_POINTS = {"trainer.cli", "preflow_ros.cli"}
+
+
+def room(module: str) -> str:
+    return max((r for r in ROOMS if module == r or module.startswith(r + ".")), key=len)
+
+
+@pytest.mark.unit
+def test_every_import_goes_in_an_allowed_direction():
+    mods = _modules()
+    wrong = []
+    for m, path in mods.items():
+        if m in ENTRY_POINTS:
+            continue
+        for d in _imports(path):
+            if d in mods and d not in PACKAGES and room(d) not in ROOMS[room(m)]:
+                wrong.append(f"{m} ({room(m)}) -> {d} ({room(d)})")
+    assert not wrong, "imports against docs/design.md's directions:\n" + "\n".join(sorted(set(wrong)))
+
+
+@pytest.mark.unit
+def test_every_module_lives_in_a_room_the_design_names():
+    design = (ROOT / "docs" / "design.md").read_text()
+    assert all(f"`{r.replace('.', '/')}/`" in design for r in ROOMS), "docs/design.md must name every room"

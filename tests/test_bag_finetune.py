@@ -64,7 +64,7 @@ def test_a_decision_answered_early_has_no_next_observation_and_is_dropped():
 @pytest.fixture(scope="module")
 def recorded(tmp_path_factory):
     """Two real episodes (tiny policy, real env) recorded the way the nodes record them."""
-    from preflow_ros.bag_writer import EpisodeRecorder, make_run_meta
+    from preflow_ros.bags.writer import EpisodeRecorder, make_run_meta
     from preflow_ros.policy_runtime import PolicyRuntime
     from sim_bridge.episode import EpisodeRunner
     from trainer.policy import Policy
@@ -80,7 +80,7 @@ def recorded(tmp_path_factory):
 
 
 def _expect(ckpt, **kw):
-    from preflow_ros.bag_dataset import FAMILY_KEYS, Expectation
+    from preflow_ros.bags.transitions import FAMILY_KEYS, Expectation
     from trainer.checkpoint import read_config
 
     cfg = read_config(ckpt)
@@ -88,7 +88,7 @@ def _expect(ckpt, **kw):
 
 
 def test_real_bags_become_transitions_from_the_executed_actions(recorded):
-    from preflow_ros.bag_dataset import load_bag_transitions
+    from preflow_ros.bags.transitions import load_bag_transitions
 
     ckpt, bags = recorded
     arrays, report = load_bag_transitions(bags, _expect(ckpt), horizon=5, discount=0.99, include_incomplete=True)
@@ -100,9 +100,9 @@ def test_real_bags_become_transitions_from_the_executed_actions(recorded):
 def test_unfit_bags_are_refused_by_name_or_skipped_when_asked(recorded, tmp_path):
     from bag_helpers import observation_msg, scalar_msg
 
-    from preflow_ros.bag_dataset import load_bag_transitions
-    from preflow_ros.bag_format import BagError
-    from preflow_ros.bag_writer import EpisodeRecorder
+    from preflow_ros.bags.layout import BagError
+    from preflow_ros.bags.transitions import load_bag_transitions
+    from preflow_ros.bags.writer import EpisodeRecorder
 
     ckpt, bags = recorded
     other = _expect(ckpt)
@@ -132,7 +132,7 @@ def test_unfit_bags_are_refused_by_name_or_skipped_when_asked(recorded, tmp_path
 
 
 def test_finetune_from_bags_records_the_bags_and_resumes(recorded, tiny_dataset, tmp_path):
-    from preflow_ros.bag_writer import sha256_file
+    from preflow_ros.bags.writer import sha256_file
 
     ckpt, bags = recorded
     hashes = {p.name: sha256_file(p) for p in bags.iterdir()}

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 import yaml
 
-from preflow_ros.bag_format import BagError
-from preflow_ros.bag_writer import EpisodeRecorder
+from preflow_ros.bags.layout import BagError
+from preflow_ros.bags.writer import EpisodeRecorder
 
 K, H, A, D = 3, 4, 5, 7
 RUN_META = {"checkpoint": {"path": "/ckpt", "sha256": "ab" * 32, "config": {"env": "cube-single", "horizon": H}},
@@ -94,7 +94,7 @@ def test_rosbags_reads_every_message(bag):
 
 
 def test_bag_reader_returns_numpy_episode(bag):
-    from preflow_ros.bag_reader import read_episode
+    from preflow_ros.bags.reader import read_episode
 
     path, written = bag
     ep = read_episode(path)
@@ -110,7 +110,7 @@ def test_serialized_bytes_are_exact_and_deterministic():
     from rclpy.serialization import deserialize_message
     from sensor_msgs.msg import JointState
 
-    from preflow_ros.ros2msg import serialize
+    from preflow_ros.bags.ros2msg import serialize
 
     msg = JointState(name=["a"], position=[1.0])  # empty velocity/effort: rclpy pads these with heap bytes
     data = serialize(msg)
@@ -135,7 +135,7 @@ def test_misuse_and_numbering(tmp_path):
     left = again.close()  # an open episode at close is kept, clearly marked incomplete
     assert left.name == "episode_0001.incomplete.mcap"
 
-    from preflow_ros.bag_reader import read_episode
+    from preflow_ros.bags.reader import read_episode
 
     ep = read_episode(left)
     assert not ep.complete and ep.outcome["complete"] is False
@@ -147,7 +147,7 @@ def _imported_modules(module: str) -> set[str]:
 
     import preflow_ros
 
-    tree = ast.parse((Path(preflow_ros.__file__).parent / f"{module}.py").read_text())
+    tree = ast.parse((Path(preflow_ros.__file__).parent / "bags" / f"{module}.py").read_text())
     names = set()
     for node in ast.walk(tree):
         if isinstance(node, ast.Import):
@@ -159,28 +159,28 @@ def _imported_modules(module: str) -> set[str]:
 
 @pytest.mark.unit
 def test_bag_modules_import_no_cycle():
-    """bag_format owns the layout and imports neither side; writer and reader share bag_raw, not each other."""
+    """bags.layout owns the layout and imports neither side; writer and reader share bags.raw, not each other."""
     import subprocess
     import sys
 
-    bag = {f"preflow_ros.{m}" for m in ("bag_format", "bag_raw", "bag_reader", "bag_writer")}
-    assert not _imported_modules("bag_format") & bag
-    assert not _imported_modules("bag_raw") & (bag - {"preflow_ros.bag_format"})
-    assert "preflow_ros.bag_reader" not in _imported_modules("bag_writer")
-    assert "preflow_ros.bag_writer" not in _imported_modules("bag_reader")
-    code = ("import sys, preflow_ros.bag_format; "
-            "print(sorted(m for m in sys.modules if m.startswith('preflow_ros.bag_')))")
+    bag = {f"preflow_ros.bags.{m}" for m in ("layout", "raw", "reader", "writer")}
+    assert not _imported_modules("layout") & bag
+    assert not _imported_modules("raw") & (bag - {"preflow_ros.bags.layout"})
+    assert "preflow_ros.bags.reader" not in _imported_modules("writer")
+    assert "preflow_ros.bags.writer" not in _imported_modules("reader")
+    code = ("import sys, preflow_ros.bags.layout; "
+            "print(sorted(m for m in sys.modules if m.startswith('preflow_ros.bags.')))")
     alone = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True)
-    assert alone.stdout.strip() == "['preflow_ros.bag_format']"
+    assert alone.stdout.strip() == "['preflow_ros.bags.layout']"
 
 
 @pytest.mark.unit
 def test_episode_fields_table_matches_reader():
-    """bag_format.EPISODE_FIELDS is what the reader does: one reader per topic, giving exactly its fields."""
+    """bags.layout.EPISODE_FIELDS is what the reader does: one reader per topic, giving exactly its fields."""
     import dataclasses
 
-    from preflow_ros import bag_format as bf
-    from preflow_ros.bag_reader import TOPIC_READERS, Episode
+    from preflow_ros.bags import layout as bf
+    from preflow_ros.bags.reader import TOPIC_READERS, Episode
 
     assert TOPIC_READERS.keys() == bf.EPISODE_FIELDS.keys()
     for topic, read in TOPIC_READERS.items():
@@ -196,8 +196,8 @@ def test_selected_index_round_trips_through_the_q_values_label(tmp_path):
     label fall back to the legacy reconstruction, which needs distinct proposals."""
     from types import SimpleNamespace
 
-    from preflow_ros import topics as tp
-    from preflow_ros.bag_reader import read_episode
+    from preflow_ros.bags.reader import read_episode
+    from preflow_ros.interface import topics as tp
     from preflow_ros.policy_runtime import trace_messages
 
     rng = np.random.default_rng(1)

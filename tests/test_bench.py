@@ -45,8 +45,8 @@ def test_flop_count_includes_the_fused_linear_gelu():
     """Sampling forwards run oneDNN's fused linear + GELU; the counter must see the same matmul work."""
     import torch
 
-    from trainer.bench import counted_flops
     from trainer.networks import MLP
+    from trainer.studies.bench import counted_flops
 
     mlp, x = MLP(64, (128,), 32), torch.randn(40, 64)
     expected = 2 * 40 * (64 * 128 + 128 * 32)

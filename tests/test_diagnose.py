@@ -1,4 +1,4 @@
-"""`preflow diagnose` (trainer/diagnose.py): env copies restore exactly, the metrics and the discounted
+"""`preflow diagnose` (trainer/studies/diagnose.py): env copies restore exactly, the metrics and the discounted
 return on hand-made inputs, start states are `preflow eval`'s episodes, and the command end to end."""
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ import gymnasium
 import numpy as np
 import pytest
 
-from trainer.diagnose import (
+from trainer.studies.diagnose import (
     aggregate,
     copy_env,
     diagnose,

@@ -210,7 +210,7 @@ def test_fused_adam_update_equals_plain_adam(method):
     import copy
 
     from trainer.agents import make_agent
-    from trainer.bench_step import synthetic_batch
+    from trainer.studies.bench_step import synthetic_batch
     from trainer.update import make_optimizer, update_step
 
     torch.manual_seed(6)

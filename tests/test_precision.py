@@ -13,10 +13,10 @@ import pytest
 import torch
 
 from trainer.agents import make_agent
-from trainer.bench_step import synthetic_batch
 from trainer.config import AgentConfig
 from trainer.networks import MLP, CriticEnsemble, VelocityField, linear_gelu
 from trainer.precision import PrecisionError, bf16_supported, compute_precision, gradient_cosines, resolve_precision
+from trainer.studies.bench_step import synthetic_batch
 from trainer.update import make_optimizer, update_step
 
 needs_bf16 = pytest.mark.skipif(not bf16_supported("cpu"), reason="this CPU has no bf16 matmul kernels")
@@ -240,7 +240,7 @@ def test_bf16_training_step_is_finite_and_learns_the_same_direction():
 def test_compare_runs_overlays_two_runs(tiny_dataset, tmp_path):
     from conftest import tiny_config
 
-    from trainer.compare_runs import main as compare
+    from trainer.studies.compare_runs import main as compare
     from trainer.train import train
 
     for name in ("fp32", "gelu"):

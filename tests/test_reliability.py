@@ -20,8 +20,8 @@ import pytest
 import torch
 from std_msgs.msg import String
 
-from preflow_ros import conversions as cv
-from preflow_ros.labels import observation_labels
+from preflow_ros.interface import conversions as cv
+from preflow_ros.interface.labels import observation_labels
 from preflow_ros.policy_runtime import NonFiniteDecision, PolicyRuntime
 from trainer.policy import Policy
 
@@ -160,7 +160,7 @@ def test_a_restarted_bridge_is_not_a_late_episode_start(runtime):
 KILL_AT_START = """
 import os, signal, sys
 from pathlib import Path
-from preflow_ros.bag_writer import EpisodeRecorder
+from preflow_ros.bags.writer import EpisodeRecorder
 rec = EpisodeRecorder(Path(sys.argv[1]), {"checkpoint": {"sha256": "x"}, "params": {}})
 rec.start_episode({"episode": 0, "seed": 7, "env": "cube-single-play-singletask-task1-v0"})
 os.kill(os.getpid(), signal.SIGKILL)  # before the first message: no schema, no channel yet
@@ -169,8 +169,8 @@ os.kill(os.getpid(), signal.SIGKILL)  # before the first message: no schema, no 
 
 @pytest.mark.slow
 def test_a_partial_killed_before_its_first_message_is_recoverable(tmp_path):
-    from preflow_ros.bag_reader import read_episode
-    from preflow_ros.bag_writer import recover_partial
+    from preflow_ros.bags.reader import read_episode
+    from preflow_ros.bags.writer import recover_partial
 
     r = subprocess.run([sys.executable, "-c", KILL_AT_START, str(tmp_path)], timeout=120)
     assert r.returncode == -signal.SIGKILL
@@ -181,8 +181,8 @@ def test_a_partial_killed_before_its_first_message_is_recoverable(tmp_path):
 
 
 def test_partials_cut_at_any_byte_are_recoverable_and_garbage_is_not(tmp_path):
-    from preflow_ros.bag_format import BagError
-    from preflow_ros.bag_writer import EpisodeRecorder, recover_partial
+    from preflow_ros.bags.layout import BagError
+    from preflow_ros.bags.writer import EpisodeRecorder, recover_partial
 
     rec = EpisodeRecorder(tmp_path / "src", {"params": {}})
     rec.start_episode({"episode": 0, "seed": 1})

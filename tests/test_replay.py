@@ -30,7 +30,7 @@ def bags(tmp_path_factory) -> list[Path]:
 
 
 def _decisions(path) -> int:
-    from preflow_ros.bag_reader import read_episode
+    from preflow_ros.bags.reader import read_episode
     return read_episode(path).obs.shape[0]
 
 
@@ -107,9 +107,9 @@ def test_rrd_export_passes_rerun_verify(bags, tmp_path):
 
     from test_rerun_view import read_rrd
 
-    from preflow_ros import rerun_view as rv
-    from preflow_ros.bag_reader import read_episode
-    from preflow_ros.rerun_viz import export_episode
+    from preflow_ros.bags.reader import read_episode
+    from preflow_ros.viz import rerun_view as rv
+    from preflow_ros.viz.rerun_viz import export_episode
 
     ep, rows = read_episode(bags[0]), read_rrd(out)
     k = ep.proposals.shape[1]
@@ -138,8 +138,8 @@ def test_sigkill_mid_episode_keeps_finished_bags_and_marks_open_one(tmp_path):
     from mcap.reader import make_reader
     from rosbags.highlevel import AnyReader
 
-    from preflow_ros.bag_reader import read_episode
-    from preflow_ros.bag_writer import recover_partial
+    from preflow_ros.bags.reader import read_episode
+    from preflow_ros.bags.writer import recover_partial
 
     proc = subprocess.Popen([sys.executable, str(HELPERS), "crash-writer", str(tmp_path)], stdout=subprocess.PIPE,
                             text=True, cwd=ROOT)
@@ -181,8 +181,8 @@ def test_bad_bags_give_one_clear_error(tmp_path):
 
 
 def test_republish_reaches_a_plain_rclpy_subscriber(bags, tmp_path):
-    from preflow_ros.bag_reader import read_raw
-    from preflow_ros.processes import DomainLease, localhost_env
+    from preflow_ros.bags.reader import read_raw
+    from preflow_ros.graph.processes import DomainLease, localhost_env
 
     raw = read_raw(bags[0])
     topics = sorted({m.topic for m in raw.messages})
@@ -212,7 +212,7 @@ def test_republish_reaches_a_plain_rclpy_subscriber(bags, tmp_path):
 
 def _node_style_logging(view, bag: Path) -> None:
     """What policy_node does with its LiveView: events, one on_decision per chunk, one on_reward per step."""
-    from preflow_ros.bag_reader import read_episode
+    from preflow_ros.bags.reader import read_episode
     from trainer.policy import Policy
 
     ep = read_episode(bag)
@@ -232,8 +232,8 @@ def _node_style_logging(view, bag: Path) -> None:
 def test_node_view_file_mode(bags, tmp_path):
     from test_rerun_view import read_rrd
 
-    from preflow_ros import rerun_view as rv
-    from preflow_ros.rerun_viz import open_live_view
+    from preflow_ros.viz import rerun_view as rv
+    from preflow_ros.viz.rerun_viz import open_live_view
 
     out = tmp_path / "node.rrd"
     _node_style_logging(open_live_view("file", out, task=TINY_TASK), bags[0])
@@ -257,7 +257,7 @@ def _default_sigint() -> None:
 def test_node_view_live_mode_streams_to_a_localhost_viewer(bags, tmp_path):
     import socket
 
-    from preflow_ros.rerun_viz import open_live_view
+    from preflow_ros.viz.rerun_viz import open_live_view
 
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -298,8 +298,8 @@ def test_node_view_live_mode_streams_to_a_localhost_viewer(bags, tmp_path):
 
 def test_recorder_node_records_a_republished_episode(bags, tmp_path):
     """preflow replay --publish -> recorder_node (a real node process) -> the same messages in a new bag."""
-    from preflow_ros.bag_reader import read_episode, read_raw
-    from preflow_ros.processes import DomainLease, localhost_env
+    from preflow_ros.bags.reader import read_episode, read_raw
+    from preflow_ros.graph.processes import DomainLease, localhost_env
 
     source = read_raw(bags[0])
     topics = sorted({m.topic for m in source.messages} - {"/episode/meta"})
@@ -334,8 +334,8 @@ def test_committed_sample_bag():
     rounding elsewhere (the sample was recorded on a Xeon with AMX, before bags named their machine)."""
     from rosbags.highlevel import AnyReader
 
-    from preflow_ros.bag_reader import read_episode
-    from preflow_ros.bag_writer import sha256_file
+    from preflow_ros.bags.reader import read_episode
+    from preflow_ros.bags.writer import sha256_file
     from preflow_ros.replay import ROUNDING_TOLERANCE, reproduce
     from trainer.policy import EMBEDDED_POLICY
 
@@ -366,7 +366,7 @@ def test_replay_on_other_kernels_matches_to_rounding(bags, tmp_path):
     re-run in simulation ends the same way."""
     import torch
 
-    from preflow_ros.bag_reader import read_episode
+    from preflow_ros.bags.reader import read_episode
     from preflow_ros.replay import ROUNDING_TOLERANCE
 
     if torch.backends.cpu.get_cpu_capability() == "DEFAULT":
@@ -388,7 +388,7 @@ def test_rerun_mcap_importer_decodes_every_message(bags, tmp_path):
     """A third reader: Rerun's own MCAP importer decodes each ros2msg/cdr channel by reflection."""
     import re
 
-    from preflow_ros.bag_reader import read_episode
+    from preflow_ros.bags.reader import read_episode
 
     out = tmp_path / "imported.rrd"
     check = subprocess.run(["rerun", "mcap", "check", str(bags[0])], capture_output=True, text=True, timeout=120)
@@ -405,7 +405,7 @@ def test_rerun_mcap_importer_decodes_every_message(bags, tmp_path):
 
 
 def test_joint_states_name_the_robot_joints(bags):
-    from preflow_ros.bag_reader import read_episode
+    from preflow_ros.bags.reader import read_episode
 
     ep = read_episode(bags[0])
     assert ep.joint_names[:6] == [f"ur5e/{j}_joint" for j in ("shoulder_pan", "shoulder_lift", "elbow", "wrist_1",

@@ -51,8 +51,8 @@ def _views(layout: dict) -> dict[str, dict]:
 
 @pytest.mark.unit
 def test_blueprint_sets_step_timeline_eyes_and_one_plot_per_scale(tmp_path):
-    from preflow_ros import rerun_view as rv
-    from preflow_ros.rerun_viz import open_stream
+    from preflow_ros.viz import rerun_view as rv
+    from preflow_ros.viz.rerun_viz import open_stream
 
     rec = open_stream("file", tmp_path / "layout.rrd")
     rec.flush()
@@ -95,8 +95,8 @@ def _decision(k: int, rng, selected=None):
 
 @pytest.mark.unit
 def test_live_view_logs_k_bars_episodes_and_the_decision(tmp_path):
-    from preflow_ros import rerun_view as rv
-    from preflow_ros.rerun_viz import open_live_view
+    from preflow_ros.viz import rerun_view as rv
+    from preflow_ros.viz.rerun_viz import open_live_view
     from trainer.envs import make_env
 
     assert open_live_view("off", tmp_path / "off.rrd", task=TASK) is None and not (tmp_path / "off.rrd").exists()
@@ -159,7 +159,7 @@ def test_live_view_logs_k_bars_episodes_and_the_decision(tmp_path):
 
 @pytest.mark.unit
 def test_describe_decision_names_the_pick_and_its_margin():
-    from preflow_ros.rerun_viz import describe_decision
+    from preflow_ros.viz.rerun_viz import describe_decision
 
     text = describe_decision(np.array([-3.0, -1.0, -2.5]), 1, 12.34, 0.5, "step 7")
     assert "proposal 1** of 3, the best" in text and "ahead of proposal 2 (-2.50) by **1.50**" in text
@@ -170,7 +170,7 @@ def test_describe_decision_names_the_pick_and_its_margin():
 
 @pytest.mark.unit
 def test_q_colors_run_light_to_deep_with_q():
-    from preflow_ros import rerun_view as rv
+    from preflow_ros.viz import rerun_view as rv
 
     c = rv.q_colors(np.array([-2.0, 0.0, -1.0]))
     assert c[1, :3].tolist() == rv.Q_HIGH_RGB.tolist() and c[0, :3].tolist() == rv.Q_LOW_RGB.tolist()
@@ -180,8 +180,8 @@ def test_q_colors_run_light_to_deep_with_q():
 
 @pytest.mark.unit
 def test_scene_for_task_is_the_one_recipe():
-    from preflow_ros.labels import CUBE_COUNTS, num_cubes
-    from preflow_ros.mujoco_scene import scene_for_task
+    from preflow_ros.interface.labels import CUBE_COUNTS, num_cubes
+    from preflow_ros.viz.mujoco_scene import scene_for_task
     from trainer.envs import make_env, mujoco_model_data
 
     env = make_env(TASK)
@@ -198,8 +198,8 @@ def test_scene_for_task_is_the_one_recipe():
 def test_live_view_keeps_a_late_start_event_in_its_episode(tmp_path):
     """Over DDS an episode's start event can be handled after its first observation (the node counts
     late_episode_start): that decision still opens the new episode, and the late event names it."""
-    from preflow_ros import rerun_view as rv
-    from preflow_ros.rerun_viz import open_live_view
+    from preflow_ros.viz import rerun_view as rv
+    from preflow_ros.viz.rerun_viz import open_live_view
 
     view = open_live_view("file", tmp_path / "late.rrd")          # no task: no scene, the rest still logs
     rng, dt = np.random.default_rng(1), 50_000_000

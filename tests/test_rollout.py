@@ -91,7 +91,7 @@ def chunks(monkeypatch):
 
 
 def test_evaluation_bridge_and_resimulation_step_the_env_identically(chunks):
-    from preflow_ros.mujoco_scene import resimulate
+    from preflow_ros.viz.mujoco_scene import resimulate
     from sim_bridge.episode import EpisodeRunner
     from trainer.envs import make_env, mujoco_model_data
     from trainer.evaluation import run_episode

@@ -20,9 +20,9 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import String
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
-from preflow_ros import conversions as cv
-from preflow_ros.bag_reader import episode_files, read_episode
-from preflow_ros.labels import observation_labels
+from preflow_ros.bags.reader import episode_files, read_episode
+from preflow_ros.interface import conversions as cv
+from preflow_ros.interface.labels import observation_labels
 
 LABELS = observation_labels(ENV, 28)
 KNOWN_KILLERS = ['{"event": "start", "seed": 1, "stamp_ns": "abc"}', '{"event": "start", "seed": 1, "stamp_ns": [1]}',

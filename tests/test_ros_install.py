@@ -78,7 +78,7 @@ def test_ros2_run_finds_the_executables_after_a_colcon_build(colcon_prefix):
     assert (share / "preflow_ros" / "package.xml").is_file()
     assert {"policy_node.yaml", "sim_bridge.yaml"} <= {p.name for p in (share / "preflow_ros" / "config").iterdir()}
     site = colcon_prefix / "lib" / PYVER / "site-packages"
-    assert (site / "preflow_ros" / "fastdds_localhost.xml").is_file()  # the demo's localhost-only DDS profile
+    assert (site / "preflow_ros" / "graph" / "fastdds_localhost.xml").is_file()  # the localhost-only DDS profile
 
 
 def test_installed_executables_serve_an_episode(colcon_prefix, tmp_path):
@@ -116,7 +116,7 @@ def test_pip_install_puts_console_scripts_on_path_and_the_ament_marker_in_share(
     # The script runs the installed code: a bad checkpoint fails configure with one clear line and the
     # node stays up, unconfigured (a lifecycle node is fixed and reconfigured, not restarted); a bad
     # start-up parameter is one clear line and exit code 2.
-    from preflow_ros.processes import DomainLease, localhost_env
+    from preflow_ros.graph.processes import DomainLease, localhost_env
 
     lease = DomainLease()  # localhost only, on a domain of its own
     env = {**localhost_env(lease.domain_id), "PYTHONPATH": str(prefix / "lib" / PYVER / "site-packages")}

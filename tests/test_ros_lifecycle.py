@@ -19,14 +19,14 @@ from std_srvs.srv import SetBool, Trigger
 from trajectory_msgs.msg import JointTrajectory
 from visualization_msgs.msg import MarkerArray
 
-from preflow_ros import conversions as cv
-from preflow_ros import topics as tp
-from preflow_ros.bench_watchdog import DT_NS, episode_start, stall_trials, summary
-from preflow_ros.decision_paths import ACTION_POSITION_SCALE_M, effector_from_observation, planned_path
-from preflow_ros.labels import observation_labels
+from preflow_ros.bench.watchdog import DT_NS, episode_start, stall_trials, summary
+from preflow_ros.interface import conversions as cv
+from preflow_ros.interface import topics as tp
+from preflow_ros.interface.labels import observation_labels
 from preflow_ros.lifecycle_client import transition_id
-from preflow_ros.markers import paths_from_markers
 from preflow_ros.node_health import ERROR, WARN
+from preflow_ros.viz.decision_paths import ACTION_POSITION_SCALE_M, effector_from_observation, planned_path
+from preflow_ros.viz.markers import paths_from_markers
 
 LABELS = observation_labels(ENV, 28)
 NODE = "/policy_node"
@@ -54,7 +54,7 @@ def set_string(g, name: str, value: str):
 
 @functools.cache
 def pool() -> list:
-    from preflow_ros.bench_latency import observation_pool
+    from preflow_ros.bench.latency import observation_pool
 
     return observation_pool(16)
 
@@ -105,7 +105,7 @@ def test_every_lifecycle_transition_over_dds(tmp_path, checkpoint):
         assert change(g, "activate") and change(g, "deactivate") and change(g, "cleanup")
         assert state(g) == "unconfigured"
         # cleanup closed the open bag: finalised (an episode without an end event is kept as incomplete)
-        from preflow_ros.bag_reader import episode_files, read_episode
+        from preflow_ros.bags.reader import episode_files, read_episode
 
         bags = episode_files(tmp_path / "bags")
         assert [b.name for b in bags] == ["episode_0000.incomplete.mcap"]
@@ -178,7 +178,7 @@ def test_enable_reset_limits_and_markers(tmp_path, checkpoint):
     # the bag holds the limits and the holds (read by the independent mcap reader)
     from mcap.reader import make_reader
 
-    from preflow_ros.bag_reader import episode_files
+    from preflow_ros.bags.reader import episode_files
 
     topics = set()
     for path in episode_files(tmp_path / "bags"):
@@ -186,7 +186,7 @@ def test_enable_reset_limits_and_markers(tmp_path, checkpoint):
             topics |= {c.topic for c in make_reader(f).get_summary().channels.values()}
     assert {tp.LIMITS, tp.HOLD} <= {t.lstrip("/") for t in topics}, topics
     # replay applies the recorded limits: the six limited chunks before the disable are reproduced exactly
-    from preflow_ros.bag_reader import read_episode
+    from preflow_ros.bags.reader import read_episode
     from preflow_ros.replay import reproduce
 
     rows = reproduce(read_episode(episode_files(tmp_path / "bags")[0]))["steps"]

@@ -6,7 +6,7 @@ import pytest
 import torch
 from ros_helpers import ENV, RosGraph, tiny_checkpoint
 
-from preflow_ros.bag_reader import episode_files, read_episode
+from preflow_ros.bags.reader import episode_files, read_episode
 from trainer.evaluation import evaluate
 from trainer.policy import Policy
 

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from ros_helpers import RosGraph, tiny_checkpoint
 
-from preflow_ros.bag_reader import read_episode
+from preflow_ros.bags.reader import read_episode
 
 DELAY, DT_MS = 2, 50
 

@@ -13,10 +13,10 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float32, String
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
-from preflow_ros import conversions as cv
-from preflow_ros.bag_reader import read_episode
-from preflow_ros.bag_writer import recover_partial
-from preflow_ros.labels import observation_labels
+from preflow_ros.bags.reader import read_episode
+from preflow_ros.bags.writer import recover_partial
+from preflow_ros.interface import conversions as cv
+from preflow_ros.interface.labels import observation_labels
 
 LABELS = observation_labels(ENV, 28)
 

@@ -11,9 +11,9 @@ import yaml
 from ros_helpers import ENV, tiny_checkpoint
 from std_msgs.msg import Float32, String
 
-from preflow_ros import conversions as cv
-from preflow_ros.labels import action_labels, observation_labels
-from preflow_ros.ros_params import ParameterError, check, defaults
+from preflow_ros.interface import conversions as cv
+from preflow_ros.interface.labels import action_labels, observation_labels
+from preflow_ros.interface.params import ParameterError, check, defaults
 from sim_bridge.schedule import ChunkGate, RealtimeSchedule, TimedChunk
 
 REPO = Path(__file__).resolve().parents[1]
@@ -149,9 +149,9 @@ def _js(stamp):
 
 
 def test_recording_files_late_step_messages_in_their_own_episode(tmp_path):
-    from preflow_ros.bag_reader import read_episode
-    from preflow_ros.bag_writer import EpisodeRecorder
-    from preflow_ros.recording import EpisodeRecording
+    from preflow_ros.bags.reader import read_episode
+    from preflow_ros.bags.recording import EpisodeRecording
+    from preflow_ros.bags.writer import EpisodeRecorder
 
     rec = EpisodeRecording(EpisodeRecorder(tmp_path, {"run": 1}), ENV)
     ev = lambda e: (e, cv.event_msg(e))  # noqa: E731

@@ -78,8 +78,8 @@ def test_markers_and_the_rerun_view_share_one_geometry():
     from builtin_interfaces.msg import Time
     from visualization_msgs.msg import Marker
 
-    from preflow_ros.decision_paths import decision_paths, effector_from_observation, planned_path
-    from preflow_ros.markers import paths_from_markers, proposal_markers
+    from preflow_ros.viz.decision_paths import decision_paths, effector_from_observation, planned_path
+    from preflow_ros.viz.markers import paths_from_markers, proposal_markers
 
     rng = np.random.default_rng(0)
     proposals, q = rng.uniform(-1, 1, (4, 5, 5)), np.array([0.1, 0.5, -0.2, 0.3])

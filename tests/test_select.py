@@ -5,7 +5,7 @@ import pytest
 
 from trainer.cli import main
 from trainer.policy import Policy
-from trainer.select import composing_setting
+from trainer.studies.select import composing_setting
 
 
 def _rows(table):

@@ -36,7 +36,7 @@ def test_a_second_shipped_policy_by_name_in_eval_and_over_ros(name, tmp_path):
         g.start("sim_bridge", env=env, episodes=1, seed=3)
         assert g.observer.spin_until(g.observer.finished, timeout=180), g.log("policy_node")[-2000:]
         assert g.stop("policy_node") == 0 and g.stop("sim_bridge") == 0
-    from preflow_ros.bag_reader import episode_files, read_episode
+    from preflow_ros.bags.reader import episode_files, read_episode
 
     ep = read_episode(episode_files(tmp_path / "bags")[0])
     assert ep.complete and ep.run["checkpoint"]["config"]["env"] == env

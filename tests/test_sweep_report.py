@@ -66,7 +66,7 @@ def test_sweep_on_local_ray_then_report(netns, tiny_dataset, tmp_path):
 
 @pytest.mark.unit
 def test_mean_ci95():
-    from trainer.report import mean_ci95
+    from trainer.studies.report import mean_ci95
     m, hw = mean_ci95([0.2, 0.4, 0.6])
     assert abs(m - 0.4) < 1e-12 and abs(hw - 4.303 * 0.2 / 3 ** 0.5) < 1e-9
 
@@ -93,7 +93,7 @@ def test_curves_draw_every_run_and_evaluation(tmp_path):
     marker, no CI): every evaluation a marker, the legend lists exactly the drawn methods, x from 0."""
     from matplotlib.collections import PolyCollection
 
-    from trainer.report import curve_figure, find_runs, learning_curves
+    from trainer.studies.report import curve_figure, find_runs, learning_curves
 
     preflow = {"method": "preflow", "refinement": "flow", "num_proposals": 8}
     for seed, vals in ((0, (0.1, 0.4, 0.6)), (1, (0.2, 0.5, 0.8))):
@@ -124,7 +124,7 @@ def test_grid_values_carry_their_own_settings_and_the_comparison_grid_parses(tmp
     cube-double comparison grid gives QAM and FEdit their K = 1 and squared TD loss, PReFlow its c2 settings."""
     import yaml
 
-    from trainer.sweep import expand_grid, trial_name
+    from trainer.studies.sweep import expand_grid, trial_name
 
     trials = expand_grid({"seed": [0, 1], "method": ["preflow", "qam"]}, {"steps": 5},
                          {"method": {"qam": {"agent.kappa": 0.5}}})

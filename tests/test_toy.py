@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from trainer.cli import main
-from trainer.toy import (
+from trainer.studies.toy import (
     DELTA,
     PROPOSAL,
     TAU,
@@ -109,10 +109,10 @@ def test_refinement_flow_learns_at_a_small_budget():
     assert history[-1]["kl"] < 0.2 * history[0]["kl"]
 
 
-# --- the mode-collapse study (trainer/toy_study.py) ------------------------------------------------
+# --- the mode-collapse study (trainer/studies/toy_study.py) ------------------------------------------------
 @pytest.mark.unit
 def test_exact_target_samples_have_the_target_mode_fractions():
-    from trainer.toy import mode_fractions, sample_target, target_mode_fractions
+    from trainer.studies.toy import mode_fractions, sample_target, target_mode_fractions
 
     fractions = mode_fractions(sample_target(200_000, generator=torch.Generator().manual_seed(0)))
     assert np.allclose(fractions, target_mode_fractions(), atol=0.005)
@@ -122,8 +122,8 @@ def test_exact_target_samples_have_the_target_mode_fractions():
 def test_importance_weights_recover_the_target_from_reference_and_from_the_flow():
     """Self-normalised weights q*/q turn reference (or initial-flow) samples into the target's mode fractions;
     at initialisation the flow is the identity map, so its Euler density is rho's and both weights agree."""
-    from trainer.toy import MEANS, MODE_RADIUS, target_mode_fractions
-    from trainer.toy_study import StudyFlow, draw_endpoints, refined
+    from trainer.studies.toy import MEANS, MODE_RADIUS, target_mode_fractions
+    from trainer.studies.toy_study import StudyFlow, draw_endpoints, refined
 
     torch.manual_seed(0)
     y1, log_w = draw_endpoints("reference-weighted", StudyFlow(False), 400_000, TAU)
@@ -136,8 +136,8 @@ def test_importance_weights_recover_the_target_from_reference_and_from_the_flow(
 
 
 def critic_from(y):
-    from trainer.toy import critic
-    from trainer.toy_study import refined
+    from trainer.studies.toy import critic
+    from trainer.studies.toy_study import refined
     return critic(refined(y))
 
 

@@ -147,7 +147,7 @@ def _eval_delayed(policy, args) -> dict:
 
 
 def cmd_toy(args) -> dict:
-    from trainer.toy import run_toy, toy_config
+    from trainer.studies.toy import run_toy, toy_config
 
     cfg = toy_config(args.method, paper=args.paper, seed=args.seed, steps=args.steps, batch_size=args.batch_size,
                      eval_samples=args.eval_samples)
@@ -251,10 +251,9 @@ class LazyCommand:
         return getattr(self.load(), attr)
 
 
-TRAINER_COMMANDS = {"report": LazyCommand("trainer.report"), "sweep": LazyCommand("trainer.sweep"),
-                    "bench": LazyCommand("trainer.bench"), "toy-study": LazyCommand("trainer.toy_study"),
-                    "diagnose": LazyCommand("trainer.diagnose"),
-                    "ablate": LazyCommand("trainer.ablate"), "select": LazyCommand("trainer.select")}
+TRAINER_COMMANDS = {name: LazyCommand(f"trainer.studies.{module}") for name, module in (
+    ("report", "report"), ("sweep", "sweep"), ("bench", "bench"), ("toy-study", "toy_study"),
+    ("diagnose", "diagnose"), ("ablate", "ablate"), ("select", "select"))}
 
 
 def main(argv: list[str] | None = None, extra_commands: dict | None = None) -> int:

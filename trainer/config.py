@@ -97,7 +97,7 @@ class TrainConfig:
                                       # so a checkpoint can be chosen afterwards on validation seeds
     threads: int = 0                  # torch intra-op threads (0 = torch default)
     init_checkpoint: str | None = None  # start from this checkpoint's weights and agent config (fine-tune;
-                                        # from recorded episodes: `preflow finetune`, preflow_ros/finetune.py)
+                                        # from recorded episodes: `preflow finetune`, preflow_ros/bags/finetune.py)
     agent: AgentConfig = field(default_factory=AgentConfig)
 
 

@@ -92,7 +92,7 @@ def make_env(name: str, **kwargs):
 def mujoco_model_data(env):
     """(MjModel, MjData) of an OGBench env, (None, None) without MuJoCo. Manipspace envs keep them as
     _model/_data, locomotion (gymnasium's MujocoEnv) as model/data. The data is the simulation's own:
-    read it, never write it (preflow_ros/mujoco_scene.py says why)."""
+    read it, never write it (preflow_ros/viz/mujoco_scene.py says why)."""
     u = env.unwrapped
     model = getattr(u, "_model", None) or getattr(u, "model", None)
     data = getattr(u, "_data", None) or getattr(u, "data", None)

@@ -1,6 +1,6 @@
 """Stepping one action chunk through an env: the single loop behind evaluation (trainer/evaluation.py),
 online fine-tuning (trainer/train.py), the sim bridge (sim_bridge/episode.py) and re-simulation of a
-recorded episode (preflow_ros/mujoco_scene.py).
+recorded episode (preflow_ros/viz/mujoco_scene.py).
 
 A chunk's actions go to `env.step` in order and the chunk stops at the step that ends the episode
 (terminated, or truncated by the env's time limit); the rest of the chunk is dropped. Steps are

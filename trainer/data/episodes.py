@@ -22,7 +22,7 @@ CHUNK_KEYS = ("observations", "actions", "rewards", "masks", "valid", "terminals
 
 @dataclass
 class RecordedEpisode:
-    """The arrays of one episode, as `preflow_ros.bag_dataset` reads them from a bag."""
+    """The arrays of one episode, as `preflow_ros.bags.transitions` reads them from a bag."""
 
     decision_obs: np.ndarray        # (M, D) the observation each chunk answered
     decision_stamp_ns: np.ndarray   # (M,)

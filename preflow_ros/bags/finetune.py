@@ -1,0 +1,98 @@
+"""`preflow finetune`: fine-tune a checkpoint on recorded episode bags, alone or in union with its dataset.
+
+    preflow finetune --checkpoint cube-single-task1 --bags bags/run1 --steps 2000 --out runs/ft1
+    preflow finetune --checkpoint runs/cs1/checkpoint --bags bags/run1,bags/run2 \\
+        --dataset-path data/cube-single/cube-single-play-v0.npz --bags-share 0.5 --out runs/ft2
+    preflow finetune ... --resume                     # a killed fine-tune continues from <out>/checkpoint
+
+The bags become chunk transitions from the actions actually executed (`preflow_ros.bags.transitions`, which
+checks each bag against the checkpoint: task, sizes, family); the trainer gets them as one more sampler
+(`trainer.train.TrainingData`) and knows nothing of bags. Every bag used is recorded by sha256 in
+`<out>/bags.json` and in the new checkpoint's `provenance`. Any config field can be overridden as in
+`preflow train` (`--agent.lr 1e-4`).
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+from trainer.errors import ConfigError
+
+HELP = "fine-tune a checkpoint on recorded episode bags (alone or with its dataset)"
+ACCEPTS_OVERRIDES = True  # `--agent.x V` as for `preflow train`
+
+
+@dataclass
+class BagOptions:
+    paths: str                          # bag files or directories, comma-separated
+    include_incomplete: bool = False    # also crashed episodes (.incomplete.mcap, .mcap.partial)
+    skip_bad: bool = False              # skip unusable bags (listed in bags.json) instead of stopping
+    any_checkpoint: bool = False        # keep episodes recorded by a checkpoint of another family
+    share: float | None = None          # fraction of each batch from the bags (RLPD); None = uniform
+
+
+def bag_training_data(cfg, bags: BagOptions):
+    """The recorded episodes as chunk transitions, in union with the offline dataset when the config names
+    one (the online phase's rule). Writes `<out>/bags.json` once the bags have been read."""
+    from preflow_ros.bags.transitions import FAMILY_KEYS, Expectation, load_bag_transitions
+    from trainer.checkpoint import read_config
+    from trainer.data.episodes import DecisionBuffer, UnionSampler
+    from trainer.train import TrainingData, dataset_training_data
+
+    ckpt = read_config(cfg.init_checkpoint)
+    expect = Expectation(cfg.env, ckpt["obs_dim"], ckpt["action_dim"], {k: ckpt[k] for k in FAMILY_KEYS},
+                         bags.any_checkpoint)
+    arrays, report = load_bag_transitions(bags.paths, expect, cfg.agent.horizon, cfg.agent.discount,
+                                          bags.include_incomplete, bags.skip_bad)
+    offline = dataset_training_data(cfg) if cfg.dataset_path else None
+    recorded = DecisionBuffer(arrays)
+    provenance = {"bags": {"paths": bags.paths.split(","), "content_sha256": report.content_hash,
+                           "transitions": report.transitions, "used": report.used, "skipped": report.skipped},
+                  "init_checkpoint": cfg.init_checkpoint}
+    Path(cfg.out).mkdir(parents=True, exist_ok=True)
+    (Path(cfg.out) / "bags.json").write_text(json.dumps(provenance, indent=2))
+    replay = UnionSampler(offline.replay if offline else None, recorded, bags.share)
+    dataset_id = "+".join(x for x in (offline.dataset_id if offline else None,
+                                      f"bags-{report.content_hash[:12]}:{report.transitions}") if x)
+    return TrainingData(replay, offline.val if offline else recorded, ckpt["obs_dim"], ckpt["action_dim"],
+                        offline.offline_size if offline else replay.size, dataset_id, provenance)
+
+
+def finetune(cfg, bags: BagOptions, resume: bool = False, progress: bool = True) -> dict:
+    """Train `cfg` (a config with `init_checkpoint`, e.g. `trainer.cli.train_config(checkpoint=...)`) on
+    the bags; returns the run summary."""
+    from trainer.train import train
+
+    if not cfg.init_checkpoint:
+        raise ConfigError("preflow finetune needs --checkpoint: the policy to start from (the one that "
+                          "recorded the bags, or another of its family)")
+    if cfg.online_steps:
+        raise ConfigError("preflow finetune trains offline on recorded episodes; it does not take --online-steps")
+    return train(cfg, resume=resume, progress=progress, data_source=lambda c: bag_training_data(c, bags))
+
+
+def add_arguments(p) -> None:
+    from trainer.cli import add_train_arguments
+
+    add_train_arguments(p)
+    p.add_argument("--checkpoint", default=None, help="the checkpoint to fine-tune (a shipped policy's name or a "
+                                                      "directory); required")
+    p.add_argument("--bags", required=True, help="episode bags: directories or .mcap files, comma-separated")
+    p.add_argument("--bags-incomplete", action="store_true", help="also use crashed episodes (.incomplete.mcap)")
+    p.add_argument("--bags-skip-bad", action="store_true", help="skip unusable bags (listed in bags.json)")
+    p.add_argument("--bags-any-checkpoint", action="store_true",
+                   help="keep episodes recorded by a checkpoint of another family (method, sizes, horizon)")
+    p.add_argument("--bags-share", type=float, default=None,
+                   help="with --dataset-path: fraction of each batch from the bags (default: uniform over both)")
+
+
+def run(args) -> dict:
+    from trainer.cli import config_from_args
+
+    if args.bags_share is not None and not 0 < args.bags_share < 1:
+        raise ConfigError(f"--bags-share must be in (0, 1), got {args.bags_share}")
+    bags = BagOptions(args.bags, args.bags_incomplete, args.bags_skip_bad, args.bags_any_checkpoint, args.bags_share)
+    summary = finetune(config_from_args(args, args.overrides), bags, args.resume, not args.no_progress)
+    print(json.dumps(summary, indent=2))
+    return summary

@@ -1,0 +1,162 @@
+"""Run the whole system: sim_bridge and policy_node as separate processes over real ROS 2 topics.
+
+    preflow demo                                  # 5 lockstep episodes of cube-single, embedded policy
+    preflow demo --episodes 20 --seed 100 --out /tmp/demo --checkpoint runs/preflow/checkpoint
+
+Both nodes run on a private ROS graph (a leased ROS_DOMAIN_ID, localhost-only DDS). Writes
+<out>/bags/episode_NNNN.mcap (one per episode), <out>/preflow.rrd (Rerun) and <out>/logs/;
+prints the success rate and the policy node's obs-in -> chunk-out latency p50/p99.
+"""
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+from trainer.errors import ConfigError, UserError
+
+HELP = "run sim_bridge + policy_node over ROS 2 (lockstep episodes, bags + .rrd written)"
+STARTUP_TIMEOUT_S = 120.0
+
+
+class DemoError(UserError, ValueError):
+    """The demo could not complete (a node died or stalled); the message points at its log."""
+
+
+def add_arguments(p) -> None:
+    p.add_argument("--episodes", type=int, default=5, help="episodes to run (default 5)")
+    p.add_argument("--out", default="preflow_demo", help="output directory (default ./preflow_demo)")
+    p.add_argument("--seed", type=int, default=0, help="base seed: episode i uses seed + i (default 0)")
+    p.add_argument("--checkpoint", default=None, help="a shipped policy's name (see preflow eval --list-policies) "
+                                                      "or a checkpoint directory (default: the embedded policy)")
+    p.add_argument("--num-proposals", type=int, default=0, metavar="K",
+                   help="K behavior proposals per decision (default 0: the checkpoint's)")
+    p.add_argument("--env", default=None, help="env (default: the checkpoint's own task)")
+    p.add_argument("--inference-delay", type=int, default=None, metavar="D",
+                   help="run the bridge in real time with the policy answering D control periods after each "
+                        "observation (emulated: min_decision_ms = (D - 0.5) periods); default: lockstep")
+    p.add_argument("--execution", default="naive", choices=("hold", "naive", "replace", "rtc"),
+                   help="with --inference-delay: the execution strategy (docs/realtime.md; default naive)")
+    p.add_argument("--no-rerun", action="store_true", help="do not write the .rrd")
+    p.add_argument("--timeout", type=float, default=600.0, help="give up after this many seconds")
+    p.add_argument("--json", help="write the summary here")
+
+
+def _policy_env(checkpoint: str | None) -> str:
+    from trainer.checkpoint import read_config
+    from trainer.policy import EMBEDDED_POLICY
+
+    return read_config(checkpoint or EMBEDDED_POLICY)["env"]
+
+
+def _log_tail(path: Path, lines: int = 15) -> str:
+    return "\n".join(path.read_text(errors="replace").splitlines()[-lines:]) if path.exists() else "(no log)"
+
+
+def _wait(g, until, timeout: float, what: str) -> None:
+    """Spin the graph's observer until `until()`; a node exiting or the deadline is a DemoError."""
+    deadline = time.monotonic() + timeout
+    while not until():
+        for name, proc in g.procs.items():
+            if proc.poll() is not None:
+                raise DemoError(f"{name} exited with code {proc.returncode} while {what}; "
+                                f"log {g.log_path(name)}:\n{_log_tail(g.log_path(name))}")
+        if time.monotonic() > deadline:
+            raise DemoError(f"timed out after {timeout:.0f} s while {what}; logs in {g.workdir}")
+        g.observer.spin_once(0.1)
+
+
+def _run_episodes(g, episodes: int, timeout: float) -> list[dict]:
+    from tqdm import tqdm
+
+    monitor = g.observer
+    bar = tqdm(total=episodes, desc="demo episodes", unit="ep")
+    try:
+        _wait(g, lambda: monitor.events, STARTUP_TIMEOUT_S, "starting the nodes")
+        shown = 0
+        def progress() -> bool:
+            nonlocal shown
+            for e in monitor.ends()[shown:]:
+                bar.write(f"  episode {e['episode']} seed {e['seed']}: {'success' if e['success'] else 'failure'}, "
+                          f"return {e['return']:.1f}, length {e['length']}")
+                bar.update(1)
+                shown += 1
+            return monitor.finished()
+        _wait(g, progress, timeout, "running episodes")
+    finally:
+        bar.close()
+    return monitor.ends()
+
+
+def run(args) -> dict:
+    from preflow_ros.graph.private_graph import PrivateGraph
+
+    if args.episodes < 1:
+        raise ConfigError("--episodes must be >= 1")
+    out = Path(args.out).resolve()
+    (out / "logs").mkdir(parents=True, exist_ok=True)
+    env_name = args.env or _policy_env(args.checkpoint)
+    rrd = None if args.no_rerun else out / "preflow.rrd"
+    from trainer.checkpoint import resolve_checkpoint
+
+    policy_params = {"checkpoint": str(resolve_checkpoint(args.checkpoint).resolve()) if args.checkpoint else "",
+                     "record_dir": str(out / "bags"), "rerun_mode": "off" if rrd is None else "file",
+                     "rerun_path": str(rrd or ""), "seed": args.seed, "stats_period": 5.0,
+                     "num_proposals": getattr(args, "num_proposals", 0)}  # improve.py builds its own args
+    bridge_params = {"env": env_name, "mode": "lockstep", "seed": args.seed, "episodes": args.episodes}
+    delay = getattr(args, "inference_delay", None)  # improve.py builds its own args
+    if delay is not None:
+        policy_params, bridge_params = realtime_params(policy_params, bridge_params, delay, args.execution)
+    with PrivateGraph(out / "logs", node_name="preflow_demo_monitor") as g:  # logs/<node>.log
+        g.observer.follow_events()
+        g.observer.follow_diagnostics()
+        try:
+            for name, params in (("policy_node", policy_params), ("sim_bridge", bridge_params)):
+                g.start(name, params)
+            mode = "lockstep" if delay is None else f"real-time (d = {delay}, {args.execution})"
+            print(f"preflow demo: {args.episodes} {mode} episodes of {env_name}, seed {args.seed}, "
+                  f"ROS_DOMAIN_ID {g.domain_id} (localhost only)")
+            ends = _run_episodes(g, args.episodes, args.timeout)
+            g.observer.spin_once(0.5)  # the policy node publishes its diagnostics on the last end event
+            latency = g.observer.diagnostics.get("policy_node", {})
+        finally:
+            codes = g.stop_all()  # SIGINT: bags and .rrd finalised
+    return _summary(args, env_name, ends, latency, out, rrd, codes)
+
+
+def realtime_params(policy: dict, bridge: dict, delay: int, execution: str,
+                    period_ms: float = 50.0) -> tuple[dict, dict]:
+    """The parameters of a real-time run with an emulated inference delay of `delay` control periods: the
+    policy answers half a period before the delay-th tick, and the bridge asks for the next chunk `delay`
+    points early (`hold`: when its chunk is done), as trainer/execution.py's strategies do."""
+    if delay < 0:
+        raise ConfigError(f"--inference-delay must be >= 0, got {delay}")
+    policy = {**policy, "execution": execution if execution in ("replace", "rtc") else "naive",
+              "inference_delay": delay, "min_decision_ms": max(0.0, (delay - 0.5) * period_ms)}
+    bridge = {**bridge, "mode": "realtime", "request_lead": 0 if execution == "hold" else delay}
+    return policy, bridge
+
+
+def _summary(args, env_name, ends, latency, out: Path, rrd, codes) -> dict:
+    bags = sorted(str(p) for p in (out / "bags").glob("episode_*.mcap"))
+    successes = [bool(e["success"]) for e in ends]
+    result = {"env": env_name, "episodes": len(ends), "seed": args.seed,
+              "inference_delay": getattr(args, "inference_delay", None), "execution": getattr(args, "execution", None),
+              "hold_ticks": [e.get("hold_ticks") for e in ends],
+              "success_rate": sum(successes) / max(1, len(ends)), "successes": [int(s) for s in successes],
+              "returns": [e["return"] for e in ends], "lengths": [e["length"] for e in ends],
+              "latency_p50_ms": _float(latency.get("latency_p50_ms")),
+              "latency_p99_ms": _float(latency.get("latency_p99_ms")),
+              "chunks": int(latency.get("chunks", 0)), "bags": bags,
+              "rrd": str(rrd) if rrd is not None and rrd.exists() else None, "exit_codes": codes}
+    print(f"success rate {result['success_rate']:.2f} ({sum(successes)}/{len(ends)})  "
+          f"latency p50 {result['latency_p50_ms']} ms  p99 {result['latency_p99_ms']} ms "
+          f"over {result['chunks']} chunks")
+    print(f"bags ({len(bags)}): {out / 'bags'}")
+    for b in bags:
+        print(f"  {b}")
+    print(f"rerun: {result['rrd'] or 'not written'}")
+    return result
+
+
+def _float(v):
+    return float(v) if v is not None else None

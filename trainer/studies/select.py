@@ -1,0 +1,139 @@
+"""Choose what ships, on validation seeds only: first the checkpoint, then K and delta on it.
+
+    preflow select --run runs/cs1                       # every snapshot at its own K and delta, then a K x delta grid
+    preflow select --run runs/cs1 --episodes 100 --seed 10000 --num-proposals 1,4,8,16 --delta 0,0.05,0.1,0.2 \
+        --markdown docs/selection.md --json selection.json
+
+Stage 1 evaluates every `RUN/snapshots/step_*` and `RUN/checkpoint` (`--min-step` skips early ones) at the
+policy's own K and delta and picks the highest success (ties: the later step). Stage 2 evaluates that
+checkpoint at every K x delta of the grid and picks the best setting that is at least as good as both its
+ablations on these same episodes, selection alone (same K, delta 0) and refinement alone (K 1, same delta),
+so the shipped setting is chosen to let both mechanisms add; ties go to the smaller K, then the smaller delta.
+Every evaluation plays the same seeded episodes (seed + i, trainer/evaluation.py), so rows are paired.
+The default seeds 10000+ are the training runs' validation seeds; the README's test seeds (0+) are never
+used here.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+from trainer.checkpoint import load_checkpoint, read_config, run_checkpoints, save_checkpoint
+from trainer.errors import ConfigError
+from trainer.evaluation import evaluate
+from trainer.policy import Policy
+from trainer.studies.ablate import print_table, settings
+
+HELP = "choose the checkpoint, then K and delta, on validation seeds"
+
+
+def _row(policy: Policy, episodes: int, seed: int, progress: bool, **extra) -> dict:
+    result = evaluate(policy, episodes=episodes, seed=seed, progress=progress)
+    return {**extra, "K": policy.num_proposals, "delta": policy.delta,
+            "success": result.success_rate, "ci95": list(result.success_ci95),
+            "mean_length": result.mean_episode_length}
+
+
+def best_checkpoint(run: str, episodes: int, seed: int, min_step: int, progress: bool) -> list[dict]:
+    rows = []
+    for path in run_checkpoints(run, all_snapshots=True):
+        step = int(read_config(path)["step"])
+        if step >= min_step:
+            rows.append(_row(Policy.load(path), episodes, seed, progress, step=step, checkpoint=str(path)))
+            print(f"step {step}: {rows[-1]['success']:.2f}", flush=True)
+    if not rows:
+        raise ConfigError(f"no checkpoint of {run} at step >= {min_step}")
+    return rows
+
+
+def grid(checkpoint: str, ks: list[int], deltas: list[float], episodes: int, seed: int,
+         progress: bool) -> list[dict]:
+    base = Policy.load(checkpoint)  # loaded once: every row sets its own K and delta on the same agent
+    rows = []
+    for k in sorted(set(ks) | {1}):
+        for delta in sorted(set(deltas) | {0.0}):
+            rows.append(_row(Policy(base.agent, base.config, num_proposals=k, delta=delta), episodes, seed,
+                             progress))
+            print(f"K {k} delta {delta:g}: {rows[-1]['success']:.2f}", flush=True)
+    return rows
+
+
+def composing_setting(rows: list[dict]) -> dict | None:
+    """The best (K > 1, delta > 0) row that is >= each of its ablations but the behavior flow alone
+    (refinement alone and selection alone, `ablate.settings`)."""
+    at = {(r["K"], r["delta"]): r["success"] for r in rows}
+    ok = [r for r in rows if r["K"] > 1 and r["delta"] > 0
+          and all(r["success"] >= at[(k, d)] for _, k, d in settings(r["K"], r["delta"])[1:3])]
+    return max(ok, key=lambda r: (r["success"], -r["K"], -r["delta"]), default=None)
+
+
+def export(chosen: dict, out: str, seed: int, episodes: int, run: str) -> Path:
+    """The chosen checkpoint as a policy-only checkpoint whose own K and delta are the chosen ones
+    (what `preflow eval`, policy_node and the demo then use by default). Its provenance names the
+    checkpoint by run folder name and path inside it, not by this machine's absolute path."""
+    agent, config = load_checkpoint(chosen["checkpoint"])
+    source = Path(chosen["checkpoint"]).resolve()
+    root = Path(run).resolve()
+    selected_from = f"{root.name}/{source.relative_to(root)}" if source.is_relative_to(root) else str(source)
+    agent.cfg = dataclasses.replace(agent.cfg, num_proposals=chosen["K"], delta=chosen["delta"])
+    agent.set_delta(chosen["delta"])
+    provenance = {**config.get("provenance", {}), "selected_from": selected_from,
+                  "selected_on": {"seed": seed, "episodes": episodes, "validation_success": chosen["success"]}}
+    return save_checkpoint(out, agent, config["env"], config["step"], config.get("dataset_id"), provenance=provenance)
+
+
+def markdown(result: dict) -> str:
+    lines = [f"Validation seeds {result['seed']}–{result['seed'] + result['episodes'] - 1} "
+             f"({result['episodes']} episodes per row).", "", "| step | K | δ | success | 95% CI |",
+             "|---|---|---|---|---|"]
+    lines += [f"| {r['step']} | {r['K']} | {r['delta']:g} | {r['success']:.2f} | {r['ci95'][0]:.2f}–"
+              f"{r['ci95'][1]:.2f} |" for r in result["checkpoints"]]
+    ks = sorted({r["K"] for r in result["grid"]})
+    deltas = sorted({r["delta"] for r in result["grid"]})
+    at = {(r["K"], r["delta"]): r["success"] for r in result["grid"]}
+    lines += ["", f"K × δ at step {result['chosen']['step']}:", "",
+              "| K \\ δ | " + " | ".join(f"{d:g}" for d in deltas) + " |", "|---" * (len(deltas) + 1) + "|"]
+    lines += [f"| {k} | " + " | ".join(f"{at[(k, d)]:.2f}" for d in deltas) + " |" for k in ks]
+    chosen = result["chosen"]
+    lines += ["", f"Chosen: step {chosen['step']}, K = {chosen['K']}, δ = {chosen['delta']:g} "
+                  f"(validation success {chosen['success']:.2f})."]
+    return "\n".join(lines) + "\n"
+
+
+def add_arguments(p) -> None:
+    p.add_argument("--run", required=True, help="a run directory (snapshots/ and checkpoint/)")
+    p.add_argument("--episodes", type=int, default=50, help="episodes per evaluation")
+    p.add_argument("--seed", type=int, default=10000, help="first validation seed (not the README's test seeds)")
+    p.add_argument("--min-step", type=int, default=0, help="skip checkpoints before this gradient step")
+    p.add_argument("--checkpoint", default=None, help="skip stage 1 and use this checkpoint for the grid")
+    p.add_argument("--num-proposals", "-K", default="1,4,8,16", help="K values of the grid (1 is always added)")
+    p.add_argument("--delta", default="0,0.05,0.1,0.2", help="delta values of the grid (0 is always added)")
+    p.add_argument("--markdown", default=None, help="write the tables here")
+    p.add_argument("--export", default=None, help="write the chosen checkpoint, with the chosen K and delta as its "
+                                                  "own, to this directory")
+    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--json", help="write the result here")
+
+
+def run(args) -> dict:
+    progress = not args.no_progress
+    ckpt_rows = ([] if args.checkpoint else
+                 best_checkpoint(args.run, args.episodes, args.seed, args.min_step, progress))
+    if args.checkpoint:
+        policy = Policy.load(args.checkpoint)
+        best = {"step": int(policy.config["step"]), "checkpoint": args.checkpoint}
+    else:
+        best = max(ckpt_rows, key=lambda r: (r["success"], r["step"]))
+    rows = grid(best["checkpoint"], [int(k) for k in args.num_proposals.split(",")],
+                [float(d) for d in args.delta.split(",")], args.episodes, args.seed, progress)
+    composing = composing_setting(rows)
+    setting = composing or max(rows, key=lambda r: (r["success"], -r["K"], -r["delta"]))
+    result = {"run": args.run, "episodes": args.episodes, "seed": args.seed, "checkpoints": ckpt_rows,
+              "grid": rows, "chosen": {"step": best["step"], "checkpoint": best["checkpoint"], "K": setting["K"],
+                                       "delta": setting["delta"], "success": setting["success"],
+                                       "both_mechanisms_add": composing is not None}}
+    if args.export:
+        result["exported"] = str(export(result["chosen"], args.export, args.seed, args.episodes, args.run))
+    print_table(markdown(result), args.markdown)
+    return json.loads(json.dumps(result))
