@@ -5,11 +5,9 @@ Each ROS subcommand lives in its own module exposing `HELP`, `add_arguments(pars
 """
 from __future__ import annotations
 
-import importlib
 import importlib.util
 import sys
 
-from trainer.cli import LazyCommand
 from trainer.cli import main as trainer_main
 
 ROS_COMMANDS = {"demo": "preflow_ros.graph.demo", "replay": "preflow_ros.replay",
@@ -17,10 +15,7 @@ ROS_COMMANDS = {"demo": "preflow_ros.graph.demo", "replay": "preflow_ros.replay"
 
 
 def main(argv: list[str] | None = None) -> int:
-    available = {}
-    for name, module in ROS_COMMANDS.items():
-        if importlib.util.find_spec(module) is not None:
-            available[name] = LazyCommand(module)
+    available = {name: module for name, module in ROS_COMMANDS.items() if importlib.util.find_spec(module)}
     return trainer_main(argv, extra_commands=available)
 
 

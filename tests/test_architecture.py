@@ -81,13 +81,14 @@ def test_the_trainer_runs_without_ros():
 ROOMS = {
     "trainer": {"trainer"},                                  # the algorithm: never a study, never the ROS side
     "trainer.studies": {"trainer", "trainer.studies"},
+    "trainer.commands": {"trainer", "trainer.studies", "trainer.commands"},
     "preflow_ros.interface": {"trainer", "preflow_ros.interface"},
-    "preflow_ros.bags": {"trainer", "preflow_ros.interface", "preflow_ros.bags"},
+    "preflow_ros.bags": {"trainer", "trainer.commands", "preflow_ros.interface", "preflow_ros.bags"},
     "preflow_ros.viz": {"trainer", "preflow_ros.interface", "preflow_ros.viz"},
     "preflow_ros": {"trainer", "preflow_ros.interface", "preflow_ros.bags", "preflow_ros.viz", "preflow_ros"},
-    "preflow_ros.graph": {"trainer", "preflow_ros.interface", "preflow_ros.bags", "preflow_ros.viz", "preflow_ros",
-                          "preflow_ros.graph", "sim_bridge"},
-    "preflow_ros.bench": {"trainer", "trainer.studies", "preflow_ros.interface", "preflow_ros.bags",
+    "preflow_ros.graph": {"trainer", "trainer.commands", "preflow_ros.interface", "preflow_ros.bags",
+                          "preflow_ros.viz", "preflow_ros", "preflow_ros.graph", "sim_bridge"},
+    "preflow_ros.bench": {"trainer", "trainer.studies", "trainer.commands", "preflow_ros.interface", "preflow_ros.bags",
                           "preflow_ros.viz", "preflow_ros", "preflow_ros.graph", "preflow_ros.bench", "sim_bridge"},
     "sim_bridge": {"trainer", "preflow_ros.interface", "sim_bridge"},
 }

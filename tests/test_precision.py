@@ -240,13 +240,13 @@ def test_bf16_training_step_is_finite_and_learns_the_same_direction():
 def test_compare_runs_overlays_two_runs(tiny_dataset, tmp_path):
     from conftest import tiny_config
 
-    from trainer.studies.compare_runs import main as compare
+    from trainer.studies.compare_runs import compare
     from trainer.train import train
 
     for name in ("fp32", "gelu"):
         train(tiny_config(tiny_dataset, tmp_path / name, **({"agent.activation": "gelu"} if name == "gelu" else {})),
               progress=False)
-    result = compare([str(tmp_path / "fp32"), str(tmp_path / "gelu"), "--out", str(tmp_path / "cmp")])
+    result = compare([tmp_path / "fp32", tmp_path / "gelu"], tmp_path / "cmp")
     assert (tmp_path / "cmp" / "losses.png").stat().st_size > 10_000
     assert "| fp32 | 30 |" in result["table"] and "| gelu | 30 |" in result["table"]
 

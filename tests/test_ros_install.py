@@ -123,13 +123,16 @@ def test_pip_install_puts_console_scripts_on_path_and_the_ament_marker_in_share(
     exe = str(prefix / "bin" / "policy_node")
     node = subprocess.Popen([exe, "--ros-args", "-p", "checkpoint:=/nonexistent/ckpt"], env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    lines = []
-    for line in node.stdout:
-        lines.append(line)
-        if "configure failed" in line:
-            break
-    node.send_signal(signal.SIGINT)
-    rest, _ = node.communicate(timeout=60)
+    try:  # never leave it running: a stray node on a leased domain would answer later tests' calls
+        lines = []
+        for line in node.stdout:
+            lines.append(line)
+            if "configure failed" in line:
+                break
+        node.send_signal(signal.SIGINT)
+        rest, _ = node.communicate(timeout=60)
+    finally:
+        node.kill()
     log = "".join(lines) + rest
     assert "configure failed, staying unconfigured: not a checkpoint: /nonexistent/ckpt" in log, log
     assert node.returncode == 0 and "Traceback" not in log, log

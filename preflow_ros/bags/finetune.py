@@ -60,7 +60,7 @@ def bag_training_data(cfg, bags: BagOptions):
 
 
 def finetune(cfg, bags: BagOptions, resume: bool = False, progress: bool = True) -> dict:
-    """Train `cfg` (a config with `init_checkpoint`, e.g. `trainer.cli.train_config(checkpoint=...)`) on
+    """Train `cfg` (a config with `init_checkpoint`, e.g. `trainer.commands.train.train_config(checkpoint=...)`) on
     the bags; returns the run summary."""
     from trainer.train import train
 
@@ -73,7 +73,7 @@ def finetune(cfg, bags: BagOptions, resume: bool = False, progress: bool = True)
 
 
 def add_arguments(p) -> None:
-    from trainer.cli import add_train_arguments
+    from trainer.commands.train import add_train_arguments
 
     add_train_arguments(p)
     p.add_argument("--checkpoint", default=None, help="the checkpoint to fine-tune (a shipped policy's name or a "
@@ -88,7 +88,7 @@ def add_arguments(p) -> None:
 
 
 def run(args) -> dict:
-    from trainer.cli import config_from_args
+    from trainer.commands.train import config_from_args
 
     if args.bags_share is not None and not 0 < args.bags_share < 1:
         raise ConfigError(f"--bags-share must be in (0, 1), got {args.bags_share}")

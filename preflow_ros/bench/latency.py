@@ -15,10 +15,10 @@
 """
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import platform
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -27,6 +27,7 @@ import numpy as np
 
 from preflow_ros.graph.private_graph import PrivateGraph
 from preflow_ros.interface import conversions as cv
+from trainer.cli import standalone
 from trainer.machine import describe, machine_info
 
 ENV = "cube-single-play-singletask-task1-v0"
@@ -135,8 +136,7 @@ def measure_throughput(ckpt: Path, k: int, episodes: int, threads: int, workdir:
             "ros_vs_in_process": round(ros_rate / inproc_rate, 3)}
 
 
-def main(argv=None) -> dict:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def add_arguments(p) -> None:
     p.add_argument("--chunks", type=int, default=1000)
     p.add_argument("--warmup", type=int, default=50)
     p.add_argument("--episodes", type=int, default=3)
@@ -145,7 +145,9 @@ def main(argv=None) -> dict:
     p.add_argument("--checkpoint", default=None, help="a cube-single checkpoint (shipped name or directory) to "
                                                       "serve instead of the random-init paper-size one")
     p.add_argument("--json", default=None)
-    args = p.parse_args(argv)
+
+
+def run(args) -> dict:
     os.environ.setdefault("MUJOCO_GL", "disable")
     work = Path(tempfile.mkdtemp(prefix="preflow_bench_"))
     ckpt = args.checkpoint or paper_checkpoint(work / "paper_ckpt")
@@ -170,5 +172,8 @@ def finish(out: dict, json_path: str | None) -> dict:
     return out
 
 
+main = standalone("preflow_ros.bench.latency")
+
+
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

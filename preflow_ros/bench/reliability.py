@@ -13,9 +13,9 @@
 """
 from __future__ import annotations
 
-import argparse
 import json
 import os
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -23,6 +23,7 @@ from pathlib import Path
 from preflow_ros.bench.latency import DRIVER, ENV, _percentiles, finish, observation_pool
 from preflow_ros.graph.private_graph import PrivateGraph
 from preflow_ros.interface import conversions as cv
+from trainer.cli import standalone
 from trainer.machine import describe, machine_info
 from trainer.studies.bench import busy_process
 
@@ -103,8 +104,7 @@ def measure_flood(flood_rate: float, episodes: int, workdir: Path, flood_resend_
             "rejected_stale": int(bridge.get("rejected_stale", 0))}
 
 
-def main(argv=None) -> dict:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def add_arguments(p) -> None:
     p.add_argument("--seconds", type=float, default=20.0, help="observation stream per thread setting")
     p.add_argument("--rate", type=float, default=20.0, help="observations per second")
     p.add_argument("--threads", default="0,1,2")
@@ -112,7 +112,9 @@ def main(argv=None) -> dict:
     p.add_argument("--flood-rate", type=float, default=1000.0, help="stale chunks per second in the flood")
     p.add_argument("--skip-threads", action="store_true", help="only the flood measurement")
     p.add_argument("--json", default=None)
-    args = p.parse_args(argv)
+
+
+def run(args) -> dict:
     os.environ.setdefault("MUJOCO_GL", "disable")
     work = Path(tempfile.mkdtemp(prefix="preflow_reliability_"))
     out = {"machine": {**machine_info(), "cpus": os.cpu_count(), "load_avg_start": os.getloadavg()}, "threads": [],
@@ -128,5 +130,8 @@ def main(argv=None) -> dict:
     return finish(out, args.json)
 
 
+main = standalone("preflow_ros.bench.reliability")
+
+
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

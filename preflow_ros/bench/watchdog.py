@@ -9,9 +9,9 @@ the issue's bound is the timeout plus one control period (50 ms at 20 Hz).
 """
 from __future__ import annotations
 
-import argparse
 import json
 import os
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -21,6 +21,7 @@ import numpy as np
 from preflow_ros.bench.latency import DRIVER, ENV, _percentiles, finish, observation_pool
 from preflow_ros.graph.private_graph import PrivateGraph
 from preflow_ros.interface import conversions as cv
+from trainer.cli import standalone
 from trainer.machine import describe, machine_info
 
 DT_NS = 50_000_000
@@ -77,7 +78,7 @@ def summary(results: list[dict], timeout_s: float) -> dict:
             "within_timeout_plus_one_period": sum(b <= DT_NS / 1e6 for b in beyond)}
 
 
-def run(trials: int, timeout_s: float, workdir: Path, checkpoint: str = "") -> dict:
+def measure(trials: int, timeout_s: float, workdir: Path, checkpoint: str = "") -> dict:
     from preflow_ros.interface.labels import observation_labels
 
     with PrivateGraph(workdir, node_name=DRIVER) as g:
@@ -88,21 +89,25 @@ def run(trials: int, timeout_s: float, workdir: Path, checkpoint: str = "") -> d
     return {"results": results, "summary": summary(results, timeout_s), "node_alive": alive}
 
 
-def main(argv=None) -> dict:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def add_arguments(p) -> None:
     p.add_argument("--trials", type=int, default=50)
     p.add_argument("--timeout", type=float, default=0.5, help="the node's observation_timeout (s)")
     p.add_argument("--checkpoint", default="", help="policy to serve ('' = the embedded default)")
     p.add_argument("--json", default=None)
-    args = p.parse_args(argv)
+
+
+def run(args) -> dict:
     os.environ.setdefault("MUJOCO_GL", "disable")
     machine = {**machine_info(), "cpus": os.cpu_count(), "load_avg_start": os.getloadavg()}
     print(f"Machine: {describe(machine)}", flush=True)
-    out = {"machine": machine, **run(args.trials, args.timeout, Path(tempfile.mkdtemp(prefix="preflow_watchdog_")),
+    out = {"machine": machine, **measure(args.trials, args.timeout, Path(tempfile.mkdtemp(prefix="preflow_watchdog_")),
                                      args.checkpoint)}
     print(json.dumps(out["summary"], indent=2), flush=True)
     return finish(out, args.json)
 
 
+main = standalone("preflow_ros.bench.watchdog")
+
+
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

@@ -10,6 +10,7 @@ prints the success rate and the policy node's obs-in -> chunk-out latency p50/p9
 from __future__ import annotations
 
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 from trainer.errors import ConfigError, UserError
@@ -87,40 +88,59 @@ def _run_episodes(g, episodes: int, timeout: float) -> list[dict]:
     return monitor.ends()
 
 
-def run(args) -> dict:
-    from preflow_ros.graph.private_graph import PrivateGraph
+@dataclass
+class DemoOptions:
+    episodes: int = 5
+    out: str = "preflow_demo"
+    seed: int = 0
+    checkpoint: str | None = None       # a shipped policy's name or a directory; None = the embedded default
+    env: str | None = None              # None = the checkpoint's own task
+    rerun: bool = True                  # write <out>/preflow.rrd
+    timeout: float = 600.0              # seconds per episode before giving up
+    num_proposals: int = 0              # K override (0 = the checkpoint's)
+    inference_delay: int | None = None  # None: lockstep; d: real time with d control periods of delay
+    execution: str | None = None        # hold | naive | replace | rtc (real time only)
 
-    if args.episodes < 1:
-        raise ConfigError("--episodes must be >= 1")
-    out = Path(args.out).resolve()
-    (out / "logs").mkdir(parents=True, exist_ok=True)
-    env_name = args.env or _policy_env(args.checkpoint)
-    rrd = None if args.no_rerun else out / "preflow.rrd"
+
+def serve(o: DemoOptions) -> dict:
+    """sim_bridge + policy_node as processes on a private localhost graph, `o.episodes` episodes; returns
+    the summary (success, latency, bags, the .rrd)."""
+    from preflow_ros.graph.private_graph import PrivateGraph
     from trainer.checkpoint import resolve_checkpoint
 
-    policy_params = {"checkpoint": str(resolve_checkpoint(args.checkpoint).resolve()) if args.checkpoint else "",
+    if o.episodes < 1:
+        raise ConfigError("--episodes must be >= 1")
+    out = Path(o.out).resolve()
+    (out / "logs").mkdir(parents=True, exist_ok=True)
+    env_name = o.env or _policy_env(o.checkpoint)
+    rrd = out / "preflow.rrd" if o.rerun else None
+    policy_params = {"checkpoint": str(resolve_checkpoint(o.checkpoint).resolve()) if o.checkpoint else "",
                      "record_dir": str(out / "bags"), "rerun_mode": "off" if rrd is None else "file",
-                     "rerun_path": str(rrd or ""), "seed": args.seed, "stats_period": 5.0,
-                     "num_proposals": getattr(args, "num_proposals", 0)}  # improve.py builds its own args
-    bridge_params = {"env": env_name, "mode": "lockstep", "seed": args.seed, "episodes": args.episodes}
-    delay = getattr(args, "inference_delay", None)  # improve.py builds its own args
-    if delay is not None:
-        policy_params, bridge_params = realtime_params(policy_params, bridge_params, delay, args.execution)
+                     "rerun_path": str(rrd or ""), "seed": o.seed, "stats_period": 5.0,
+                     "num_proposals": o.num_proposals}
+    bridge_params = {"env": env_name, "mode": "lockstep", "seed": o.seed, "episodes": o.episodes}
+    if o.inference_delay is not None:
+        policy_params, bridge_params = realtime_params(policy_params, bridge_params, o.inference_delay, o.execution)
     with PrivateGraph(out / "logs", node_name="preflow_demo_monitor") as g:  # logs/<node>.log
         g.observer.follow_events()
         g.observer.follow_diagnostics()
         try:
             for name, params in (("policy_node", policy_params), ("sim_bridge", bridge_params)):
                 g.start(name, params)
-            mode = "lockstep" if delay is None else f"real-time (d = {delay}, {args.execution})"
-            print(f"preflow demo: {args.episodes} {mode} episodes of {env_name}, seed {args.seed}, "
+            mode = "lockstep" if o.inference_delay is None else f"real-time (d = {o.inference_delay}, {o.execution})"
+            print(f"preflow demo: {o.episodes} {mode} episodes of {env_name}, seed {o.seed}, "
                   f"ROS_DOMAIN_ID {g.domain_id} (localhost only)")
-            ends = _run_episodes(g, args.episodes, args.timeout)
+            ends = _run_episodes(g, o.episodes, o.timeout)
             g.observer.spin_once(0.5)  # the policy node publishes its diagnostics on the last end event
             latency = g.observer.diagnostics.get("policy_node", {})
         finally:
             codes = g.stop_all()  # SIGINT: bags and .rrd finalised
-    return _summary(args, env_name, ends, latency, out, rrd, codes)
+    return _summary(o, env_name, ends, latency, out, rrd, codes)
+
+
+def run(args) -> dict:
+    return serve(DemoOptions(args.episodes, args.out, args.seed, args.checkpoint, args.env, not args.no_rerun,
+                             args.timeout, args.num_proposals, args.inference_delay, args.execution))
 
 
 def realtime_params(policy: dict, bridge: dict, delay: int, execution: str,
@@ -136,11 +156,11 @@ def realtime_params(policy: dict, bridge: dict, delay: int, execution: str,
     return policy, bridge
 
 
-def _summary(args, env_name, ends, latency, out: Path, rrd, codes) -> dict:
+def _summary(o: DemoOptions, env_name, ends, latency, out: Path, rrd, codes) -> dict:
     bags = sorted(str(p) for p in (out / "bags").glob("episode_*.mcap"))
     successes = [bool(e["success"]) for e in ends]
-    result = {"env": env_name, "episodes": len(ends), "seed": args.seed,
-              "inference_delay": getattr(args, "inference_delay", None), "execution": getattr(args, "execution", None),
+    result = {"env": env_name, "episodes": len(ends), "seed": o.seed,
+              "inference_delay": o.inference_delay, "execution": o.execution,
               "hold_ticks": [e.get("hold_ticks") for e in ends],
               "success_rate": sum(successes) / max(1, len(ends)), "successes": [int(s) for s in successes],
               "returns": [e["return"] for e in ends], "lengths": [e["length"] for e in ends],

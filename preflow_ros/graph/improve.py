@@ -16,7 +16,6 @@ a fine-tune resumes from its own checkpoint).
 """
 from __future__ import annotations
 
-import argparse
 import csv
 import json
 from pathlib import Path
@@ -54,14 +53,13 @@ def _serve(checkpoint: str | None, out: Path, episodes: int, seed: int) -> list[
         if bags.exists():  # an interrupted serve: record the round again from its first seed
             for b in bags.iterdir():
                 b.rename(b.with_name(b.name + ".interrupted"))
-        demo.run(argparse.Namespace(episodes=episodes, out=str(out), seed=seed, checkpoint=checkpoint, env=None,
-                                    no_rerun=True, timeout=3600.0, json=None))
+        demo.serve(demo.DemoOptions(episodes, str(out), seed, checkpoint, rerun=False, timeout=3600.0))
     return sorted(b for b in bags.glob("episode_*.mcap") if not b.name.endswith(".incomplete.mcap"))
 
 
 def _finetune(start: str | None, bag_dirs: list[Path], args, out: Path) -> Path:
     from preflow_ros.bags.finetune import BagOptions, finetune
-    from trainer.cli import train_config
+    from trainer.commands.train import train_config
     from trainer.policy import EMBEDDED_POLICY
     from trainer.train import train
 

@@ -14,7 +14,6 @@ kind of op. Timings are reported, never asserted.
 """
 from __future__ import annotations
 
-import argparse
 import json
 import statistics
 import subprocess
@@ -25,6 +24,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from trainer.cli import standalone
 from trainer.errors import ConfigError
 from trainer.machine import describe, machine_info
 from trainer.precision import compute_precision, fastest_kernels, gradient_cosines
@@ -452,7 +452,8 @@ def run(args) -> dict:
     return result
 
 
+main = standalone("trainer.studies.bench")  # also `preflow bench`
+
+
 if __name__ == "__main__":  # pragma: no cover
-    parser = argparse.ArgumentParser(description=__doc__)
-    add_arguments(parser)
-    print(json.dumps(run(parser.parse_args()), indent=2))
+    sys.exit(main())

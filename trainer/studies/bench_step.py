@@ -7,14 +7,15 @@ Protocol (paper App. timing): 5 warm-up calls, then the median of 30 timed calls
 """
 from __future__ import annotations
 
-import argparse
 import json
 import statistics
+import sys
 import time
 
 import torch
 
 from trainer.agents import make_agent
+from trainer.cli import standalone
 from trainer.config import AgentConfig
 from trainer.machine import machine_info
 from trainer.update import make_optimizer, update_step
@@ -41,8 +42,7 @@ def time_update(obs_dim: int, action_dim: int, cfg: AgentConfig, batch: int, war
     return {"median_ms": 1000 * statistics.median(times), "min_ms": 1000 * min(times), "calls": calls}
 
 
-def main(argv=None) -> None:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+def add_arguments(p) -> None:
     p.add_argument("--obs-dim", type=int, default=37)
     p.add_argument("--action-dim", type=int, default=5)
     p.add_argument("--horizon", type=int, default=5)
@@ -53,7 +53,9 @@ def main(argv=None) -> None:
     p.add_argument("--refinement", default="flow")
     p.add_argument("--threads", type=int, default=0)
     p.add_argument("--calls", type=int, default=30)
-    args = p.parse_args(argv)
+
+
+def run(args) -> dict:
     if args.threads:
         torch.set_num_threads(args.threads)
     cfg = AgentConfig(hidden=tuple(int(h) for h in args.hidden.split(",")), num_critics=args.critics,
@@ -63,5 +65,8 @@ def main(argv=None) -> None:
                       "machine": machine_info()}))
 
 
+main = standalone("trainer.studies.bench_step")
+
+
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

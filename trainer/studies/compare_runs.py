@@ -8,13 +8,14 @@ Writes `<out>/losses.png` and `<out>/comparison.md`; the label of a run is its d
 """
 from __future__ import annotations
 
-import argparse
 import csv
 import json
+import sys
 from pathlib import Path
 
 import yaml
 
+from trainer.cli import standalone
 from trainer.evaluation import wilson_interval
 
 CURVES = ("critic/loss", "val/critic_loss", "behavior/loss", "refine/loss", "critic/q_mean", "refine/tau")
@@ -71,20 +72,28 @@ def table(runs: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def main(argv=None) -> dict:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+def add_arguments(p) -> None:
     p.add_argument("runs", nargs="+", help="run directories")
     p.add_argument("--out", required=True)
-    args = p.parse_args(argv)
-    out = Path(args.out)
+
+
+def compare(runs: list[Path], out: Path) -> dict:
+    """The loss overlay and the table of `runs` (run directories), written to `out`."""
     out.mkdir(parents=True, exist_ok=True)
-    runs = [load(Path(r)) for r in args.runs]
-    figure = plot_losses(runs, out)
-    text = table(runs)
+    loaded = [load(Path(r)) for r in runs]
+    figure = plot_losses(loaded, out)
+    text = table(loaded)
     (out / "comparison.md").write_text(text + f"\n\n![losses]({figure.name})\n")
     print(text)
     return {"figure": str(figure), "table": text}
 
 
+def run(args) -> dict:
+    return compare([Path(r) for r in args.runs], Path(args.out))
+
+
+main = standalone("trainer.studies.compare_runs")
+
+
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

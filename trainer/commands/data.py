@@ -1,0 +1,37 @@
+"""`preflow data generate`: an OGBench play dataset from the scripted oracles (OGBench's format and size).
+
+    preflow data generate --domain cube-single --episodes 100 --out data/cube-single
+    preflow data generate --domain cube-double --episodes 1000 --seed 0 --out data/cube-double-1000
+"""
+from __future__ import annotations
+
+import json
+
+from trainer.envs import GENERATABLE
+
+HELP = "datasets"
+
+
+def add_arguments(p) -> None:
+    data = p.add_subparsers(dest="data_command", required=True)
+    g = data.add_parser("generate", help="generate an OGBench play dataset with the scripted oracles")
+    g.add_argument("--domain", default="cube-single", choices=GENERATABLE)
+    g.add_argument("--episodes", type=int, default=100, help="training episodes (val gets episodes//10 more)")
+    g.add_argument("--out", default="data", help="output directory")
+    g.add_argument("--seed", type=int, default=0)
+    g.add_argument("--episode-steps", type=int, default=1001)
+    g.add_argument("--json", help="write the result paths here")
+
+
+def run(args) -> dict:
+    return {"generate": generate}[args.data_command](args)
+
+
+def generate(args) -> dict:
+    from trainer.data.generate import generate_play_dataset
+
+    train_path, val_path = generate_play_dataset(args.domain, args.episodes, args.out, seed=args.seed,
+                                                 episode_steps=args.episode_steps)
+    result = {"train": str(train_path), "val": str(val_path), "episodes": args.episodes, "seed": args.seed}
+    print(json.dumps(result, indent=2))
+    return result
