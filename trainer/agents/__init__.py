@@ -10,10 +10,15 @@
 from __future__ import annotations
 
 from trainer.agents.base import ActorCritic
+from trainer.agents.editor import EditorAgent
 from trainer.agents.preflow import PReFlowAgent
-from trainer.agents.qam import EditorAgent, QAMAgent
+from trainer.agents.qam import QAMAgent
+from trainer.config import METHOD_NAMES
 
-AGENT_CLASSES: dict[str, type[ActorCritic]] = {"preflow": PReFlowAgent, "qam": QAMAgent, "editor": EditorAgent}
+# The one registry: each agent class names its method; config.METHOD_NAMES (what a config may say) is checked
+# against it here, so the two cannot drift apart.
+AGENT_CLASSES: dict[str, type[ActorCritic]] = {cls.method: cls for cls in (PReFlowAgent, QAMAgent, EditorAgent)}
+assert tuple(AGENT_CLASSES) == METHOD_NAMES, (tuple(AGENT_CLASSES), METHOD_NAMES)
 
 # --method NAME -> config overrides (applied before the user's own overrides)
 METHODS: dict[str, dict] = {

@@ -1,5 +1,5 @@
-"""QAM (Q-learning with adjoint matching) and its Gaussian-editor variant QAM-E; FEdit (EXPO-style editor
-on the behavior flow). Same critic, behavior flow and data pipeline as PReFlow (`base.py`).
+"""QAM (Q-learning with adjoint matching) and its Gaussian-editor variant QAM-E. Same critic, behavior flow
+and data pipeline as PReFlow (`base.py`); the editor's decision rule is shared with FEdit (`editor.py`).
 
 QAM fine-tunes a separate fast flow f_theta against the EMA behavior flow as reference: memoryless
 SDE rollout (eq. memoryless-sde), the lean adjoint solved backward with vector-Jacobian products
@@ -13,6 +13,7 @@ import copy
 import torch
 
 from trainer.agents.base import ActorCritic, ChunkDecision
+from trainer.agents.editor import editor_decision
 from trainer.config import AgentConfig
 from trainer.editor import GaussianEditor
 from trainer.networks import VelocityField
@@ -109,43 +110,3 @@ class QAMAgent(ActorCritic):
                                                     self.cfg.edit_scale, self.clip)
             loss, info = loss + edit_loss, {**info, **edit_info}
         return loss, info
-
-
-class EditorAgent(ActorCritic):
-    """FEdit / EXPO: the Gaussian editor on top of the BC flow's proposal."""
-
-    method = "editor"
-
-    def __init__(self, obs_dim: int, action_dim: int, cfg: AgentConfig,
-                 action_low: float = -1.0, action_high: float = 1.0):
-        super().__init__(obs_dim, action_dim, cfg, action_low, action_high)
-        self.editor = GaussianEditor(obs_dim, self.chunk_dim, cfg.hidden, cfg.activation)
-
-    def actor_modules(self):
-        return {"editor": list(self.editor.parameters())}
-
-    def summary(self) -> dict:
-        return {"edit_scale": self.cfg.edit_scale}
-
-    @torch.no_grad()
-    def act(self, obs, num_proposals=None, selection=None, generator=None, with_q=True) -> ChunkDecision:
-        return editor_decision(self, self.propose, obs, num_proposals, selection, generator, with_q)
-
-    def actor_loss(self, batch, samples=None):
-        obs = batch["observations"]
-        with torch.no_grad():
-            proposal = self.propose(obs, torch.randn(obs.shape[0], self.chunk_dim, device=obs.device))
-        return self.editor.loss(obs, proposal, self.frozen_q_mean(self.critic), self.cfg.edit_scale, self.clip)
-
-
-def editor_decision(agent: ActorCritic, base_sample, obs, num_proposals, selection, generator,
-                    with_q) -> ChunkDecision:
-    """Choose among K base samples by Q, then apply the agent's Gaussian editor if it has one."""
-    proposals, q, selected, a = agent.choose(base_sample, obs, num_proposals, selection, generator, with_q)
-    editor = getattr(agent, "editor", None)
-    if editor is None:
-        refinement = torch.zeros_like(a)
-    else:
-        noise = torch.randn(a.shape, generator=generator, device=obs.device)
-        refinement = agent.cfg.edit_scale * editor.sample(obs, a, noise)[0]
-    return ChunkDecision(agent.clip(a + refinement), proposals, q, selected, refinement)
