@@ -39,6 +39,8 @@ from preflow_ros.interface.params import Param, declare, read
 from preflow_ros.node_health import HealthReport, NodeState
 from preflow_ros.policy_runtime import NonFiniteDecision
 from preflow_ros.safety import Watchdog
+from preflow_ros.viz.decision_paths import ACTION_POSITION_SCALE_M, decision_paths, effector_from_observation
+from preflow_ros.viz.markers import proposal_markers
 from trainer.config import PRECISIONS, SELECTIONS
 
 PARAMS = (
@@ -426,9 +428,6 @@ class PolicyNode(LifecycleNode):
 
     # ---- helpers ----
     def markers(self, answer) -> MarkerArray:
-        from preflow_ros.viz.decision_paths import ACTION_POSITION_SCALE_M, decision_paths, effector_from_observation
-        from preflow_ros.viz.markers import proposal_markers
-
         d = answer.decision
         start = effector_from_observation(self.runtime.policy.env, answer.obs)
         paths = decision_paths(np.zeros(3) if start is None else start, d.proposals, d.q_values, d.selected,

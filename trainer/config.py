@@ -11,19 +11,23 @@ from typing import Any
 
 import yaml
 
+from trainer.agents import METHOD_NAMES
+from trainer.agents.editor import EditorKnobs
+from trainer.agents.preflow import PReFlowKnobs
+from trainer.agents.qam import QAMKnobs
 from trainer.errors import ConfigError
+from trainer.precision import PRECISIONS  # resolved and applied there
 
 CONFIG_DIR = Path(__file__).parent / "configs"
-REFINEMENTS = ("flow", "gaussian", "none")
-METHOD_NAMES = ("preflow", "qam", "editor")
 ACTIVATION_NAMES = ("gelu_tanh", "gelu")
-PRECISIONS = ("fp32", "bf16", "auto")  # trainer/precision.py resolves and applies them
 SELECTIONS = ("argmax", "softmax", "uniform")
 
 
 @dataclass
-class AgentConfig:
-    """PReFlow hyperparameters (paper App. hparams, Table tab:app-domain; docs/qam-reference.md §8)."""
+class AgentConfig(EditorKnobs, QAMKnobs, PReFlowKnobs):
+    """An agent's hyperparameters: the knobs every method shares, here, and each method's own, declared in
+    its agent file (`PReFlowKnobs`, `QAMKnobs`, `EditorKnobs`) and inherited, so a config, a checkpoint
+    and `--agent.x` stay one flat namespace (paper App. hparams, Table tab:app-domain; docs/qam-reference.md §8)."""
 
     method: str = "preflow"        # preflow | qam (edit_scale > 0: QAM-E) | editor (FEdit/EXPO); see agents/
     hidden: tuple[int, ...] = (512, 512, 512, 512)  # every MLP's hidden layers (critic, both flows)
@@ -35,15 +39,8 @@ class AgentConfig:
     discount: float = 0.99         # gamma; the bootstrap uses gamma**h
     rho: float = 0.5               # pessimism: target = mean - rho * std of the target ensemble
     kappa: float = 0.5             # expectile of the TD loss (0.5 = squared error)
-    refinement: str = "flow"       # flow | gaussian (App. abl-edit-family) | none (delta = 0)
-    delta: float = 0.1             # refinement scale: a~ = a + delta * y
-    tau: float = 3.0               # inverse temperature (fixed, or the initial value when auto_tau)
-    auto_tau: bool = False         # adapt tau toward dispersion target c (App. autotau)
-    dispersion_target: float = 2.0  # c
-    num_proposals: int = 1         # K behavior proposals at action time
+    num_proposals: int = 1         # K proposals at action time (selection by Q; every method can use it)
     selection: str = "argmax"      # argmax | softmax (w ~ exp(tau Q)) | uniform
-    qam_inv_temp: float = 1.0      # QAM's inverse temperature (docs/qam-reference.md §8: 1 on cube-double and scene)
-    edit_scale: float = 0.0        # Gaussian editor scale (QAM-E, FEdit); 0 = no editor
     lr: float = 3e-4
     target_ema: float = 0.005      # Polyak rate of the target critic
     grad_clip: float = 1.0         # global grad-norm clip over all modules (QAM); 0 disables
@@ -53,14 +50,10 @@ class AgentConfig:
         self.hidden = tuple(int(h) for h in self.hidden)
         if self.method not in METHOD_NAMES:
             raise ConfigError(f"method must be one of {METHOD_NAMES}, got {self.method!r}")
-        if self.method == "editor" and self.edit_scale <= 0:
-            raise ConfigError(f"the editor method needs edit_scale > 0, got {self.edit_scale}")
         if self.activation not in ACTIVATION_NAMES:
             raise ConfigError(f"activation must be one of {ACTIVATION_NAMES}, got {self.activation!r}")
         if self.precision not in PRECISIONS:
             raise ConfigError(f"precision must be one of {PRECISIONS}, got {self.precision!r}")
-        if self.refinement not in REFINEMENTS:
-            raise ConfigError(f"refinement must be one of {REFINEMENTS}, got {self.refinement!r}")
         if self.selection not in SELECTIONS:
             raise ConfigError(f"selection must be one of {SELECTIONS}, got {self.selection!r}")
         for name in ("num_critics", "flow_steps", "horizon", "num_proposals"):
@@ -68,10 +61,8 @@ class AgentConfig:
                 raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
         if not 0 < self.kappa < 1:
             raise ConfigError(f"kappa must be in (0, 1), got {self.kappa}")
-        if self.tau <= 0:
-            raise ConfigError(f"tau must be > 0, got {self.tau}")
-        if self.delta < 0:
-            raise ConfigError(f"delta must be >= 0, got {self.delta}")
+        self.check_preflow_knobs()
+        self.check_editor_knobs()
 
 
 @dataclass

@@ -19,8 +19,9 @@ import os
 import torch
 from torch.nn import functional as F
 
-from trainer.config import PRECISIONS  # the names live with the other config choices
 from trainer.errors import UserError
+
+PRECISIONS = ("fp32", "bf16", "auto")  # `agent.precision` (trainer/config.py) takes its choices from here
 
 __all__ = ["PRECISIONS", "PrecisionError", "bf16_supported", "compute_precision", "fastest_kernels", "gradient_cosines",
            "preferred_precision", "resolve_precision"]

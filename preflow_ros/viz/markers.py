@@ -3,10 +3,14 @@
 The geometry is `decision_paths` (shared with the Rerun view): one LINE_STRIP per proposal coloured by
 Q (namespace `proposals`, id k = proposal k), the critic's pick (`selected`, orange, wider) and the chunk
 sent (`sent`, green). Every array starts with DELETEALL, so a smaller K leaves no stale strips behind.
+The message modules are imported with this module (at the node's configure), not at its first decision.
 """
 from __future__ import annotations
 
 import numpy as np
+from geometry_msgs.msg import Point
+from std_msgs.msg import ColorRGBA, Header
+from visualization_msgs.msg import Marker, MarkerArray
 
 from preflow_ros.viz import rerun_view as rv
 from preflow_ros.viz.decision_paths import DecisionPaths
@@ -16,16 +20,11 @@ NAMESPACES = ("proposals", "selected", "sent")
 
 
 def _color(rgba):
-    from std_msgs.msg import ColorRGBA
-
     r, g, b, a = (float(c) / 255.0 for c in rgba)
     return ColorRGBA(r=r, g=g, b=b, a=a)
 
 
 def _strip(ns: str, marker_id: int, path: np.ndarray, rgba, width: float, header):
-    from geometry_msgs.msg import Point
-    from visualization_msgs.msg import Marker
-
     m = Marker(header=header, ns=ns, id=marker_id, type=Marker.LINE_STRIP, action=Marker.ADD)
     m.pose.orientation.w = 1.0
     m.scale.x = width
@@ -36,9 +35,6 @@ def _strip(ns: str, marker_id: int, path: np.ndarray, rgba, width: float, header
 
 def proposal_markers(paths: DecisionPaths, frame_id: str, stamp):
     """MarkerArray of one decision; `stamp` a builtin_interfaces/Time (the observation's)."""
-    from std_msgs.msg import Header
-    from visualization_msgs.msg import Marker, MarkerArray
-
     header = Header(frame_id=frame_id, stamp=stamp)
     markers = [Marker(header=header, action=Marker.DELETEALL)]
     markers += [_strip("proposals", int(k), paths.proposals[k], paths.colors[k], PROPOSAL_WIDTH_M, header)

@@ -10,15 +10,16 @@
 from __future__ import annotations
 
 from trainer.agents.base import ActorCritic
-from trainer.agents.editor import EditorAgent
-from trainer.agents.preflow import PReFlowAgent
-from trainer.agents.qam import QAMAgent
-from trainer.config import METHOD_NAMES
+from trainer.agents.editor import EditorAgent, EditorKnobs
+from trainer.agents.preflow import PReFlowAgent, PReFlowKnobs
+from trainer.agents.qam import QAMAgent, QAMKnobs
 
-# The one registry: each agent class names its method; config.METHOD_NAMES (what a config may say) is checked
-# against it here, so the two cannot drift apart.
+# The one registry of methods: each agent class names its method and owns its knobs (a dataclass in its
+# file: `PReFlowKnobs`, `QAMKnobs`, `EditorKnobs`); trainer/config.py's AgentConfig is the shared knobs
+# plus these, and takes its method names from here.
 AGENT_CLASSES: dict[str, type[ActorCritic]] = {cls.method: cls for cls in (PReFlowAgent, QAMAgent, EditorAgent)}
-assert tuple(AGENT_CLASSES) == METHOD_NAMES, (tuple(AGENT_CLASSES), METHOD_NAMES)
+METHOD_NAMES = tuple(AGENT_CLASSES)
+METHOD_KNOBS = (PReFlowKnobs, QAMKnobs, EditorKnobs)
 
 # --method NAME -> config overrides (applied before the user's own overrides)
 METHODS: dict[str, dict] = {

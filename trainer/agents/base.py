@@ -11,7 +11,6 @@ import torch
 from torch import nn
 from torch.func import functional_call
 
-from trainer.config import AgentConfig
 from trainer.errors import ConfigError
 from trainer.flows import CommittedPrefix, flow_matching_loss
 from trainer.networks import CriticEnsemble, VelocityField
@@ -41,7 +40,7 @@ def expectile_loss(error: torch.Tensor, kappa: float) -> torch.Tensor:
 class ActorCritic(nn.Module):
     method = "base"
 
-    def __init__(self, obs_dim: int, action_dim: int, cfg: AgentConfig,
+    def __init__(self, obs_dim: int, action_dim: int, cfg,
                  action_low: float = -1.0, action_high: float = 1.0):
         super().__init__()
         self.cfg = cfg

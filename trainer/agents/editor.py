@@ -6,11 +6,24 @@ Knobs: `edit_scale` (the edit's bound, > 0; preset 0.2), with K = `num_proposals
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import torch
 
 from trainer.agents.base import ActorCritic, ChunkDecision
-from trainer.config import AgentConfig
 from trainer.editor import GaussianEditor
+from trainer.errors import ConfigError
+
+
+@dataclass
+class EditorKnobs:
+    """The Gaussian editor's knob (FEdit, and QAM-E on top of QAM); part of `AgentConfig`."""
+
+    edit_scale: float = 0.0        # Gaussian editor scale (QAM-E, FEdit); 0 = no editor
+
+    def check_editor_knobs(self) -> None:
+        if getattr(self, "method", None) == "editor" and self.edit_scale <= 0:
+            raise ConfigError(f"the editor method needs edit_scale > 0, got {self.edit_scale}")
 
 
 class EditorAgent(ActorCritic):
@@ -18,7 +31,7 @@ class EditorAgent(ActorCritic):
 
     method = "editor"
 
-    def __init__(self, obs_dim: int, action_dim: int, cfg: AgentConfig,
+    def __init__(self, obs_dim: int, action_dim: int, cfg,
                  action_low: float = -1.0, action_high: float = 1.0):
         super().__init__(obs_dim, action_dim, cfg, action_low, action_high)
         self.editor = GaussianEditor(obs_dim, self.chunk_dim, cfg.hidden, cfg.activation)

@@ -6,19 +6,42 @@ together make Algorithm preflow-full. `trainer.update.update_step` owns optimize
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import torch
 from torch import nn
 
 from trainer.agents.base import ActorCritic, ChunkDecision
-from trainer.config import AgentConfig
+from trainer.errors import ConfigError
 from trainer.flows import CommittedPrefix
 from trainer.refinement import REFINEMENT_CLASSES
+
+REFINEMENTS = ("flow", "gaussian", "none")
+
+
+@dataclass
+class PReFlowKnobs:
+    """The knobs only PReFlow reads (paper App. hparams, Table tab:app-domain); part of `AgentConfig`."""
+
+    refinement: str = "flow"       # flow | gaussian (App. abl-edit-family) | none (delta = 0)
+    delta: float = 0.1             # refinement scale: a~ = a + delta * y
+    tau: float = 3.0               # inverse temperature (fixed, or the initial value when auto_tau)
+    auto_tau: bool = False         # adapt tau toward dispersion target c (App. autotau)
+    dispersion_target: float = 2.0  # c
+
+    def check_preflow_knobs(self) -> None:
+        if self.refinement not in REFINEMENTS:
+            raise ConfigError(f"refinement must be one of {REFINEMENTS}, got {self.refinement!r}")
+        if self.tau <= 0:
+            raise ConfigError(f"tau must be > 0, got {self.tau}")
+        if self.delta < 0:
+            raise ConfigError(f"delta must be >= 0, got {self.delta}")
 
 
 class PReFlowAgent(ActorCritic):
     method = "preflow"
 
-    def __init__(self, obs_dim: int, action_dim: int, cfg: AgentConfig,
+    def __init__(self, obs_dim: int, action_dim: int, cfg,
                  action_low: float = -1.0, action_high: float = 1.0):
         super().__init__(obs_dim, action_dim, cfg, action_low, action_high)
         self.refiner = REFINEMENT_CLASSES[cfg.refinement](obs_dim, self.chunk_dim, cfg.hidden, cfg.flow_steps,

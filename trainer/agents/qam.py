@@ -9,12 +9,12 @@ Discretisation exactly as QAM's code (docs/qam-reference.md §7).
 from __future__ import annotations
 
 import copy
+from dataclasses import dataclass
 
 import torch
 
 from trainer.agents.base import ActorCritic, ChunkDecision
 from trainer.agents.editor import editor_decision
-from trainer.config import AgentConfig
 from trainer.editor import GaussianEditor
 from trainer.networks import VelocityField
 
@@ -54,12 +54,20 @@ def qam_adjoint_targets(fast, base, x0: torch.Tensor, steps: int, terminal_grad_
     return torch.stack(xs), ts, torch.stack(adjs)
 
 
+@dataclass
+class QAMKnobs:
+    """The knob only QAM reads (docs/qam-reference.md §8); part of `AgentConfig`. QAM-E adds the editor's
+    `edit_scale` (`editor.EditorKnobs`)."""
+
+    qam_inv_temp: float = 1.0      # QAM's inverse temperature (docs/qam-reference.md §8: 1 on cube-double and scene)
+
+
 class QAMAgent(ActorCritic):
     """QAM; with edit_scale > 0 it is QAM-E (the editor acts on the fast flow's sample)."""
 
     method = "qam"
 
-    def __init__(self, obs_dim: int, action_dim: int, cfg: AgentConfig,
+    def __init__(self, obs_dim: int, action_dim: int, cfg,
                  action_low: float = -1.0, action_high: float = 1.0):
         super().__init__(obs_dim, action_dim, cfg, action_low, action_high)
         # randomly initialised, as QAM
