@@ -82,7 +82,7 @@ class HealthReport:
             return self._status("decisions", WARN, f"not deciding: {s.lifecycle}", values)
         if not s.enabled:
             return self._status("decisions", WARN, "not deciding: disabled (hold chunks)", values)
-        if bad := self.moved(s.counts, "non_finite_decisions", prefix="decision_"):
+        if bad := self.moved(s.counts, "non_finite_decisions"):
             return self._status("decisions", WARN, f"{', '.join(bad)} since the last report", values)
         p99 = s.latency.get("p99_ms")
         if p99 is not None and p99 > s.control_period_ms:

@@ -429,7 +429,7 @@ class PolicyNode(LifecycleNode):
     # ---- helpers ----
     def markers(self, answer) -> MarkerArray:
         d = answer.decision
-        start = effector_from_observation(self.runtime.policy.env, answer.obs)
+        start = effector_from_observation(self.runtime.expected_labels, answer.obs)
         paths = decision_paths(np.zeros(3) if start is None else start, d.proposals, d.q_values, d.selected,
                                answer.sent, np.full(3, ACTION_POSITION_SCALE_M))
         return proposal_markers(paths, self.p.marker_frame, answer.chunk.header.stamp)
@@ -451,10 +451,7 @@ class PolicyNode(LifecycleNode):
         rt = self.runtime
         if rt is None:
             return NodeState(self.state, self.enabled, {}, {"count": 0}, 0.0, self.configure_error)
-        extra = {"episode": (rt.episode or {}).get("episode", -1),
-                 "observation_timeout_ms": self.observation_timeout_ns() / 1e6}
-        if rt.execution != "naive":
-            extra.update(execution=rt.execution, inference_delay_steps=rt.delay_steps())
+        extra = {**rt.settings(), "observation_timeout_ms": self.observation_timeout_ns() / 1e6}
         return NodeState(self.state, self.enabled, dict(rt.counts), rt.latency.summary(), rt.dt_ns / 1e6,
                          watchdog_tripped=self.watchdog_tripped, limits=rt.limits.describe(),
                          recording=self.p.record_dir if self.recording is not None else "", extra=extra)

@@ -17,8 +17,8 @@ import numpy as np
 from preflow_ros.interface import conversions as cv
 from preflow_ros.interface import topics as tp
 from preflow_ros.interface.labels import action_labels, observation_labels
-from preflow_ros.safety import LimitCounts, MotionLimits, action_before, hold_chunk
-from trainer.execution import RTC_GUIDANCE, RealtimeSchedule, TimedChunk, committed_actions
+from preflow_ros.safety import LimitCounts, MotionLimits, action_before, hold_chunk, scheduled_actions
+from trainer.execution import RTC_GUIDANCE, TimedChunk
 
 DEFAULT_DT_NS = 50_000_000  # OGBench manipulation control period; episode start events carry the env's own
 # Observations are positions, angles and velocities of order 1 (OGBench); any entry beyond this is not a
@@ -201,12 +201,6 @@ class PolicyRuntime:
             self.counts["limited_bound_values"] += limited.bound
             self.counts["limited_rate_values"] += limited.rate
 
-    def schedule(self) -> RealtimeSchedule:
-        schedule = RealtimeSchedule()
-        if self.sent is not None:
-            schedule.add(self.sent)
-        return schedule
-
     def action_before(self, stamp_ns: int) -> np.ndarray:
         return action_before(self.sent, stamp_ns, self.dt_ns, self.policy.action_dim)
 
@@ -222,12 +216,14 @@ class PolicyRuntime:
     def committed(self, stamp_ns: int) -> np.ndarray:
         """(d, A): what runs at the d ticks from `stamp_ns` on: the last sent chunk's points scheduled then
         (the bridge's rule, trainer/execution.py), the zero action (hold) where it has none."""
-        zero = np.zeros(self.policy.action_dim, dtype=np.float32)
-        return committed_actions(self.schedule(), stamp_ns, self.delay_steps(), zero, self.dt_ns)
+        return scheduled_actions(self.sent, stamp_ns, self.delay_steps(), self.dt_ns, self.policy.action_dim)
+
+    def settings(self) -> dict:
+        """The episode and the execution settings in use (with the decisions' diagnostics)."""
+        timing = {} if self.execution == "naive" else {"execution": self.execution,
+                                                       "inference_delay_steps": self.delay_steps()}
+        return {"episode": (self.episode or {}).get("episode", -1), **timing}
 
     def diagnostics(self) -> dict:
         lat = {f"latency_{k}": v for k, v in self.latency.summary().items()}
-        timing = {} if self.execution == "naive" else {"execution": self.execution,
-                                                       "inference_delay_steps": self.delay_steps()}
-        episode = (self.episode or {}).get("episode", -1)
-        return {"episode": episode, **lat, **timing, **dict(sorted(self.counts.items()))}
+        return {**self.settings(), **lat, **dict(sorted(self.counts.items()))}

@@ -13,7 +13,7 @@ and decide when nothing fresh enough came in to decide on. Rules in docs/ros.md#
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -100,11 +100,6 @@ class Watchdog:
 
     timeout_ns: int
     last_ns: int | None = None   # monotonic time of the last fresh observation while armed
-    tripped_at: list[int] = field(default_factory=list)
-
-    @property
-    def armed(self) -> bool:
-        return self.last_ns is not None
 
     def fresh(self, now_ns: int) -> None:
         self.last_ns = now_ns
@@ -117,7 +112,6 @@ class Watchdog:
         if self.timeout_ns <= 0 or self.last_ns is None or now_ns - self.last_ns < self.timeout_ns:
             return None
         silence, self.last_ns = now_ns - self.last_ns, None
-        self.tripped_at.append(now_ns)
         return silence
 
 
@@ -128,15 +122,18 @@ def limits_for(policy, params: dict) -> MotionLimits:
                               params.get("action_upper") or (), params.get("max_action_change") or ())
 
 
-def action_before(sent: TimedChunk | None, stamp_ns: int, dt_ns: int, action_dim: int) -> np.ndarray:
-    """The action that runs in the tick before `stamp_ns` (the rate limit's reference for a chunk's point
-    0): the last sent chunk's point scheduled then (trainer/execution.py's rule), the zero action (hold)
-    where it has none."""
+def scheduled_actions(sent: TimedChunk | None, t_ns: int, ticks: int, dt_ns: int, action_dim: int) -> np.ndarray:
+    """(ticks, A): what the last sent chunk runs at t, t + dt, ... by trainer/execution.py's rule, the zero
+    action (hold) where it has no point: a decision's committed prefix, and the rate limit's reference."""
     schedule = RealtimeSchedule()
     if sent is not None:
         schedule.add(sent)
-    zero = np.zeros(action_dim, dtype=np.float32)
-    return committed_actions(schedule, stamp_ns - dt_ns, 1, zero, dt_ns)[0]
+    return committed_actions(schedule, t_ns, ticks, np.zeros(action_dim, dtype=np.float32), dt_ns)
+
+
+def action_before(sent: TimedChunk | None, stamp_ns: int, dt_ns: int, action_dim: int) -> np.ndarray:
+    """The action that runs in the tick before `stamp_ns`: the rate limit's reference for a chunk's point 0."""
+    return scheduled_actions(sent, stamp_ns - dt_ns, 1, dt_ns, action_dim)[0]
 
 
 def hold_chunk(horizon: int, action_dim: int) -> np.ndarray:

@@ -14,7 +14,7 @@ from rcl_interfaces.msg import ParameterType, ParameterValue
 from rcl_interfaces.srv import SetParameters
 from ros_helpers import ENV, RosGraph, chunk_array, tiny_checkpoint
 from sensor_msgs.msg import JointState
-from std_msgs.msg import String
+from std_msgs.msg import Float32MultiArray, String
 from std_srvs.srv import SetBool, Trigger
 from trajectory_msgs.msg import JointTrajectory
 from visualization_msgs.msg import MarkerArray
@@ -135,7 +135,7 @@ def test_enable_reset_limits_and_markers(tmp_path, checkpoint):
         chunks = g.observer.collect(tp.ACTION_CHUNK, JointTrajectory)
         markers = g.observer.collect(tp.PROPOSAL_MARKERS, MarkerArray)
         holds = g.observer.collect(tp.HOLD, String)
-        limited = g.observer.collect(tp.LIMITS, __import__("std_msgs.msg", fromlist=["x"]).Float32MultiArray)
+        limited = g.observer.collect(tp.LIMITS, Float32MultiArray)
         g.start("policy_node", checkpoint=str(checkpoint), max_action_change=limit, action_upper=[0.5],
                 record_dir=str(tmp_path / "bags"), observation_timeout=5.0)  # no watchdog hold between steps here
         pool()
@@ -154,7 +154,7 @@ def test_enable_reset_limits_and_markers(tmp_path, checkpoint):
         assert g.observer.spin_until(lambda: len(markers) >= 6, 10)
         paths = paths_from_markers(markers[5])
         assert len(paths["proposals"]) == 4 and markers[5].markers[1].header.frame_id == "world"
-        start = effector_from_observation(ENV, np.asarray(observation(5, 0).position))
+        start = effector_from_observation(LABELS, np.asarray(observation(5, 0).position))
         np.testing.assert_allclose(paths["sent"][0], planned_path(start, sent[5], np.full(3, ACTION_POSITION_SCALE_M)),
                                    atol=1e-6)
         # disable: a hold at once, then every observation answered with a hold and no decision

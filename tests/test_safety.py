@@ -78,6 +78,7 @@ def test_markers_and_the_rerun_view_share_one_geometry():
     from builtin_interfaces.msg import Time
     from visualization_msgs.msg import Marker
 
+    from preflow_ros.interface.labels import observation_labels
     from preflow_ros.viz.decision_paths import decision_paths, effector_from_observation, planned_path
     from preflow_ros.viz.markers import paths_from_markers, proposal_markers
 
@@ -99,7 +100,8 @@ def test_markers_and_the_rerun_view_share_one_geometry():
     # the effector from a cube observation (OGBench: (p - centre) * 10)
     obs = np.zeros(28)
     obs[12:15] = [-0.25, 0.5, 2.0]
-    np.testing.assert_allclose(effector_from_observation("cube-single-play-singletask-task1-v0", obs),
+    labels = observation_labels("cube-single-play-singletask-task1-v0", 28)
+    np.testing.assert_allclose(effector_from_observation(labels, obs),
                                [0.4, 0.05, 0.2])
 
 

@@ -27,15 +27,11 @@ def spin_until(executor, predicate, timeout: float, period: float = 0.01) -> boo
     return True
 
 
-def spin_until_signalled(node, stop: threading.Event | None = None) -> None:
-    """Spin until SIGINT/SIGTERM sets `stop` (handlers installed here when none is given)."""
+def spin_until_signalled(node, stop: threading.Event) -> None:
+    """Spin until `stop` is set (by run_node's SIGINT/SIGTERM handlers) or the context shuts down."""
     import rclpy
     from rclpy.executors import SingleThreadedExecutor
 
-    if stop is None:
-        stop = threading.Event()
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(sig, lambda *_: stop.set())
     executor = SingleThreadedExecutor(context=node.context)
     executor.add_node(node)
     try:

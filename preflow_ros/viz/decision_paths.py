@@ -12,7 +12,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from preflow_ros.interface.labels import observation_labels
 from preflow_ros.viz import rerun_view as rv
 
 ACTION_POSITION_SCALE_M = 0.05  # ManipSpaceEnv's action_range for x, y, z (metres per unit action)
@@ -27,9 +26,9 @@ def planned_path(start: np.ndarray, chunk: np.ndarray, scale: np.ndarray) -> np.
     return np.vstack([start, start + np.cumsum(deltas, axis=0)])
 
 
-def effector_from_observation(env: str, obs: np.ndarray) -> np.ndarray | None:
-    """The gripper position in the world frame when the observation layout carries it, else None."""
-    labels = observation_labels(env, len(obs))
+def effector_from_observation(labels: list[str], obs: np.ndarray) -> np.ndarray | None:
+    """The gripper position in the world frame when the observation layout (`labels.observation_labels`)
+    carries it, else None."""
     if labels[12:15] != EFFECTOR_LABELS:
         return None
     return np.asarray(obs[12:15], dtype=np.float64) / OBS_XYZ_SCALE + OBS_XYZ_CENTER
