@@ -56,5 +56,9 @@ preflow ablate --checkpoint "$RUN/snapshots/$(printf 'step_%07d' "$OFFLINE_STEPS
 preflow ablate --checkpoint $POLICY --episodes 100 --seed 0 \
     --markdown $OUT/ablation_online.md --json $OUT/ablation_online.json
 
-# 5. PReFlow against QAM and FEdit: offline -> online on the test seeds, paired, and the online curves.
+# 5. The learning curves, offline then online: the shipped run's own, and each method's mean over its seeds.
+preflow report "$RUN" --out $OUT/learning-curve --json $OUT/learning-curve/report.json
+preflow report "$RUNS" --out $OUT/grid-curves --json $OUT/grid-curves/report.json
+
+# 6. PReFlow against QAM and FEdit: offline -> online on the test seeds, paired, and the online curves.
 preflow compare "$RUNS" --episodes 100 --seed 0 --out $OUT/comparison --json $OUT/comparison.json
