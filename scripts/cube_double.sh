@@ -40,11 +40,23 @@ fi
 in_netns preflow sweep --grid-file trainer/configs/embedded/cube-double-task1-grid.yaml --workers 2 \
     --set config="$RECIPE" --set dataset_path="$DATA/cube-double-play-v0.npz" --out "$RUNS"
 
-# 3. What ships: PReFlow seed 0's checkpoint from the online phase, then K and delta, on validation seeds.
+# 3. What ships: PReFlow seed 0 of the grid, continued online past the grid's budget in a run of its own (the grid
+# trial stays as the comparison measured it). At 50k online env steps the grid trial is far from solving the task
+# (docs/results/cube-double/README.md), and here an env step costs ~3 ms against ~120 ms for an update, so the
+# continuation buys more episodes per update: 200k more env steps at one update per 4 (50k updates), to the 250k
+# online env steps at which QAM's published curves (scripts/qam_exp_data.py) have every method near 90-100%.
 RUN="$RUNS/seed=0__method=preflow"
+SHIP="$RUNS-ship/seed=0__method=preflow"
+SHIP_ONLINE=(--online_steps 250000 --utd 0.25 --eval_interval 10000 --snapshot_interval 25000)
+if [ ! -d "$SHIP" ]; then
+    [ -f "$RUN/summary.json" ] || { echo "error: $RUN has not finished" >&2; exit 2; }
+    mkdir -p "$SHIP" && cp -r "$RUN/." "$SHIP/" && rm -f "$SHIP/summary.json"
+fi
+[ -f "$SHIP/summary.json" ] || preflow train --config "$RECIPE" --dataset_path "$DATA/cube-double-play-v0.npz" \
+    "${SHIP_ONLINE[@]}" --out "$SHIP" --resume --no-progress
 OFFLINE_STEPS=$(awk '/^steps:/ {print $2; exit}' "$RECIPE")
 POLICY=trainer/policies/cube-double-task1
-preflow select --run "$RUN" --episodes 100 --seed 10000 --min-step $((OFFLINE_STEPS + 1)) -K 1,4,8,16 \
+preflow select --run "$SHIP" --episodes 100 --seed 10000 --min-step $((OFFLINE_STEPS + 1)) -K 1,4,8,16 \
     --delta 0,0.05,0.1,0.2 --markdown $OUT/selection.md --json $OUT/selection.json --export $POLICY
 
 # 4. The test: 100 episodes on seeds nobody selected on, and the ablation at the end of offline and of online.
@@ -57,7 +69,7 @@ preflow ablate --checkpoint $POLICY --episodes 100 --seed 0 \
     --markdown $OUT/ablation_online.md --json $OUT/ablation_online.json
 
 # 5. The learning curves, offline then online: the shipped run's own, and each method's mean over its seeds.
-preflow report "$RUN" --out $OUT/learning-curve --json $OUT/learning-curve/report.json
+preflow report "$SHIP" --out $OUT/learning-curve --json $OUT/learning-curve/report.json
 preflow report "$RUNS" --out $OUT/grid-curves --json $OUT/grid-curves/report.json
 
 # 6. PReFlow against QAM and FEdit: offline -> online on the test seeds, paired, and the online curves.
