@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # cube-double task1 end to end (issue 21): the data, the equal-budget grid, the shipped policy, its ablation and
-# the comparison. About 20 core-hours on a 2-core CPU without bf16 kernels (docs/results/cube-double/README.md);
+# the comparison. About 23 core-hours in bf16 on a CPU with bf16 kernels (the grid's six trials about 19, the shipped
+# policy's continuation about 2, the evaluations about 2), about 1.8x that in fp32 (docs/results/cube-double/README.md);
 # data, training and every evaluation of select and compare are skipped or read from their caches when already
 # done, so rerun the same command after an interruption (eval and ablate replay their episodes, a few minutes).
 #   bash scripts/cube_double.sh                  # RUNS=runs/cube-double DATA=data/cube-double-1000 by default
