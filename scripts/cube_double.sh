@@ -56,8 +56,10 @@ fi
 [ -f "$SHIP/summary.json" ] || preflow train --config "$RECIPE" --dataset_path "$DATA/cube-double-play-v0.npz" \
     "${SHIP_ONLINE[@]}" --out "$SHIP" --resume --no-progress
 OFFLINE_STEPS=$(awk '/^steps:/ {print $2; exit}' "$RECIPE")
+# The checkpoint is chosen among the continuation's own (after the grid trial's last gradient step).
+GRID_END=$(python -c "import json; print(json.load(open('$RUN/summary.json'))['steps'])")
 POLICY=trainer/policies/cube-double-task1
-preflow select --run "$SHIP" --episodes 100 --seed 10000 --min-step $((OFFLINE_STEPS + 1)) -K 1,4,8,16 \
+preflow select --run "$SHIP" --episodes 100 --seed 10000 --min-step $((GRID_END + 1)) -K 1,4,8,16 \
     --delta 0,0.05,0.1,0.2 --markdown $OUT/selection.md --json $OUT/selection.json --export $POLICY
 
 # 4. The test: 100 episodes on seeds nobody selected on, and the ablation at the end of offline and of online.
