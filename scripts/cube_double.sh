@@ -48,10 +48,11 @@ in_netns preflow sweep --grid-file trainer/configs/embedded/cube-double-task1-gr
 # online env steps at which QAM's published curves (scripts/qam_exp_data.py) have every method near 90-100%.
 RUN="$RUNS/seed=0__method=preflow"
 SHIP="$RUNS-ship/seed=0__method=preflow"
-SHIP_ONLINE=(--online_steps 250000 --utd 0.25 --eval_interval 10000 --snapshot_interval 25000)
+SHIP_ONLINE=(--online_steps 250000 --utd 0.25 --eval_interval 10000 --snapshot_interval 50000)
 if [ ! -d "$SHIP" ]; then
     [ -f "$RUN/summary.json" ] || { echo "error: $RUN has not finished" >&2; exit 2; }
-    mkdir -p "$SHIP" && cp -r "$RUN/." "$SHIP/" && rm -f "$SHIP/summary.json"
+    mkdir -p "$SHIP" && cp -r "$RUN/." "$SHIP/"  # its state at the grid's end, without the grid's snapshots and caches
+    rm -rf "$SHIP/summary.json" "$SHIP/snapshots" "$SHIP/test-eval" "$SHIP/select-eval"
 fi
 [ -f "$SHIP/summary.json" ] || preflow train --config "$RECIPE" --dataset_path "$DATA/cube-double-play-v0.npz" \
     "${SHIP_ONLINE[@]}" --out "$SHIP" --resume --no-progress
