@@ -41,21 +41,11 @@ fi
 in_netns preflow sweep --grid-file trainer/configs/embedded/cube-double-task1-grid.yaml --workers 2 \
     --set config="$RECIPE" --set dataset_path="$DATA/cube-double-play-v0.npz" --out "$RUNS"
 
-# 3. What ships: PReFlow seed 0 of the grid, continued online past the grid's budget in a run of its own (the grid
-# trial stays as the comparison measured it). At 50k online env steps the grid trial is far from solving the task
-# (docs/results/cube-double/README.md), and here an env step costs ~3 ms against ~120 ms for an update, so the
-# continuation buys more episodes per update: 200k more env steps at one update per 4 (50k updates), to the 250k
-# online env steps at which QAM's published curves (scripts/qam_exp_data.py) have every method near 90-100%.
+# 3. What ships: PReFlow seed 0 of the grid, continued online past the grid's budget in a run of its own
+# (scripts/cube_double_ship.sh says why), then its checkpoint, K and delta on validation seeds.
+RUNS="$RUNS" DATA="$DATA" bash scripts/cube_double_ship.sh
 RUN="$RUNS/seed=0__method=preflow"
 SHIP="$RUNS-ship/seed=0__method=preflow"
-SHIP_ONLINE=(--online_steps 250000 --utd 0.25 --eval_interval 10000 --snapshot_interval 50000)
-if [ ! -d "$SHIP" ]; then
-    [ -f "$RUN/summary.json" ] || { echo "error: $RUN has not finished" >&2; exit 2; }
-    mkdir -p "$SHIP" && cp -r "$RUN/." "$SHIP/"  # its state at the grid's end, without the grid's snapshots and caches
-    rm -rf "$SHIP/summary.json" "$SHIP/snapshots" "$SHIP/test-eval" "$SHIP/select-eval"
-fi
-[ -f "$SHIP/summary.json" ] || preflow train --config "$RECIPE" --dataset_path "$DATA/cube-double-play-v0.npz" \
-    "${SHIP_ONLINE[@]}" --out "$SHIP" --resume --no-progress
 OFFLINE_STEPS=$(awk '/^steps:/ {print $2; exit}' "$RECIPE")
 # The checkpoint is chosen among the continuation's own (after the grid trial's last gradient step).
 GRID_END=$(python -c "import json; print(json.load(open('$RUN/summary.json'))['steps'])")
