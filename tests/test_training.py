@@ -13,6 +13,7 @@ from conftest import TINY_AGENT, TINY_ENV, tiny_config
 from safetensors.torch import load_file
 
 from trainer.checkpoint import load_checkpoint
+from trainer.errors import ConfigError
 from trainer.evaluation import evaluate
 from trainer.policy import Policy
 from trainer.train import train
@@ -46,6 +47,16 @@ def test_resume_continues_exactly(tiny_dataset, tmp_path):
         assert torch.equal(full[k], split[k]), k
     rows = (tmp_path / "split/metrics.csv").read_text().strip().splitlines()
     assert [r.split(",")[0] for r in rows[1:]] == ["10", "20", "30"]
+
+
+def test_resume_with_other_networks_is_a_clear_error_and_keeps_the_run(tiny_dataset, tmp_path):
+    train(tiny_config(tiny_dataset, tmp_path, eval_episodes=0, steps=10), progress=False)
+    before = {p.name: p.read_bytes() for p in [tmp_path / "config.yaml", *(tmp_path / "checkpoint").iterdir()]}
+    other = tiny_config(tiny_dataset, tmp_path, eval_episodes=0, steps=20, **{"agent.method": "qam"})
+    wrong = "--resume .*changes the networks .*method 'qam' vs the checkpoint's 'preflow'"
+    with pytest.raises(ConfigError, match=wrong):
+        train(other, resume=True, progress=False)
+    assert {p.name: p.read_bytes() for p in [tmp_path / "config.yaml", *(tmp_path / "checkpoint").iterdir()]} == before
 
 
 def _cli(*args, **kw):

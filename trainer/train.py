@@ -166,6 +166,8 @@ def _restore(run: Run) -> None:
     if state is None:
         raise ConfigError(f"--resume: no resumable checkpoint in {ckpt}")
     loaded, _ = load_checkpoint(ckpt)
+    _check_same_networks(run.cfg.agent, loaded.cfg, f"--resume {ckpt}",
+                         f"resume with the run's own settings ({run.run_dir / 'config.yaml'})")
     run.agent.load_state_dict(loaded.state_dict())
     optimizer_from_tensors(run.optimizer, state["tensors"], state["meta"])
     torch.set_rng_state(state["tensors"]["rng.torch"])
@@ -181,13 +183,14 @@ STRUCTURAL_FIELDS = ("method", "hidden", "num_critics", "flow_steps", "horizon",
                      "edit_scale", "auto_tau")
 
 
-def _check_same_networks(run_cfg, ckpt_cfg, path) -> None:
+def _check_same_networks(run_cfg, ckpt_cfg, what: str, fix: str = "drop those overrides") -> None:
+    """A clear error, before any weights are loaded, for a config whose networks the checkpoint cannot fill."""
     diff = {k: (getattr(run_cfg, k), getattr(ckpt_cfg, k)) for k in STRUCTURAL_FIELDS
             if getattr(run_cfg, k) != getattr(ckpt_cfg, k)}
     if diff:
-        raise ConfigError(f"fine-tuning {path}: the run config changes the networks ("
+        raise ConfigError(f"{what}: the run config changes the networks ("
                          + ", ".join(f"{k} {r!r} vs the checkpoint's {c!r}" for k, (r, c) in diff.items())
-                         + "); drop those overrides")
+                         + f"); {fix}")
 
 
 @dataclass
@@ -231,7 +234,7 @@ def _setup(cfg: TrainConfig, resume: bool, data_source: Callable[[TrainConfig], 
     data = data_source(cfg)
     if cfg.init_checkpoint:
         agent = load_checkpoint(cfg.init_checkpoint)[0]
-        _check_same_networks(cfg.agent, agent.cfg, cfg.init_checkpoint)
+        _check_same_networks(cfg.agent, agent.cfg, f"fine-tuning {cfg.init_checkpoint}")
         agent.cfg = cfg.agent  # the checkpoint's agent config with this run's overrides (lr, precision, ...)
     else:
         agent = make_agent(data.obs_dim, data.action_dim, cfg.agent)
