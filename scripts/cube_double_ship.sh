@@ -24,4 +24,4 @@ if [ ! -d "$SHIP" ]; then
 fi
 [ -f "$SHIP/summary.json" ] || preflow train --config trainer/configs/embedded/cube-double-task1.yaml \
     --dataset_path "$DATA/cube-double-play-v0.npz" --online_steps 250000 --utd 0.25 --eval_interval 10000 \
-    --snapshot_interval 50000 --out "$SHIP" --resume --no-progress
+    --snapshot_interval 25000 --out "$SHIP" --resume --no-progress
