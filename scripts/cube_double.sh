@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # cube-double task1 end to end (issue 21): the data, the equal-budget grid, the shipped policy, its ablation and
-# the comparison. About 23 core-hours in bf16 on a CPU with bf16 kernels (the grid's six trials about 19, the shipped
-# policy's continuation about 2, the evaluations about 2), about 1.8x that in fp32 (docs/results/cube-double/README.md);
+# the comparison. About 21 core-hours in bf16 on a CPU with bf16 kernels (the grid's six trials about 19, the
+# evaluations about 2), about 1.8x that in fp32 (docs/results/cube-double/README.md);
 # data, training and every evaluation of select and compare are skipped or read from their caches when already
 # done, so rerun the same command after an interruption (eval and ablate replay their episodes, a few minutes).
 #   bash scripts/cube_double.sh                  # RUNS=runs/cube-double DATA=data/cube-double-1000 by default
@@ -41,16 +41,13 @@ fi
 in_netns preflow sweep --grid-file trainer/configs/embedded/cube-double-task1-grid.yaml --workers 2 \
     --set config="$RECIPE" --set dataset_path="$DATA/cube-double-play-v0.npz" --out "$RUNS"
 
-# 3. What ships: PReFlow seed 0 of the grid, continued online past the grid's budget in a run of its own
-# (scripts/cube_double_ship.sh says why), then its checkpoint, K and delta on validation seeds.
-RUNS="$RUNS" DATA="$DATA" bash scripts/cube_double_ship.sh
+# 3. What ships: the grid's own PReFlow seed 0, its checkpoint chosen among the online snapshots (after the last
+# offline step), then K and delta on it; validation seeds only. (A continuation past the grid's budget was planned
+# while its validation sat at 0.00-0.15 for 30k online env steps; it reached 0.90-0.95 by 45k-50k, so none is needed.)
 RUN="$RUNS/seed=0__method=preflow"
-SHIP="$RUNS-ship/seed=0__method=preflow"
 OFFLINE_STEPS=$(awk '/^steps:/ {print $2; exit}' "$RECIPE")
-# The checkpoint is chosen among the continuation's own (after the grid trial's last gradient step).
-GRID_END=$(python -c "import json; print(json.load(open('$RUN/summary.json'))['steps'])")
 POLICY=trainer/policies/cube-double-task1
-preflow select --run "$SHIP" --episodes 100 --seed 10000 --min-step $((GRID_END + 1)) -K 1,4,8,16 \
+preflow select --run "$RUN" --episodes 100 --seed 10000 --min-step $((OFFLINE_STEPS + 1)) -K 1,4,8,16 \
     --delta 0,0.05,0.1,0.2 --markdown $OUT/selection.md --json $OUT/selection.json --export $POLICY
 
 # 4. The test: 100 episodes on seeds nobody selected on, and the ablation at the end of offline and of online.
@@ -63,7 +60,7 @@ preflow ablate --checkpoint $POLICY --episodes 100 --seed 0 \
     --markdown $OUT/ablation_online.md --json $OUT/ablation_online.json
 
 # 5. The learning curves, offline then online: the shipped run's own, and each method's mean over its seeds.
-preflow report "$SHIP" --out $OUT/learning-curve --json $OUT/learning-curve/report.json
+preflow report "$RUN" --out $OUT/learning-curve --json $OUT/learning-curve/report.json
 preflow report "$RUNS" --out $OUT/grid-curves --json $OUT/grid-curves/report.json
 
 # 6. PReFlow against QAM and FEdit: offline -> online on the test seeds, paired, and the online curves.

@@ -59,6 +59,9 @@ def test_sweep_on_local_ray_then_report(netns, tiny_dataset, tmp_path):
     task = report["tasks"][0]
     assert task["domain"] == "cube-single" and len(task["offline"]) == 2
     assert len(task["wall_time_s"]) == 2 and all(w > 0 for w in task["wall_time_s"])
+    # the time over every segment (train_seconds), not the last --resume's: seed=1's was only the rerun's
+    seconds = [json.loads((out / s / "summary.json").read_text())["train_seconds"] for s in ("seed=0", "seed=1")]
+    assert sorted(task["wall_time_s"]) == pytest.approx(sorted(seconds))
     text = (tmp_path / "report" / "report.md").read_text()
     assert "| cube-single | task1 | PReFlow" in text and "n=2" in text
     assert (tmp_path / "report" / "curve_cube-single.png").read_bytes()[:4] == b"\x89PNG"

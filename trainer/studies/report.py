@@ -50,7 +50,7 @@ class RunResult:
     seed: int
     offline: float | None
     online: float | None
-    wall_time_s: float | None  # from summary.json; None for an unfinished run
+    wall_time_s: float | None  # training time over all its segments (summary.json); None for an unfinished run
     curve: list[tuple[int, float]]  # (gradient step, success)
     online_start: int | None = None  # gradient step where online fine-tuning began (None: offline only)
 
@@ -84,7 +84,9 @@ def load_run(run_dir: Path) -> RunResult | None:
 
     curve = [(int(float(r["step"])), float(r["success"])) for r in rows]
     summary = run_dir / "summary.json"
-    wall = json.loads(summary.read_text()).get("wall_time_s") if summary.exists() else None
+    # train_seconds sums every --resume segment; wall_time_s (older summaries have only that) is the last one's.
+    done = json.loads(summary.read_text()) if summary.exists() else {}
+    wall = done.get("train_seconds", done.get("wall_time_s"))
     online_start = int(cfg["steps"]) if cfg.get("online_steps") else None
     return RunResult(run_dir, spec.domain, spec.task, method_label(cfg), int(cfg.get("seed", 0)), last("offline"),
                      last("online"), wall, curve, online_start)
