@@ -72,7 +72,7 @@ def save_checkpoint(path: str | Path, agent: ActorCritic, env: str, step: int, d
 # The first is the embedded default.
 PACKAGE_DIR = Path(__file__).parent
 SHIPPED_POLICIES: dict[str, Path] = {name: PACKAGE_DIR / "policies" / name
-                                     for name in ("cube-single-task1", "scene-task1")}
+                                     for name in ("cube-single-task1", "scene-task1", "cube-double-task1")}
 
 
 def resolve_checkpoint(name_or_path: str | Path) -> Path:
