@@ -79,3 +79,23 @@ def test_compare_refuses_runs_of_different_tasks_or_budgets(tmp_path, capsys):
     assert "differ in task or budget" in err and "task2" in err
     assert main(["compare", str(tmp_path / "a"), "--episodes", "0", "--out", str(tmp_path / "o")]) == 2
     assert "--episodes must be at least 1" in capsys.readouterr().err
+
+
+@pytest.mark.unit
+def test_online_curves_leave_out_a_trial_that_is_still_offline(tmp_path, monkeypatch):
+    """Its latest offline evaluation is not the end of offline, so it gets no point at env step 0."""
+    import matplotlib.figure
+
+    from trainer.studies.compare import Trial, plot_online
+
+    def row(phase, env_steps, success):
+        return {"step": "1", "phase": phase, "env_steps": str(env_steps), "success": str(success)}
+
+    done = Trial(tmp_path, "e", "PReFlow (K=8)", 0, 4, 20, [row("offline", 0, 0.1), row("online", 20, 0.9)], True)
+    offline = Trial(tmp_path, "e", "FEdit", 0, 4, 20, [row("offline", 0, 0.3)], False)
+    saved = []
+    monkeypatch.setattr(matplotlib.figure.Figure, "savefig", lambda fig, *a, **k: saved.append(fig))
+    plot_online([done, offline], tmp_path / "curves.png")
+    ax = saved[0].axes[0]
+    assert [t.get_text() for t in ax.get_legend().get_texts()] == ["PReFlow (K=8), seed 0"]
+    assert list(ax.get_lines()[0].get_xdata()) == [0, 20]

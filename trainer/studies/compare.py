@@ -220,9 +220,10 @@ def plot_online(trials: list[Trial], out: Path) -> Path:
     styles = ["-", "--", ":", "-."]
     for t in trials:
         offline = [r for r in t.curve if r["phase"] == "offline"]
-        points = ([(0, float(offline[-1]["success"]))] if offline else []) + [
-            (int(float(r["env_steps"])), float(r["success"])) for r in t.curve if r["phase"] == "online"]
-        if points:
+        online = [(int(float(r["env_steps"])), float(r["success"])) for r in t.curve if r["phase"] == "online"]
+        # A trial still offline has no end of offline to anchor at env step 0 yet: it is left out.
+        points = ([(0, float(offline[-1]["success"]))] if offline else []) + online
+        if online:
             ax.plot(*zip(*points), marker="o", markersize=3, color=colours[t.method],
                     linestyle=styles[t.seed % len(styles)], label=t.name, clip_on=False)
     ax.axhline(THRESHOLD, color="0.6", linewidth=0.8, linestyle=":")
