@@ -6,8 +6,8 @@
 # `preflow compare` evaluates). A finished trial (summary.json) keeps its final weights only (checkpoint/
 # without the optimizer and replay state); a trial in flight keeps its whole resumable checkpoint (weights,
 # Adam, RNG, online replay). The trials matching the optional third argument (a shell pattern) also keep
-# their online-phase snapshots, which `preflow select` chooses among. Other snapshots are left out: they are not
-# needed to resume, and the archive must stay small (a session may submit at most 256 MiB of diffs).
+# their online-phase snapshots, which `preflow select` chooses among. Other snapshots are left out: they are
+# not needed to resume, and the archive must stay small (a session may submit at most 256 MiB of diffs).
 # Run it once per session with the trials paused (kill -STOP their `preflow train` processes, -CONT after): a
 # checkpoint being saved meanwhile is caught (its two halves disagree on the step) and the script stops. Then
 # commit runs-archive/ once.

@@ -219,13 +219,13 @@ def plot_online(trials: list[Trial], out: Path) -> Path:
     colours = {m: f"C{i}" for i, m in enumerate(methods(trials))}
     styles = ["-", "--", ":", "-."]
     for t in trials:
-        offline = [r for r in t.curve if r["phase"] == "offline"]
         online = [(int(float(r["env_steps"])), float(r["success"])) for r in t.curve if r["phase"] == "online"]
-        # A trial still offline has no end of offline to anchor at env step 0 yet: it is left out.
+        if not online:  # still offline: its latest offline evaluation is not yet the end of offline
+            continue
+        offline = [r for r in t.curve if r["phase"] == "offline"]
         points = ([(0, float(offline[-1]["success"]))] if offline else []) + online
-        if online:
-            ax.plot(*zip(*points), marker="o", markersize=3, color=colours[t.method],
-                    linestyle=styles[t.seed % len(styles)], label=t.name, clip_on=False)
+        ax.plot(*zip(*points), marker="o", markersize=3, color=colours[t.method],
+                linestyle=styles[t.seed % len(styles)], label=t.name, clip_on=False)
     ax.axhline(THRESHOLD, color="0.6", linewidth=0.8, linestyle=":")
     ax.set(xlabel="online env steps", ylabel="validation success", ylim=(-0.02, 1.02))
     ax.set_xlim(left=0)
