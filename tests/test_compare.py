@@ -44,6 +44,8 @@ def test_compare_a_sweep_of_methods_offline_to_online(tiny_dataset, tmp_path):
     assert diffs == {("offline", "QAM"), ("offline", "FEdit"), ("online", "QAM")}
     text = (out / "comparison.md").read_text()
     assert "| PReFlow (K=8) | 2 |" in text and "(n=2)" in text and "PReFlow (K=8) − QAM" in text
+    fedit_row = next(line for line in text.splitlines() if line.startswith("| FEdit | 1 |"))
+    assert "(n=1) | – |" in fedit_row   # offline measured on its one seed, online not reached yet
     assert (out / "online_curves.png").read_bytes()[:4] == b"\x89PNG"
     with open(out / "curves.csv") as f:
         rows = list(csv.DictReader(f))

@@ -114,12 +114,12 @@ def _rate(record: dict | None) -> str:
 
 
 def _method_mean(records: list[dict]) -> str:
-    """One method over its seeds: the mean success %, with the t-interval over seeds when there are several,
-    else the single trial's Wilson interval."""
+    """One method over the seeds measured at this end: the mean success %, with the t-interval over seeds when
+    there are several, else the single trial's Wilson interval. n says how many, as a trial may not be there yet."""
     if not records:
         return "–"
     if len(records) == 1:
-        return _rate(records[0])
+        return f"{_rate(records[0])} (n=1)"
     mean, half = mean_ci95([r["success"] for r in records])
     return f"{100 * mean:.1f} ± {100 * half:.1f} (n={len(records)})"
 
