@@ -10,6 +10,7 @@
     preflow toy-study --variants paper,flow-weighted --seeds 0,1,2   # why the toy flow loses modes (docs/toy.md)
     preflow diagnose --checkpoint runs/cs1 --all-snapshots   # does the critic rank proposals like their returns?
     preflow compare runs/cube-double --episodes 100      # methods at equal budget: offline -> online, paired
+    preflow q-gain runs/cube-double                      # how hard each policy pushes on its own critic
 
 Every command is a module with `HELP`, `add_arguments(parser)` and `run(args) -> dict` (which calls a typed
 function), imported only when used, so `preflow train` never loads rclpy; preflow_ros adds its own
@@ -35,7 +36,8 @@ TRAINER_COMMANDS = {"data": "trainer.commands.data", "train": "trainer.commands.
                     "select": "trainer.studies.select", "ablate": "trainer.studies.ablate",
                     "diagnose": "trainer.studies.diagnose", "toy-study": "trainer.studies.toy_study",
                     "bench": "trainer.studies.bench", "sweep": "trainer.studies.sweep",
-                    "report": "trainer.studies.report", "compare": "trainer.studies.compare"}
+                    "report": "trainer.studies.report", "compare": "trainer.studies.compare",
+                    "q-gain": "trainer.studies.q_gain"}
 
 
 class LazyCommand:
