@@ -2,6 +2,7 @@
 the online loop with a resume."""
 import json
 
+import numpy as np
 import pytest
 import torch
 from conftest import tiny_config
@@ -9,6 +10,7 @@ from conftest import tiny_config
 from trainer.agents import METHODS
 from trainer.agents.qam import qam_adjoint_targets
 from trainer.checkpoint import load_checkpoint, load_train_state
+from trainer.errors import ConfigError
 from trainer.networks import MLP
 from trainer.train import train
 
@@ -49,6 +51,26 @@ def test_every_method_trains_checkpoints_and_evaluates(tiny_dataset, tmp_path, m
     assert cfg["method"] == overrides["agent.method"]
     d = agent.act(torch.zeros(3, 28), num_proposals=2)
     assert d.action.shape == (3, 25) and d.action.abs().max() <= 1
+
+
+def test_fedit_edit_scale_is_its_delta_at_action_time(tiny_dataset, tmp_path):
+    """`Policy(delta=...)` bounds FEdit's edit as it bounds PReFlow's refinement: 0 leaves the chosen behavior
+    proposal as it is (the behavior flow alone), the trained scale edits it by at most that much per entry."""
+    from trainer.policy import Policy
+
+    train(tiny_config(tiny_dataset, tmp_path, steps=4, eval_interval=4, save_interval=4, eval_episodes=0,
+                      **{"agent.method": "editor", "agent.edit_scale": 0.2, "agent.num_proposals": 1}),
+          progress=False)
+    obs = np.zeros(28, dtype=np.float32)
+    edited = Policy.load(tmp_path / "checkpoint")
+    assert edited.delta == pytest.approx(0.2)
+    d = edited.decide(obs)
+    edit = d.chunk - d.proposals[d.selected]
+    assert 0 < np.abs(edit).max() <= 0.2 + 1e-6
+    alone = Policy.load(tmp_path / "checkpoint", delta=0.0).decide(obs)
+    assert np.array_equal(alone.chunk, alone.proposals[alone.selected]) and not alone.refinement.any()
+    with pytest.raises(ConfigError, match="edit scale must be >= 0"):
+        Policy.load(tmp_path / "checkpoint", delta=-0.1)
 
 
 def test_online_finetuning_with_resume(tiny_dataset, tmp_path):

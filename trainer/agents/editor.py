@@ -2,7 +2,9 @@
 bounded edit (`trainer/editor.py`). Same critic, behavior flow and data pipeline as PReFlow (`base.py`).
 `editor_decision` (choose among K base samples by Q, then edit) is also QAM-E's (`qam.py`).
 
-Knobs: `edit_scale` (the edit's bound, > 0; preset 0.2), with K = `num_proposals` base samples.
+Knobs: `edit_scale` (the edit's bound, > 0; preset 0.2), with K = `num_proposals` base samples. At action time
+the bound is FEdit's delta: `set_delta` changes it as it changes PReFlow's refinement scale (0: the behavior
+flow alone), so `preflow eval --delta`, `preflow ablate` and the policy node's `delta` read the same on both.
 """
 from __future__ import annotations
 
@@ -35,6 +37,12 @@ class EditorAgent(ActorCritic):
                  action_low: float = -1.0, action_high: float = 1.0):
         super().__init__(obs_dim, action_dim, cfg, action_low, action_high)
         self.editor = GaussianEditor(obs_dim, self.chunk_dim, cfg.hidden, cfg.activation)
+        self.delta = float(cfg.edit_scale)   # the edit's bound when acting; training's loss keeps cfg.edit_scale
+
+    def set_delta(self, delta: float) -> None:
+        if delta < 0:
+            raise ConfigError(f"the edit scale must be >= 0, got {delta}")
+        self.delta = float(delta)
 
     def actor_modules(self):
         return {"editor": list(self.editor.parameters())}
@@ -44,7 +52,7 @@ class EditorAgent(ActorCritic):
 
     @torch.no_grad()
     def act(self, obs, num_proposals=None, selection=None, generator=None, with_q=True) -> ChunkDecision:
-        return editor_decision(self, self.propose, obs, num_proposals, selection, generator, with_q)
+        return editor_decision(self, self.propose, obs, num_proposals, selection, generator, with_q, self.delta)
 
     def actor_loss(self, batch, samples=None):
         obs = batch["observations"]
@@ -54,13 +62,14 @@ class EditorAgent(ActorCritic):
 
 
 def editor_decision(agent: ActorCritic, base_sample, obs, num_proposals, selection, generator,
-                    with_q) -> ChunkDecision:
-    """Choose among K base samples by Q, then apply the agent's Gaussian editor if it has one."""
+                    with_q, edit_scale: float) -> ChunkDecision:
+    """Choose among K base samples by Q, then apply the agent's Gaussian editor if it has one, bounded by
+    edit_scale."""
     proposals, q, selected, a = agent.choose(base_sample, obs, num_proposals, selection, generator, with_q)
     editor = getattr(agent, "editor", None)
-    if editor is None:
+    if editor is None or edit_scale == 0:
         refinement = torch.zeros_like(a)
     else:
         noise = torch.randn(a.shape, generator=generator, device=obs.device)
-        refinement = agent.cfg.edit_scale * editor.sample(obs, a, noise)[0]
+        refinement = edit_scale * editor.sample(obs, a, noise)[0]
     return ChunkDecision(agent.clip(a + refinement), proposals, q, selected, refinement)

@@ -93,7 +93,8 @@ class QAMAgent(ActorCritic):
 
     @torch.no_grad()
     def act(self, obs, num_proposals=None, selection=None, generator=None, with_q=True) -> ChunkDecision:
-        return editor_decision(self, self.base_sample, obs, num_proposals, selection, generator, with_q)
+        return editor_decision(self, self.base_sample, obs, num_proposals, selection, generator, with_q,
+                               self.cfg.edit_scale)
 
     def actor_loss(self, batch, samples=None):
         obs = batch["observations"]
