@@ -15,6 +15,7 @@ def test_paired_difference_and_the_four_settings():
     mean, lo, hi = paired_difference([1, 1, 0, 1, 1, 0, 1, 1], [0, 1, 0, 0, 1, 0, 1, 0])
     assert mean == pytest.approx(3 / 8) and lo < mean < hi and hi <= 1.0
     assert [(k, d) for _, k, d in settings(8, 0.1)] == [(1, 0.0), (1, 0.1), (8, 0.0), (8, 0.1)]
+    assert [label for label, _, _ in settings(1, 0.2, "edit")][1] == "edit alone"
 
 
 @pytest.mark.unit

@@ -29,10 +29,11 @@ EMBEDDED_POLICY_NAME = next(iter(SHIPPED_POLICIES))
 HELP = "ablation of selection and refinement on one checkpoint: K=1/delta=0, K=1/delta, K/delta=0, K/delta"
 
 
-def settings(k: int, delta: float) -> list[tuple[str, int, float]]:
-    """(what the row isolates, K, delta) in the order of the README's table."""
-    return [("behavior flow alone", 1, 0.0), ("refinement alone", 1, delta), ("selection alone", k, 0.0),
-            ("selection + refinement (shipped)", k, delta)]
+def settings(k: int, delta: float, refinement: str = "refinement") -> list[tuple[str, int, float]]:
+    """(what the row isolates, K, delta) in the order of the README's table. `refinement` names what delta
+    bounds: PReFlow's refinement, or FEdit's edit (trainer/agents/editor.py)."""
+    return [("behavior flow alone", 1, 0.0), (f"{refinement} alone", 1, delta), ("selection alone", k, 0.0),
+            (f"selection + {refinement} (shipped)", k, delta)]
 
 
 def paired_difference(a: list[int], b: list[int], z: float = 1.96) -> tuple[float, float, float]:
@@ -50,7 +51,7 @@ def run_ablation(checkpoint, episodes: int, seed: int, k: int | None, delta: flo
     k = k or base.num_proposals
     delta = base.delta if delta is None else delta
     rows = []
-    main = settings(k, delta)
+    main = settings(k, delta, "edit" if base.agent.method == "editor" else "refinement")
     extra = [("another setting", ak, ad) for ak, ad in also if (ak, ad) not in {(r[1], r[2]) for r in main}]
     for label, row_k, row_delta in main[:-1] + extra + main[-1:]:  # the shipped setting last
         policy = Policy(base.agent, base.config, num_proposals=row_k, delta=row_delta)
