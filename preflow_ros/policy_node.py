@@ -47,7 +47,7 @@ PARAMS = (
     Param("checkpoint", "", "a shipped policy's name (preflow eval --list-policies) or a checkpoint directory; "
                             "'' = the embedded default policy"),
     Param("num_proposals", 0, "K behavior proposals per decision; 0 = the checkpoint's", min=0),
-    Param("delta", -1.0, "refinement scale override; negative = the checkpoint's"),
+    Param("delta", -1.0, "refinement scale override (FEdit: the edit scale); negative = the checkpoint's"),
     Param("selection", "", "proposal selection; '' = the checkpoint's", choices=("", *SELECTIONS)),
     Param("seed", 0, "noise seed used until an episode start event reseeds the policy"),
     Param("device", "cpu", "torch device (cpu, cuda, cuda:1, ...)"),
