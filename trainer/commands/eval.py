@@ -23,7 +23,8 @@ def add_arguments(p) -> None:
     p.add_argument("--episodes", type=int, default=100)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--num-proposals", "-K", type=int, default=None, help="override K")
-    p.add_argument("--delta", type=float, default=None, help="override the refinement scale (FEdit: the edit scale; 0 = the behavior flow alone)")
+    p.add_argument("--delta", type=float, default=None,
+                   help="override the refinement scale (FEdit: the edit scale; 0 = the behavior flow alone)")
     p.add_argument("--selection", default=None, choices=SELECTIONS)
     p.add_argument("--precision", default=None, choices=PRECISIONS,
                    help="compute precision of decisions (default fp32, whatever trained the weights)")
