@@ -39,6 +39,7 @@ def expectile_loss(error: torch.Tensor, kappa: float) -> torch.Tensor:
 
 class ActorCritic(nn.Module):
     method = "base"
+    delta_bounds = "refinement"   # what `set_delta` scales, as studies name it (FEdit: "edit")
 
     def __init__(self, obs_dim: int, action_dim: int, cfg,
                  action_low: float = -1.0, action_high: float = 1.0):
@@ -95,12 +96,16 @@ class ActorCritic(nn.Module):
         params = {k: v.detach() for k, v in critic.named_parameters()}
         return lambda obs, a: functional_call(critic, params, (obs, self.clip(a))).mean(0)
 
-    def target_q_gradient(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
-        """grad_a mean_j Qbar_j(s, a) with the target ensemble (QAM's use_target_grad); no graph kept."""
+    def q_gradient(self, critic: nn.Module, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """grad_a mean_j Q_j(s, a) of `critic`, per row; no graph kept, nothing reaches the critic's parameters."""
         actions = actions.detach().requires_grad_(True)
         with torch.enable_grad():
-            (g,) = torch.autograd.grad(self.frozen_q_mean(self.target_critic)(obs, actions).sum(), actions)
+            (g,) = torch.autograd.grad(self.frozen_q_mean(critic)(obs, actions).sum(), actions)
         return g
+
+    def target_q_gradient(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """grad_a mean_j Qbar_j(s, a) with the target ensemble (QAM's use_target_grad)."""
+        return self.q_gradient(self.target_critic, obs, actions)
 
     def choose(self, base_sample, obs: torch.Tensor, num_proposals: int | None, selection: str | None,
                generator, with_q: bool, tau: float | torch.Tensor = 1.0, prefix: CommittedPrefix | None = None):

@@ -32,6 +32,7 @@ class EditorAgent(ActorCritic):
     """FEdit / EXPO: the Gaussian editor on top of the BC flow's proposal."""
 
     method = "editor"
+    delta_bounds = "edit"
 
     def __init__(self, obs_dim: int, action_dim: int, cfg,
                  action_low: float = -1.0, action_high: float = 1.0):

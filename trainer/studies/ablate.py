@@ -51,7 +51,7 @@ def run_ablation(checkpoint, episodes: int, seed: int, k: int | None, delta: flo
     k = k or base.num_proposals
     delta = base.delta if delta is None else delta
     rows = []
-    main = settings(k, delta, "edit" if base.agent.method == "editor" else "refinement")
+    main = settings(k, delta, base.agent.delta_bounds)
     extra = [("another setting", ak, ad) for ak, ad in also if (ak, ad) not in {(r[1], r[2]) for r in main}]
     for label, row_k, row_delta in main[:-1] + extra + main[-1:]:  # the shipped setting last
         policy = Policy(base.agent, base.config, num_proposals=row_k, delta=row_delta)

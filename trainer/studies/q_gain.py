@@ -41,6 +41,7 @@ from trainer.studies.compare import Trial, find_trials, offline_end, online_end
 HELP = "how far each policy's chunk beats its behavior flow under its own critic (no simulator)"
 
 BLOCK = 128  # states per batched forward: M behavior chunks each, so BLOCK * M rows
+METRICS = ("q_policy", "gain", "spread", "rank", "grad", "target_rank")  # per state; target_rank for QAM only
 
 
 def validation_states(run: Path, states: int, seed: int, dataset_path: str | None = None) -> np.ndarray:
@@ -53,20 +54,12 @@ def validation_states(run: Path, states: int, seed: int, dataset_path: str | Non
         return obs[np.sort(idx)].astype(np.float32)
 
 
-def _q_gradient_norm(agent, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
-    q = agent.frozen_q_mean(agent.critic)
-    actions = actions.detach().requires_grad_(True)
-    with torch.enable_grad():
-        (g,) = torch.autograd.grad(q(obs, actions).sum(), actions)
-    return g.norm(dim=-1)
-
-
 def gain_per_state(policy: Policy, obs: np.ndarray, behavior_samples: int, seed: int) -> dict[str, np.ndarray]:
     """Per state: the policy's Q, its gain over the behavior chunks, their spread, the policy's rank among them,
     and the critic's action-gradient norm at the behavior chunks (averaged over them)."""
     agent, M = policy.agent, behavior_samples
     gen = torch.Generator().manual_seed(seed)
-    rows = {k: [] for k in ("q_policy", "gain", "spread", "rank", "grad", "target_rank")}
+    rows = {k: [] for k in METRICS}
     for start in range(0, len(obs), BLOCK):
         o = torch.from_numpy(obs[start:start + BLOCK])
         B = len(o)
@@ -79,7 +72,7 @@ def gain_per_state(policy: Policy, obs: np.ndarray, behavior_samples: int, seed:
         rows["gain"].append(q_pi - q_beta.mean(1))
         rows["spread"].append(q_beta.std(1, unbiased=False))
         rows["rank"].append((q_beta < q_pi[:, None]).float().mean(1))
-        rows["grad"].append(_q_gradient_norm(agent, o_rep, behavior).view(B, M).mean(1))
+        rows["grad"].append(agent.q_gradient(agent.critic, o_rep, behavior).norm(dim=-1).view(B, M).mean(1))
         if agent.method == "qam":
             rows["target_rank"].append(tilted_rank(q_beta, agent.cfg.qam_inv_temp))
     return {k: torch.cat(v).numpy() for k, v in rows.items() if v}
@@ -99,8 +92,7 @@ def summarize(per_state: dict[str, np.ndarray]) -> dict:
 
     spread = per_state["spread"]
     untied = spread > 1e-6
-    out = {k: stat(per_state[k]) if k in per_state else None
-           for k in ("q_policy", "gain", "spread", "rank", "grad", "target_rank")}
+    out = {k: stat(per_state[k]) if k in per_state else None for k in METRICS}
     out["z"] = stat(per_state["gain"][untied] / spread[untied]) if untied.any() else None
     out["states"], out["tied_states"] = len(spread), int((~untied).sum())
     return out
