@@ -45,6 +45,9 @@ class AgentConfig(EditorKnobs, QAMKnobs, PReFlowKnobs):
     target_ema: float = 0.005      # Polyak rate of the target critic
     grad_clip: float = 1.0         # global grad-norm clip over all modules (QAM); 0 disables
     clip_per_module: bool = False  # clip critic/behavior/refinement separately instead of jointly
+    action_noise: float = 1.0      # scale of the noise PReFlow's refinement (y0) and FEdit's editor sample
+                                   # with, when acting and in the TD target's action; 1 = the papers', 0 =
+                                   # their noise-free path. Training's own samples always use full noise
 
     def __post_init__(self):
         self.hidden = tuple(int(h) for h in self.hidden)
@@ -59,6 +62,8 @@ class AgentConfig(EditorKnobs, QAMKnobs, PReFlowKnobs):
         for name in ("num_critics", "flow_steps", "horizon", "num_proposals"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.action_noise < 0:
+            raise ConfigError(f"action_noise must be >= 0, got {self.action_noise}")
         if not 0 < self.kappa < 1:
             raise ConfigError(f"kappa must be in (0, 1), got {self.kappa}")
         self.check_preflow_knobs()

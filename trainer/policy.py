@@ -31,7 +31,8 @@ class Decision:
 
 class Policy:
     def __init__(self, agent, config: dict, device: str = "cpu", num_proposals: int | None = None,
-                 selection: str | None = None, delta: float | None = None, precision: str | None = None):
+                 selection: str | None = None, delta: float | None = None, precision: str | None = None,
+                 action_noise: float | None = None):
         self.agent, self.config, self.device = agent, config, device
         # Decisions run in fp32 unless asked: at 1-8 rows bf16 casts cost more than its matmuls save on the
         # CPU (`preflow bench` latency rows, docs/bench/precision.md), whatever precision trained the weights.
@@ -40,6 +41,8 @@ class Policy:
         self.selection = selection or agent.cfg.selection
         if delta is not None:
             agent.set_delta(delta)
+        if action_noise is not None:
+            agent.set_action_noise(action_noise)
         self.horizon, self.action_dim, self.obs_dim = agent.cfg.horizon, agent.action_dim, agent.obs_dim
         self.generator = torch.Generator(device=device)
         self.generator.manual_seed(0)

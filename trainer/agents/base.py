@@ -69,6 +69,9 @@ class ActorCritic(nn.Module):
     def set_delta(self, delta: float) -> None:
         raise ConfigError(f"method {self.method!r} has no refinement scale delta to override")
 
+    def set_action_noise(self, scale: float) -> None:
+        raise ConfigError(f"method {self.method!r} has no refinement or edit noise to scale")
+
     def summary(self) -> dict:
         """Method-specific fields for the checkpoint's config.json."""
         return {}

@@ -39,11 +39,17 @@ class EditorAgent(ActorCritic):
         super().__init__(obs_dim, action_dim, cfg, action_low, action_high)
         self.editor = GaussianEditor(obs_dim, self.chunk_dim, cfg.hidden, cfg.activation)
         self.delta = float(cfg.edit_scale)   # the edit's bound when acting; training's loss keeps cfg.edit_scale
+        self.action_noise = float(cfg.action_noise)  # the editor's noise scale when acting (and in TD targets)
 
     def set_delta(self, delta: float) -> None:
         if delta < 0:
             raise ConfigError(f"the edit scale must be >= 0, got {delta}")
         self.delta = float(delta)
+
+    def set_action_noise(self, scale: float) -> None:
+        if scale < 0:
+            raise ConfigError(f"the action noise scale must be >= 0, got {scale}")
+        self.action_noise = float(scale)
 
     def actor_modules(self):
         return {"editor": list(self.editor.parameters())}
@@ -53,7 +59,8 @@ class EditorAgent(ActorCritic):
 
     @torch.no_grad()
     def act(self, obs, num_proposals=None, selection=None, generator=None, with_q=True) -> ChunkDecision:
-        return editor_decision(self, self.propose, obs, num_proposals, selection, generator, with_q, self.delta)
+        return editor_decision(self, self.propose, obs, num_proposals, selection, generator, with_q, self.delta,
+                               self.action_noise)
 
     def actor_loss(self, batch, samples=None):
         obs = batch["observations"]
@@ -63,14 +70,14 @@ class EditorAgent(ActorCritic):
 
 
 def editor_decision(agent: ActorCritic, base_sample, obs, num_proposals, selection, generator,
-                    with_q, edit_scale: float) -> ChunkDecision:
+                    with_q, edit_scale: float, noise_scale: float = 1.0) -> ChunkDecision:
     """Choose among K base samples by Q, then apply the agent's Gaussian editor if it has one, bounded by
-    edit_scale."""
+    edit_scale, its noise scaled by noise_scale (0: the editor's mean, tanh(mu))."""
     proposals, q, selected, a = agent.choose(base_sample, obs, num_proposals, selection, generator, with_q)
     editor = getattr(agent, "editor", None)
     if editor is None or edit_scale == 0:
         refinement = torch.zeros_like(a)
     else:
-        noise = torch.randn(a.shape, generator=generator, device=obs.device)
+        noise = noise_scale * torch.randn(a.shape, generator=generator, device=obs.device)
         refinement = edit_scale * editor.sample(obs, a, noise)[0]
     return ChunkDecision(agent.clip(a + refinement), proposals, q, selected, refinement)

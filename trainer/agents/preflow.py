@@ -49,6 +49,9 @@ class PReFlowAgent(ActorCritic):
         self.log_tau = nn.Parameter(torch.tensor(float(cfg.tau)).log(), requires_grad=cfg.auto_tau)
         # delta at action and TD-target time; `set_delta` changes it (delta_online, ROS parameter).
         self.register_buffer("delta", torch.tensor(0.0 if cfg.refinement == "none" else float(cfg.delta)))
+        # y0's scale when acting and in the TD target (1: y0 ~ N(0, I) as in the paper); not saved, like delta
+        # it is the config's unless a policy sets it (`set_action_noise`, preflow eval --action-noise).
+        self.action_noise = float(cfg.action_noise)
 
     @property
     def tau(self) -> torch.Tensor:
@@ -56,6 +59,11 @@ class PReFlowAgent(ActorCritic):
 
     def set_delta(self, delta: float) -> None:
         self.delta.fill_(0.0 if self.cfg.refinement == "none" else float(delta))
+
+    def set_action_noise(self, scale: float) -> None:
+        if scale < 0:
+            raise ConfigError(f"the action noise scale must be >= 0, got {scale}")
+        self.action_noise = float(scale)
 
     def summary(self) -> dict:
         return {"delta": float(self.delta), "tau": float(self.tau.detach()), "refinement": self.cfg.refinement}
@@ -75,7 +83,7 @@ class PReFlowAgent(ActorCritic):
         it in place, and the refinement leaves it as committed."""
         proposals, q, selected, a = self.choose(self.propose, obs, num_proposals, selection, generator, with_q,
                                                 self.tau, prefix)
-        y0 = torch.randn(a.shape, generator=generator, device=obs.device)
+        y0 = self.action_noise * torch.randn(a.shape, generator=generator, device=obs.device)
         refinement = self.delta * self.refiner.sample(obs, a, y0)   # delta * y1, eq. refinement-policy
         if prefix is not None:
             refinement = prefix.keep(refinement, torch.zeros_like(refinement))
@@ -92,7 +100,10 @@ class PReFlowAgent(ActorCritic):
         B, D = s.shape[0], self.chunk_dim
         states = torch.cat([s_next, s])
         proposals = self.propose(states, torch.randn(2 * B, D, device=s.device))
-        y1 = self.refiner.sample(states, proposals, torch.randn(2 * B, D, device=s.device))
+        y0 = torch.randn(2 * B, D, device=s.device)
+        if self.action_noise != 1.0:  # the TD target's action is the acting policy's; the endpoints stay q_phi's
+            y0[:B] *= self.action_noise
+        y1 = self.refiner.sample(states, proposals, y0)
         next_actions = self.clip(proposals[:B] + self.delta * y1[:B])   # eq. refinement-policy at s'
         return {"next_actions": next_actions, "proposals": proposals[B:], "endpoints": y1[B:]}
 

@@ -25,6 +25,9 @@ def add_arguments(p) -> None:
     p.add_argument("--num-proposals", "-K", type=int, default=None, help="override K")
     p.add_argument("--delta", type=float, default=None,
                    help="override the refinement scale (FEdit: the edit scale; 0 = the behavior flow alone)")
+    p.add_argument("--action-noise", type=float, default=None,
+                   help="scale of the refinement's (FEdit: the editor's) sampling noise when acting (default: the "
+                        "checkpoint's, 1 unless trained otherwise; 0 = its noise-free path)")
     p.add_argument("--selection", default=None, choices=SELECTIONS)
     p.add_argument("--precision", default=None, choices=PRECISIONS,
                    help="compute precision of decisions (default fp32, whatever trained the weights)")
@@ -49,7 +52,7 @@ def run(args) -> dict:
         print("\n".join(SHIPPED_POLICIES))
         return {"policies": list(SHIPPED_POLICIES)}
     policy = Policy.load(args.checkpoint, num_proposals=args.num_proposals, delta=args.delta,
-                         selection=args.selection, precision=args.precision)
+                         selection=args.selection, precision=args.precision, action_noise=args.action_noise)
     if args.inference_delay is not None or args.execution is not None:
         return _eval_delayed(policy, args)
     result = evaluate(policy, args.env or policy.env, args.episodes, args.seed, progress=not args.no_progress)

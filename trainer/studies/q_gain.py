@@ -48,6 +48,11 @@ def validation_states(run: Path, states: int, seed: int, dataset_path: str | Non
     cfg = yaml.safe_load((run / "config.yaml").read_text())
     _, val = dataset_paths(parse_env_name(cfg["env"]), dataset_path or cfg.get("dataset_path"),
                            cfg.get("dataset_dir"))
+    return states_from(val, states, seed)
+
+
+def states_from(val: Path, states: int, seed: int) -> np.ndarray:
+    """`states` observations of a validation .npz, drawn uniformly without replacement (seeded), in file order."""
     with np.load(val) as data:
         obs = data["observations"]
         idx = np.random.default_rng(seed).choice(len(obs), size=min(states, len(obs)), replace=False)
