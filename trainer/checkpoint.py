@@ -36,7 +36,7 @@ def _atomic_dir_write(target: Path, files: dict[str, Any]) -> None:
     with atomic_dir(target) as tmp:
         for name, payload in files.items():
             if isinstance(payload, dict) and all(isinstance(v, torch.Tensor) for v in payload.values()):
-                save_file({k: v.contiguous() for k, v in payload.items()}, str(tmp / name))
+                save_file({k: v.detach().cpu().contiguous() for k, v in payload.items()}, str(tmp / name))
             else:
                 (tmp / name).write_bytes(json.dumps(payload, indent=2).encode())
             fsync_file(tmp / name)
@@ -114,8 +114,9 @@ def _load_tensors(file: Path) -> dict[str, torch.Tensor]:
         raise CheckpointError(f"{file} is corrupt or truncated ({e})") from e
 
 
-def load_checkpoint(path: str | Path, device: str = "cpu") -> tuple[ActorCritic, dict[str, Any]]:
-    """Rebuild the agent from config.json and load weights, validating every tensor's shape."""
+def load_checkpoint(path: str | Path, device: str | torch.device = "cpu") -> tuple[ActorCritic, dict[str, Any]]:
+    """Rebuild the agent from config.json and load weights, validating every tensor's shape; the weights are
+    device-free, so a checkpoint from any device loads on `device`."""
     path = resolve_checkpoint(path)
     cfg = read_config(path)
     try:
@@ -165,7 +166,14 @@ def optimizer_from_tensors(opt: torch.optim.Optimizer, tensors: dict[str, torch.
     for name, value in meta.get("scalars", {}).items():
         idx, key = name.split(".", 1)
         state.setdefault(int(idx), {})[key] = value
+    # How the optimizer runs (fused, capturable for CUDA graphs) is this device's, not the saving machine's.
+    kernels = [{k: g[k] for k in DEVICE_OPTIONS if k in g} for g in opt.param_groups]
     opt.load_state_dict({"state": state, "param_groups": meta["param_groups"]})
+    for group, own in zip(opt.param_groups, kernels):
+        group.update(own)
+
+
+DEVICE_OPTIONS = ("fused", "foreach", "capturable", "differentiable")
 
 
 def run_checkpoints(name_or_path: str, all_snapshots: bool) -> list[Path]:

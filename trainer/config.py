@@ -92,6 +92,9 @@ class TrainConfig:
     snapshot_interval: int = 0        # also keep a policy-only copy every N steps in snapshots/ (0 = never),
                                       # so a checkpoint can be chosen afterwards on validation seeds
     threads: int = 0                  # torch intra-op threads (0 = torch default)
+    device: str = "auto"              # auto (CUDA when present) | cpu | cuda | cuda:N; recorded as resolved
+    cuda_graph: bool = True           # on CUDA, replay the update as one captured CUDA graph (trainer/update.py)
+    eval_batch: int = 1               # evaluation episodes stepped side by side, one batched decision per tick
     init_checkpoint: str | None = None  # start from this checkpoint's weights and agent config (fine-tune;
                                         # from recorded episodes: `preflow finetune`, preflow_ros/bags/finetune.py)
     agent: AgentConfig = field(default_factory=AgentConfig)

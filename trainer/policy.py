@@ -13,6 +13,7 @@ import numpy as np
 import torch
 
 from trainer.checkpoint import SHIPPED_POLICIES, load_checkpoint
+from trainer.device import resolve_device
 from trainer.errors import ConfigError
 from trainer.flows import CommittedPrefix
 from trainer.precision import compute_precision, fastest_kernels, resolve_precision
@@ -44,7 +45,8 @@ class Policy:
         if action_noise is not None:
             agent.set_action_noise(action_noise)
         self.horizon, self.action_dim, self.obs_dim = agent.cfg.horizon, agent.action_dim, agent.obs_dim
-        self.generator = torch.Generator(device=device)
+        # On the CPU whatever the device: an episode's noise is the same on every device (trainer/device.py).
+        self.generator = torch.Generator()
         self.generator.manual_seed(0)
 
     def _prefix(self, committed: np.ndarray, guidance: float) -> CommittedPrefix:
@@ -62,7 +64,9 @@ class Policy:
         return CommittedPrefix(actions, mask, float(guidance))
 
     @classmethod
-    def load(cls, path: str | Path | None = None, device: str = "cpu", **overrides) -> "Policy":
+    def load(cls, path: str | Path | None = None, device: str | torch.device = "cpu", **overrides) -> "Policy":
+        """A checkpoint (or a shipped policy's name) on `device` ('auto', 'cpu', 'cuda[:N]'; trainer/device.py)."""
+        device = resolve_device(device)
         agent, config = load_checkpoint(path or EMBEDDED_POLICY, device=device)
         return cls(agent, config, device=device, **overrides)
 
@@ -88,12 +92,27 @@ class Policy:
         with torch.inference_mode(not (guidance > 0 and committed is not None)):
             return self._decide(obs, committed, guidance)
 
-    def _decide(self, obs: np.ndarray, committed: np.ndarray | None, guidance: float) -> Decision:
+    def decide_batch(self, obs: np.ndarray, generators: list[torch.Generator]) -> np.ndarray:
+        """Chunks (B, h, A) for B observations (B, obs_dim) in one batched decision, state i drawing its noise
+        from generators[i] exactly as `decide` draws from this policy's generator (batched evaluation, so
+        each episode's stream does not depend on the batch; the chunks equal `decide`'s to float rounding)."""
+        obs = self._checked(obs, (len(generators), self.obs_dim))
+        o = torch.from_numpy(obs).to(self.device)
+        with torch.inference_mode(), fastest_kernels(self.precision, self.device), \
+                compute_precision(self.precision, self.device):
+            d = self.agent.act(o, self.num_proposals, self.selection, list(generators), with_q=False)
+        return d.action.view(len(obs), self.horizon, self.action_dim).cpu().numpy()
+
+    def _checked(self, obs: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
         obs = np.asarray(obs, dtype=np.float32)
-        if obs.shape != (self.obs_dim,):
-            raise ConfigError(f"observation has shape {obs.shape}, policy expects ({self.obs_dim},)")
+        if obs.shape != shape:
+            raise ConfigError(f"observation has shape {obs.shape}, policy expects {shape}")
         if not np.isfinite(obs).all():
             raise ConfigError("observation contains NaN or inf")
+        return obs
+
+    def _decide(self, obs: np.ndarray, committed: np.ndarray | None, guidance: float) -> Decision:
+        obs = self._checked(obs, (self.obs_dim,))
         o = torch.from_numpy(obs).to(self.device).unsqueeze(0)
         prefix = None if committed is None else self._prefix(committed, guidance)
         with fastest_kernels(self.precision, self.device), compute_precision(self.precision, self.device):

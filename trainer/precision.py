@@ -71,7 +71,9 @@ def preferred_precision(precision: str, device: str | torch.device = "cpu", sour
 def compute_precision(precision: str, device: str | torch.device = "cpu"):
     """The context that makes hidden layers run at `precision` ('fp32' or 'bf16', already resolved)."""
     if precision == "bf16":
-        return torch.autocast(torch.device(device).type, dtype=torch.bfloat16)
+        kind = torch.device(device).type
+        # No weight-cast cache on a GPU: a CUDA graph of the update (trainer/update.py) cannot capture one.
+        return torch.autocast(kind, dtype=torch.bfloat16, cache_enabled=kind != "cuda")
     return contextlib.nullcontext()
 
 

@@ -14,6 +14,7 @@ from __future__ import annotations
 import csv
 import dataclasses
 import json
+import logging
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
@@ -36,6 +37,7 @@ from trainer.checkpoint import (
 )
 from trainer.config import TrainConfig, to_dict
 from trainer.data.dataset import ChunkSampler, load_task_datasets
+from trainer.device import device_name, resolve_device
 from trainer.envs import make_env, parse_env_name
 from trainer.errors import ConfigError
 from trainer.evaluation import evaluate
@@ -43,7 +45,7 @@ from trainer.machine import machine_info
 from trainer.policy import Policy
 from trainer.precision import compute_precision, preferred_precision
 from trainer.rollout import Step, chunk_steps
-from trainer.update import make_optimizer, update_step
+from trainer.update import CapturedUpdate, EagerUpdate, make_optimizer
 
 # Online episodes start at env seed seed * 100000 + 50000 + env step: off the evaluation seeds (tests
 # 0+, validation seed * 100000 + 10000 + i), so no test or validation start state is trained on.
@@ -94,7 +96,8 @@ class Run:
     offline_size: int
     dataset_id: str
     run_dir: Path
-    sample_gen: torch.Generator
+    sample_gen: torch.Generator   # on the run's device: batches are drawn where the data lives
+    update: object = None         # batch -> metrics: trainer/update.py's EagerUpdate or CapturedUpdate
     step: int = 0                 # gradient steps taken
     env_steps: int = 0            # online env steps taken
     last_eval: dict = field(default_factory=dict)
@@ -107,11 +110,16 @@ class Run:
     started: float = field(default_factory=time.time)  # this segment's start
 
     @property
+    def device(self) -> torch.device:
+        return torch.device(self.cfg.device)
+
+    @property
     def train_seconds(self) -> float:
         """Wall time spent training this run, summed over every segment (each `--resume` is one)."""
         return self.seconds_before + time.time() - self.started
 
     def log(self, info: dict, phase: str, extra: dict | None = None) -> dict:
+        self.update.check()  # a captured update's deferred finiteness check, before anything is written
         row = {"step": self.step, "phase": phase, "env_steps": self.env_steps,
                **{k: float(v) for k, v in info.items()},
                "val/critic_loss": _val_critic_loss(self.agent, self.val, self.cfg.batch_size), **(extra or {})}
@@ -124,8 +132,9 @@ class Run:
 
     def evaluate(self, phase: str) -> dict:
         self.agent.eval()
-        result = evaluate(Policy(self.agent, {"env": self.cfg.env}), self.cfg.env, self.cfg.eval_episodes,
-                          seed=self.cfg.seed * 100_000 + 10_000, env=self.eval_env, progress=False)
+        result = evaluate(Policy(self.agent, {"env": self.cfg.env}, device=self.device), self.cfg.env,
+                          self.cfg.eval_episodes, seed=self.cfg.seed * 100_000 + 10_000, env=self.eval_env,
+                          progress=False, batch=self.cfg.eval_batch)
         self.agent.train()
         lo, hi = result.success_ci95
         self.last_eval = {"step": self.step, "phase": phase, "env_steps": self.env_steps,
@@ -137,9 +146,13 @@ class Run:
         return self.last_eval
 
     def save(self, phase: str) -> None:
+        self.update.check()  # never checkpoint weights trained on a non-finite batch
         tensors, meta = optimizer_to_tensors(self.optimizer)
         tensors["rng.torch"] = torch.get_rng_state()
         tensors["rng.sampler"] = self.sample_gen.get_state()
+        if self.device.type == "cuda":
+            tensors["rng.cuda"] = torch.cuda.get_rng_state(self.device)
+        meta["device"] = self.cfg.device
         for k, v in self.replay.rows(self.offline_size).items():  # the online part of the replay buffer
             tensors[f"replay.{k}"] = v
         meta.update(step=self.step, env_steps=self.env_steps, phase=phase, train_seconds=self.train_seconds)
@@ -171,12 +184,28 @@ def _restore(run: Run) -> None:
     run.agent.load_state_dict(loaded.state_dict())
     optimizer_from_tensors(run.optimizer, state["tensors"], state["meta"])
     torch.set_rng_state(state["tensors"]["rng.torch"])
-    run.sample_gen.set_state(state["tensors"]["rng.sampler"])
+    _restore_device_streams(run, state)
     online = {k.removeprefix("replay."): v for k, v in state["tensors"].items() if k.startswith("replay.")}
     if online and len(online["observations"]):
         run.replay.extend(online)
     run.step, run.env_steps = int(state["meta"]["step"]), int(state["meta"].get("env_steps", 0))
     run.seconds_before = float(state["meta"].get("train_seconds", 0.0))  # 0 for checkpoints older than the field
+
+
+def _restore_device_streams(run: Run, state: dict) -> None:
+    """The batch sampler's and the GPU's random streams. A run resumed on another kind of device (a CPU run
+    continued on a GPU, or back) cannot take the other's generator state: its sampler is reseeded from the
+    seed and step instead, so the continuation is deterministic, and segments.jsonl records the move."""
+    saved_on = state["meta"].get("device", "cpu")
+    if torch.device(saved_on).type == run.device.type:
+        run.sample_gen.set_state(state["tensors"]["rng.sampler"])
+        if "rng.cuda" in state["tensors"]:
+            torch.cuda.set_rng_state(state["tensors"]["rng.cuda"], run.device)
+    else:
+        run.sample_gen.manual_seed(run.cfg.seed * 1_000_003 + int(state["meta"]["step"]))
+        logging.getLogger("preflow").warning(
+            f"--resume: the checkpoint was saved on {saved_on}, this run is on {run.cfg.device}: the batch "
+            "sampler is reseeded from the seed and step (the weights, optimizer and replay carry over)")
 
 
 STRUCTURAL_FIELDS = ("method", "hidden", "num_critics", "flow_steps", "horizon", "refinement", "activation",
@@ -214,18 +243,22 @@ def dataset_training_data(cfg: TrainConfig) -> TrainingData:
     """The task's offline dataset as chunk transitions, with room for the online phase's."""
     a = cfg.agent
     train_data, val_data = load_task_datasets(cfg.env, cfg.dataset_path, cfg.dataset_dir)
-    offline = ChunkSampler.from_arrays(train_data, a.horizon, a.discount, extra_capacity=cfg.online_steps)
+    offline = ChunkSampler.from_arrays(train_data, a.horizon, a.discount, extra_capacity=cfg.online_steps,
+                                       device=cfg.device)
     dataset_id = f"{Path(cfg.dataset_path).name if cfg.dataset_path else 'ogbench'}:{offline.size}"
-    return TrainingData(offline, ChunkSampler.from_arrays(val_data, a.horizon, a.discount),
+    return TrainingData(offline, ChunkSampler.from_arrays(val_data, a.horizon, a.discount, device=cfg.device),
                         train_data["observations"].shape[1], train_data["actions"].shape[1], offline.size, dataset_id)
 
 
 def _setup(cfg: TrainConfig, resume: bool, data_source: Callable[[TrainConfig], TrainingData]) -> Run:
     # 'auto' becomes what this machine runs, so config.yaml and the checkpoint record the real precision. A
     # recorded bf16 (config file, checkpoint) runs in fp32 where bf16 cannot; the CLI checked explicit requests.
+    # 'auto' devices likewise; a device this machine lacks is an error here, before anything is written.
+    device = resolve_device(cfg.device)
     source = f"checkpoint {cfg.init_checkpoint}" if cfg.init_checkpoint else "the run's config"
-    precision = preferred_precision(cfg.agent.precision, source=f"{source} (agent.precision)")
-    cfg = dataclasses.replace(cfg, agent=dataclasses.replace(cfg.agent, precision=precision))
+    precision = preferred_precision(cfg.agent.precision, device, source=f"{source} (agent.precision)")
+    cfg = dataclasses.replace(cfg, device=device_name(device),
+                              agent=dataclasses.replace(cfg.agent, precision=precision))
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
@@ -233,17 +266,23 @@ def _setup(cfg: TrainConfig, resume: bool, data_source: Callable[[TrainConfig], 
     # Data first: a missing or bad dataset must not leave an empty run directory behind.
     data = data_source(cfg)
     if cfg.init_checkpoint:
-        agent = load_checkpoint(cfg.init_checkpoint)[0]
+        agent = load_checkpoint(cfg.init_checkpoint, device)[0]
         _check_same_networks(cfg.agent, agent.cfg, f"fine-tuning {cfg.init_checkpoint}")
         agent.cfg = cfg.agent  # the checkpoint's agent config with this run's overrides (lr, precision, ...)
     else:
-        agent = make_agent(data.obs_dim, data.action_dim, cfg.agent)
+        agent = make_agent(data.obs_dim, data.action_dim, cfg.agent).to(device)
     run_dir = Path(cfg.out)
     run_dir.mkdir(parents=True, exist_ok=True)
-    run = Run(cfg, agent, make_optimizer(agent), data.replay, data.val, data.offline_size, data.dataset_id, run_dir,
-              torch.Generator().manual_seed(cfg.seed), provenance=data.provenance)
+    capture = cfg.cuda_graph and device.type == "cuda"
+    run = Run(cfg, agent, make_optimizer(agent, capturable=capture), data.replay, data.val, data.offline_size,
+              data.dataset_id, run_dir, torch.Generator(device).manual_seed(cfg.seed), provenance=data.provenance)
     if resume:
         _restore(run)
+    if capture:  # the example batch only gives the graph its shapes: drawn off the run's sampler stream
+        example = run.replay.sample(cfg.batch_size, torch.Generator(device).manual_seed(cfg.seed))
+        run.update = CapturedUpdate(agent, run.optimizer, example)
+    else:
+        run.update = EagerUpdate(agent, run.optimizer)
     (run_dir / "config.yaml").write_text(yaml.safe_dump(to_dict(cfg), sort_keys=False))
     _record_segment(run, fresh=not resume)
     keep = run.step if resume else None
@@ -271,7 +310,7 @@ def offline_phase(run: Run, progress: bool) -> None:
                disable=not progress, dynamic_ncols=True)
     for step in bar:
         run.step = step
-        info = update_step(run.agent, run.optimizer, run.replay.sample(cfg.batch_size, run.sample_gen))
+        info = run.update(run.replay.sample(cfg.batch_size, run.sample_gen))
         if step % cfg.log_interval == 0 or step == cfg.steps:
             row = run.log(info, "offline", {"time/steps_per_s": (step - start) / max(time.time() - t0, 1e-9)})
             bar.set_postfix(critic=f"{row['critic/loss']:.3f}", q=f"{row['critic/q_mean']:.1f}",
@@ -319,7 +358,7 @@ def online_phase(run: Run, progress: bool) -> None:
     if cfg.online_delta is not None:
         run.agent.set_delta(cfg.online_delta)  # the paper's delta_online (App. hparams, `ag`)
     env, sparse = make_env(cfg.env), parse_env_name(cfg.env).sparse
-    policy = Policy(run.agent, {"env": cfg.env})
+    policy = Policy(run.agent, {"env": cfg.env}, device=run.device)
     # A resumed run starts a fresh episode, seeded off the evaluation seeds (ONLINE_SEED_OFFSET).
     episode_seed = cfg.seed * 100_000 + ONLINE_SEED_OFFSET + run.env_steps
     obs, _ = env.reset(seed=episode_seed)
@@ -336,7 +375,7 @@ def online_phase(run: Run, progress: bool) -> None:
                         "masks": 1.0 - step.terminated, "terminals": float(step.done), "next_observations": step.obs})
         for _ in range(_updates_at(env_step, cfg.online_warmup, cfg.utd)):
             run.step += 1
-            info = update_step(run.agent, run.optimizer, _online_batch(run))
+            info = run.update(_online_batch(run))
         if info and (env_step % cfg.log_interval == 0 or env_step == cfg.online_steps):
             rate = (env_step - start) / max(time.time() - t0, 1e-9)
             run.log(info, "online", {"time/env_steps_per_s": rate})

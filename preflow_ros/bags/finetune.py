@@ -46,7 +46,7 @@ def bag_training_data(cfg, bags: BagOptions):
     arrays, report = load_bag_transitions(bags.paths, expect, cfg.agent.horizon, cfg.agent.discount,
                                           bags.include_incomplete, bags.skip_bad)
     offline = dataset_training_data(cfg) if cfg.dataset_path else None
-    recorded = DecisionBuffer(arrays)
+    recorded = DecisionBuffer(arrays, cfg.device)   # cfg.device is resolved by then (trainer/train.py)
     provenance = {"bags": {"paths": bags.paths.split(","), "content_sha256": report.content_hash,
                            "transitions": report.transitions, "used": report.used, "skipped": report.skipped},
                   "init_checkpoint": cfg.init_checkpoint}

@@ -41,6 +41,9 @@ def add_arguments(p) -> None:
                         "(RLPD's symmetric sampling; default 0.5)")
     p.add_argument("--control", action="store_true", help="no new data: fine-tune on --dataset-path alone")
     p.add_argument("--threads", type=int, default=1, help="torch threads for fine-tuning and evaluation")
+    p.add_argument("--device", default="auto", metavar="auto|cpu|cuda|cuda:N",
+                   help="where fine-tuning and evaluation compute (default auto: CUDA when present); the served "
+                        "policy node keeps its own `device` parameter")
     p.add_argument("--json", help="write the summary here")
 
 
@@ -68,7 +71,7 @@ def _finetune(start: str | None, bag_dirs: list[Path], args, out: Path) -> Path:
         return ckpt
     cfg = train_config(checkpoint=start or str(EMBEDDED_POLICY), dataset_path=args.dataset_path, out=str(out),
                        steps=args.steps, seed=0, eval_episodes=0, threads=args.threads, log_interval=100,
-                       save_interval=500, snapshot_interval=0)
+                       save_interval=500, snapshot_interval=0, device=args.device)
     if bag_dirs:
         share = args.bags_share if args.dataset_path else None
         finetune(cfg, BagOptions(",".join(map(str, bag_dirs)), share=share), resume=ckpt.exists(), progress=False)
@@ -86,7 +89,8 @@ def _evaluate(checkpoint: str | None, args, path: Path) -> dict:
     from trainer.policy import Policy
 
     torch.set_num_threads(args.threads)
-    result = evaluate(Policy.load(checkpoint), episodes=args.eval_episodes, seed=args.eval_seed, progress=False)
+    result = evaluate(Policy.load(checkpoint, args.device), episodes=args.eval_episodes, seed=args.eval_seed,
+                      progress=False)
     payload = {"checkpoint": str(checkpoint or "embedded"), **result.as_dict()}
     path.write_text(json.dumps(payload, indent=2))
     return payload

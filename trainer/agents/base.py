@@ -27,6 +27,32 @@ class ChunkDecision:
     refinement: torch.Tensor  # (B, D) what the method added to the chosen proposal before clipping
 
 
+def standard_normal(batch: int, per_state: tuple[int, ...], generator, device) -> torch.Tensor:
+    """(batch, *per_state) N(0, I) noise on `device`. `generator`: None (the device's own stream, training),
+    one torch.Generator for the whole block, or a sequence of `batch` generators, one per state, so a state
+    draws what it would draw alone whatever batch it is decided in (batched evaluation). A generator's noise
+    is drawn where the generator lives (a policy's is on the CPU, trainer/policy.py) and then moved, so an
+    episode's noise is the same on every device."""
+    if generator is None:
+        return torch.randn(batch, *per_state, device=device)
+    if isinstance(generator, (list, tuple)):
+        if len(generator) != batch:
+            raise ValueError(f"{len(generator)} generators for a batch of {batch} states")
+        noise = torch.stack([torch.randn(per_state, generator=g, device=g.device) for g in generator])
+    else:
+        noise = torch.randn(batch, *per_state, generator=generator, device=generator.device)
+    return noise.to(device)
+
+
+def sample_index(probs: torch.Tensor, generator) -> torch.Tensor:
+    """One index per row of `probs` (B, K), drawn with `generator` as `standard_normal` takes it."""
+    if isinstance(generator, (list, tuple)):
+        rows = [torch.multinomial(p[None].to(g.device), 1, generator=g) for p, g in zip(probs, generator)]
+        return torch.cat(rows).squeeze(1).to(probs.device)
+    on = probs if generator is None else probs.to(generator.device)
+    return torch.multinomial(on, 1, generator=generator).squeeze(1).to(probs.device)
+
+
 def pessimistic_value(q: torch.Tensor, rho: float) -> torch.Tensor:
     """Q_bar = mean - rho * std over the ensemble axis 0; population std like jnp.std (App. training-procedure)."""
     return q.mean(0) - rho * q.std(0, unbiased=False)
@@ -121,7 +147,7 @@ class ActorCritic(nn.Module):
         K = num_proposals or self.cfg.num_proposals
         B, D = obs.shape[0], self.chunk_dim
         obs_k = obs.repeat_interleave(K, dim=0)
-        noise = torch.randn(B * K, D, generator=generator, device=obs.device)
+        noise = standard_normal(B, (K, D), generator, obs.device).view(B * K, D)
         if prefix is None:
             flat = base_sample(obs_k, noise)
         else:  # scored (and returned) with the committed actions in place, as they will run
@@ -145,7 +171,7 @@ class ActorCritic(nn.Module):
             probs = torch.softmax(tau * q, dim=1)
         else:
             probs = torch.ones_like(q)
-        return torch.multinomial(probs, 1, generator=generator).squeeze(1)
+        return sample_index(probs, generator)
 
     @torch.no_grad()
     def update_samples(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:

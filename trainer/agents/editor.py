@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import torch
 
-from trainer.agents.base import ActorCritic, ChunkDecision
+from trainer.agents.base import ActorCritic, ChunkDecision, standard_normal
 from trainer.editor import GaussianEditor
 from trainer.errors import ConfigError
 
@@ -78,6 +78,6 @@ def editor_decision(agent: ActorCritic, base_sample, obs, num_proposals, selecti
     if editor is None or edit_scale == 0:
         refinement = torch.zeros_like(a)
     else:
-        noise = noise_scale * torch.randn(a.shape, generator=generator, device=obs.device)
+        noise = noise_scale * standard_normal(a.shape[0], a.shape[1:], generator, obs.device)
         refinement = edit_scale * editor.sample(obs, a, noise)[0]
     return ChunkDecision(agent.clip(a + refinement), proposals, q, selected, refinement)

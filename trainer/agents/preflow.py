@@ -11,7 +11,7 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from trainer.agents.base import ActorCritic, ChunkDecision
+from trainer.agents.base import ActorCritic, ChunkDecision, standard_normal
 from trainer.errors import ConfigError
 from trainer.flows import CommittedPrefix
 from trainer.refinement import REFINEMENT_CLASSES
@@ -83,7 +83,7 @@ class PReFlowAgent(ActorCritic):
         it in place, and the refinement leaves it as committed."""
         proposals, q, selected, a = self.choose(self.propose, obs, num_proposals, selection, generator, with_q,
                                                 self.tau, prefix)
-        y0 = self.action_noise * torch.randn(a.shape, generator=generator, device=obs.device)
+        y0 = self.action_noise * standard_normal(a.shape[0], a.shape[1:], generator, obs.device)
         refinement = self.delta * self.refiner.sample(obs, a, y0)   # delta * y1, eq. refinement-policy
         if prefix is not None:
             refinement = prefix.keep(refinement, torch.zeros_like(refinement))
@@ -117,7 +117,7 @@ class PReFlowAgent(ActorCritic):
             proposal, endpoints = samples["proposals"], samples["endpoints"]
         tau = self.tau.detach()
         loss, info, y1 = self.refiner.loss(obs, proposal, self.target_q_gradient, self.frozen_q_mean(self.critic),
-                                           tau, float(self.delta), endpoints=endpoints)
+                                           tau, self.delta, endpoints=endpoints)
         dispersion = (y1 ** 2).mean()  # disp = E||y1||^2 / d_act (App. autotau)
         return loss, {**info, "refine/dispersion": dispersion, "refine/tau": tau}, dispersion
 

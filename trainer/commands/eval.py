@@ -8,6 +8,7 @@
 from __future__ import annotations
 
 from trainer.config import SELECTIONS
+from trainer.device import add_device_argument
 from trainer.execution import STRATEGIES
 from trainer.precision import PRECISIONS
 
@@ -39,23 +40,31 @@ def add_arguments(p) -> None:
                         "(ask d steps early; the new chunk replaces the old), replace (as naive, the new chunk "
                         "inpainting the d actions that run meanwhile) or rtc (real-time chunking's guided "
                         "inpainting of them); default hold")
+    add_device_argument(p, batch=True)
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--json", help="write the result here")
 
 
 def run(args) -> dict:
     from trainer.checkpoint import SHIPPED_POLICIES
+    from trainer.device import Compute
+    from trainer.errors import ConfigError
     from trainer.evaluation import evaluate
     from trainer.policy import Policy
 
     if args.list_policies:
         print("\n".join(SHIPPED_POLICIES))
         return {"policies": list(SHIPPED_POLICIES)}
-    policy = Policy.load(args.checkpoint, num_proposals=args.num_proposals, delta=args.delta,
+    compute = Compute.from_args(args)
+    policy = Policy.load(args.checkpoint, compute.device, num_proposals=args.num_proposals, delta=args.delta,
                          selection=args.selection, precision=args.precision, action_noise=args.action_noise)
     if args.inference_delay is not None or args.execution is not None:
+        if compute.batch > 1:
+            raise ConfigError("--batch steps lockstep episodes side by side; --inference-delay/--execution run "
+                              "one episode at a time on their virtual clock")
         return _eval_delayed(policy, args)
-    result = evaluate(policy, args.env or policy.env, args.episodes, args.seed, progress=not args.no_progress)
+    result = evaluate(policy, args.env or policy.env, args.episodes, args.seed, progress=not args.no_progress,
+                      batch=compute.batch)
     lo, hi = result.success_ci95
     print(f"{result.env}: success {result.success_rate:.3f} (95% CI {lo:.3f}-{hi:.3f}) over {result.episodes} "
           f"episodes, mean length {result.mean_episode_length:.1f}")

@@ -4,6 +4,8 @@
 """
 from __future__ import annotations
 
+from trainer.device import add_device_argument
+
 HELP = "the three-peak bandit of App. toy-edit-family (flow / Gaussian / QAM)"
 
 
@@ -16,6 +18,7 @@ def add_arguments(p) -> None:
     p.add_argument("--eval-samples", type=int, default=None, help="final KL samples, saved (default 10000)")
     p.add_argument("--paper", action="store_true", help="the paper's budget: 100K steps, its batch sizes, "
                                                         "100K KL samples (1-4 days per method on one CPU core)")
+    add_device_argument(p, default="cpu")  # the toy's networks are small: a GPU only pays at --paper's batches
     p.add_argument("--json", help="write the summary here")
 
 
@@ -23,7 +26,7 @@ def run(args) -> dict:
     from trainer.studies.toy import run_toy, toy_config
 
     cfg = toy_config(args.method, paper=args.paper, seed=args.seed, steps=args.steps, batch_size=args.batch_size,
-                     eval_samples=args.eval_samples)
+                     eval_samples=args.eval_samples, device=args.device)
     result = run_toy(cfg, args.out or f"runs/toy/{args.method}")
     print(f"toy {result['method']}: KL(q||q*) {result['final_kl']:.3f} after {result['steps']} steps; near modes "
           f"{', '.join(f'{f:.2f}' for f in result['mode_fractions'])}; {result['wall_s']:.0f} s -> {result['out']}")

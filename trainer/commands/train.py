@@ -13,6 +13,7 @@ import json
 from typing import TYPE_CHECKING
 
 from trainer.agents import METHODS
+from trainer.device import add_device_argument
 from trainer.errors import ConfigError
 from trainer.precision import PRECISIONS, resolve_precision
 
@@ -37,7 +38,8 @@ def add_train_arguments(t) -> None:
                    help="compute precision of hidden layers (default: the config's, else fp32). Given here it is a "
                         "requirement: bf16 needs AMX/AVX512-BF16 or a GPU, auto picks bf16 where supported. A "
                         "config file's or checkpoint's bf16 runs in fp32 where bf16 cannot (one warning)")
-    t.add_argument("--resume", action="store_true", help="continue from <out>/checkpoint")
+    add_device_argument(t, default=None)  # None: the config's `device`, auto unless set
+    t.add_argument("--resume", action="store_true", help="continue from <out>/checkpoint (on any device)")
     t.add_argument("--no-progress", action="store_true")
     t.add_argument("--json", help="write the run summary here")
 
@@ -99,7 +101,7 @@ def config_from_args(args, extra: list[str]) -> "TrainConfig":
     """`train_config` from the `train` arguments (`add_train_arguments`) and `--agent.x V` overrides."""
     return train_config(args.env, args.config, getattr(args, "method", None), args.checkpoint, args.precision,
                         _parse_overrides(extra), dataset_path=args.dataset_path, dataset_dir=args.dataset_dir,
-                        out=args.out, steps=args.steps, seed=args.seed,
+                        out=args.out, steps=args.steps, seed=args.seed, device=args.device,
                         online_steps=getattr(args, "online_steps", None))
 
 

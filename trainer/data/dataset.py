@@ -101,13 +101,18 @@ class ChunkSampler:
         if self.size < 0:
             self.size = self.data["observations"].shape[0]
 
+    @property
+    def device(self) -> torch.device:
+        return self.data["observations"].device
+
     @classmethod
     def from_arrays(cls, arrays: dict[str, np.ndarray], horizon: int, discount: float,
-                    extra_capacity: int = 0) -> "ChunkSampler":
+                    extra_capacity: int = 0, device: str | torch.device = "cpu") -> "ChunkSampler":
+        """The rows resident on `device` (a GPU run samples there with no host copy per update)."""
         size = len(arrays["observations"])
         data = {}
         for k in TRANSITION_KEYS:
-            v = torch.as_tensor(arrays[k])
+            v = torch.as_tensor(arrays[k]).to(device)
             data[k] = torch.cat([v, v.new_zeros((extra_capacity, *v.shape[1:]))]) if extra_capacity else v
         return cls(data, horizon, discount, size)
 
@@ -138,7 +143,7 @@ class ChunkSampler:
         h = self.horizon
         if self.size < h:
             raise ConfigError(f"dataset has {self.size} transitions, fewer than the chunk length {h}")
-        start = torch.randint(0, self.size - h + 1, (batch_size,), generator=generator)
+        start = torch.randint(0, self.size - h + 1, (batch_size,), generator=generator, device=self.device)
         return self.chunks_at(start)
 
     def sample_split(self, batch_size: int, split: int, share: float,
@@ -150,17 +155,18 @@ class ChunkSampler:
             raise ConfigError(f"both sides of row {split} need at least {h} transitions (have {split}, "
                              f"{self.size - split})")
         n_new = round(batch_size * share)
-        start = torch.cat([torch.randint(0, split - h + 1, (batch_size - n_new,), generator=generator),
-                           torch.randint(split, self.size - h + 1, (n_new,), generator=generator)])
+        start = torch.cat([torch.randint(0, split - h + 1, (batch_size - n_new,), generator=generator,
+                                         device=self.device),
+                           torch.randint(split, self.size - h + 1, (n_new,), generator=generator, device=self.device)])
         return self.chunks_at(start)
 
     def chunks_at(self, start: torch.Tensor) -> dict[str, torch.Tensor]:
         d, h = self.data, self.horizon
-        idx = start[:, None] + torch.arange(h)                                    # (B, h)
+        idx = start[:, None] + torch.arange(h, device=start.device)               # (B, h)
         terminals = d["terminals"][idx]
         done_before = torch.cummax(terminals, dim=1).values
         valid = torch.cat([torch.ones_like(terminals[:, :1]), 1.0 - done_before[:, :-1]], dim=1)
-        discounts = self.discount ** torch.arange(h, dtype=torch.float32)
+        discounts = self.discount ** torch.arange(h, dtype=torch.float32, device=start.device)
         rewards = (d["rewards"][idx] * discounts * valid).sum(1)                 # discounted h-step reward
         masks = torch.where(valid > 0, d["masks"][idx], torch.ones_like(valid)).min(1).values
         last_valid = valid.sum(1).long() - 1

@@ -103,15 +103,19 @@ def decision_transitions(ep: RecordedEpisode, horizon: int,
 class DecisionBuffer:
     """Chunk transitions held as tensors; `at(index)` returns a batch in `ChunkSampler.chunks_at`'s form."""
 
-    def __init__(self, arrays: dict[str, np.ndarray]):
-        self.data = {k: torch.as_tensor(arrays[k]) for k in CHUNK_KEYS}
+    def __init__(self, arrays: dict[str, np.ndarray], device: str | torch.device = "cpu"):
+        self.data = {k: torch.as_tensor(arrays[k]).to(device) for k in CHUNK_KEYS}
         self.size = len(self.data["observations"])
+
+    @property
+    def device(self) -> torch.device:
+        return self.data["observations"].device
 
     def at(self, index: torch.Tensor) -> dict[str, torch.Tensor]:
         return {k: self.data[k][index] for k in CHUNK_KEYS if k != "terminals"}
 
     def sample(self, batch_size: int, generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
-        return self.at(torch.randint(0, self.size, (batch_size,), generator=generator))
+        return self.at(torch.randint(0, self.size, (batch_size,), generator=generator, device=self.device))
 
 
 class UnionSampler:
@@ -127,13 +131,15 @@ class UnionSampler:
         self.size = self.offline_starts + recorded.size
 
     def sample(self, batch_size: int, generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
+        device = self.recorded.device
         if self.recorded_share is not None and self.offline_starts:
             n_rec = round(batch_size * self.recorded_share)
-            index = torch.cat([torch.randint(0, self.offline_starts, (batch_size - n_rec,), generator=generator),
+            index = torch.cat([torch.randint(0, self.offline_starts, (batch_size - n_rec,), generator=generator,
+                                             device=device),
                                self.offline_starts + torch.randint(0, self.recorded.size, (n_rec,),
-                                                                   generator=generator)])
+                                                                   generator=generator, device=device)])
         else:
-            index = torch.randint(0, self.size, (batch_size,), generator=generator)
+            index = torch.randint(0, self.size, (batch_size,), generator=generator, device=device)
         from_offline = index < self.offline_starts
         parts = []
         if from_offline.any():

@@ -20,6 +20,7 @@ import math
 from pathlib import Path
 
 from trainer.checkpoint import SHIPPED_POLICIES, read_config, resolve_checkpoint, run_checkpoints
+from trainer.device import CPU, Compute, add_device_argument
 from trainer.errors import ConfigError
 from trainer.evaluation import evaluate
 from trainer.policy import Policy
@@ -46,16 +47,16 @@ def paired_difference(a: list[int], b: list[int], z: float = 1.96) -> tuple[floa
 
 
 def run_ablation(checkpoint, episodes: int, seed: int, k: int | None, delta: float | None, progress: bool,
-                 also: list[tuple[int, float]] = ()) -> dict:
-    base = Policy.load(checkpoint)   # loaded once: each row sets its own K and delta on the same agent
+                 also: list[tuple[int, float]] = (), compute: Compute = CPU) -> dict:
+    base = Policy.load(checkpoint, compute.device)  # loaded once: each row sets its own K and delta on it
     k = k or base.num_proposals
     delta = base.delta if delta is None else delta
     rows = []
     main = settings(k, delta, base.agent.delta_bounds)
     extra = [("another setting", ak, ad) for ak, ad in also if (ak, ad) not in {(r[1], r[2]) for r in main}]
     for label, row_k, row_delta in main[:-1] + extra + main[-1:]:  # the shipped setting last
-        policy = Policy(base.agent, base.config, num_proposals=row_k, delta=row_delta)
-        result = evaluate(policy, episodes=episodes, seed=seed, progress=progress)
+        policy = Policy(base.agent, base.config, base.device, num_proposals=row_k, delta=row_delta)
+        result = evaluate(policy, episodes=episodes, seed=seed, progress=progress, batch=compute.batch)
         rows.append({"isolates": label, "K": row_k, "delta": row_delta, "success": result.success_rate,
                      "ci95": list(result.success_ci95), "successes": result.successes})
     both = rows[-1]["successes"]
@@ -139,6 +140,7 @@ def add_arguments(p) -> None:
                                                                 "snapshot, to ablation.csv and ablation.png in --out")
     p.add_argument("--min-step", type=int, default=0, help="with --all-snapshots: skip snapshots before this step")
     p.add_argument("--out", default=None, help="with --all-snapshots: where the CSV and plot go (default RUN/ablation)")
+    add_device_argument(p, batch=True)
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--json", help="write the result here")
 
@@ -148,7 +150,7 @@ def run_over_training(args) -> dict:
     results = []
     for path in paths:
         results.append(run_ablation(path, args.episodes, args.seed, args.num_proposals, args.delta,
-                                    not args.no_progress))
+                                    not args.no_progress, compute=Compute.from_args(args)))
         print(f"step {results[-1]['step']}: " + ", ".join(f"{r['isolates']} {r['success']:.2f}"
                                                             for r in results[-1]["rows"]), flush=True)
     out = Path(args.out) if args.out else resolve_checkpoint(args.checkpoint) / "ablation"
@@ -164,6 +166,6 @@ def run(args) -> dict:
         return run_over_training(args)
     also = [(int(k), float(d)) for k, d in (item.split(":") for item in args.also.split(",") if item)]
     result = run_ablation(args.checkpoint or EMBEDDED_POLICY_NAME, args.episodes, args.seed, args.num_proposals,
-                          args.delta, not args.no_progress, also)
+                          args.delta, not args.no_progress, also, Compute.from_args(args))
     print_table(markdown_table(result), args.markdown)
     return json.loads(json.dumps(result))

@@ -32,6 +32,7 @@ from pathlib import Path
 import yaml
 
 from trainer.checkpoint import read_config
+from trainer.device import CPU, Compute, add_device_argument
 from trainer.errors import ConfigError
 from trainer.policy import Policy
 from trainer.studies.ablate import paired_difference
@@ -95,12 +96,13 @@ def online_end(trial: Trial) -> Path | None:
     return trial.path / "checkpoint" if trial.finished and trial.online_steps > 0 else None
 
 
-def evaluate_trials(trials: list[Trial], episodes: int, seed: int, progress: bool) -> None:
+def evaluate_trials(trials: list[Trial], episodes: int, seed: int, progress: bool, compute: Compute = CPU) -> None:
     for trial in trials:
         for phase, path in (("offline", offline_end(trial)), ("online", online_end(trial))):
             if path is not None:
                 record = cached_evaluation(trial.path / "test-eval", path, episodes, seed,
-                                           lambda p=path: Policy.load(p), progress=progress)
+                                           lambda p=path: Policy.load(p, compute.device), progress=progress,
+                                           batch=compute.batch)
                 # pairing by episode needs every record on the same episodes (the cache key holds both)
                 assert (record["seed"], record["episodes"]) == (seed, episodes), record
                 setattr(trial, phase, record)
@@ -256,11 +258,12 @@ def find_trials(paths: list[Path]) -> list[Trial]:
     return trials
 
 
-def compare(paths: list[Path], out: Path, episodes: int = 100, seed: int = 0, progress: bool = True) -> dict:
+def compare(paths: list[Path], out: Path, episodes: int = 100, seed: int = 0, progress: bool = True,
+            compute: Compute = CPU) -> dict:
     if episodes < 1:
         raise ConfigError(f"--episodes must be at least 1, got {episodes}")
     trials = find_trials(paths)
-    evaluate_trials(trials, episodes, seed, progress)
+    evaluate_trials(trials, episodes, seed, progress, compute)
     out.mkdir(parents=True, exist_ok=True)
     text = markdown(trials, episodes, seed)
     figure, curves = plot_online(trials, out), write_curves(trials, out)
@@ -283,10 +286,11 @@ def add_arguments(p) -> None:
     p.add_argument("--episodes", type=int, default=100, help="test episodes per checkpoint")
     p.add_argument("--seed", type=int, default=0, help="first test seed (validation seeds are 10000+)")
     p.add_argument("--out", required=True, help="where comparison.md, online_curves.png and curves.csv go")
+    add_device_argument(p, batch=True)
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--json", help="write the numbers here")
 
 
 def run(args) -> dict:
     return compare([Path(p).expanduser() for p in args.paths], Path(args.out), args.episodes, args.seed,
-                   not args.no_progress)
+                   not args.no_progress, Compute.from_args(args))

@@ -59,6 +59,7 @@ from tqdm import tqdm
 
 from trainer.agents.base import pessimistic_value
 from trainer.checkpoint import resolve_checkpoint, run_checkpoints
+from trainer.device import add_device_argument
 from trainer.envs import make_env, parse_env_name
 from trainer.errors import ConfigError
 from trainer.policy import EMBEDDED_POLICY, Policy
@@ -196,7 +197,7 @@ def score_proposals(policy: Policy, obs: np.ndarray, num_proposals: int, seed: i
     by) and pessimistic value, in one batched call."""
     agent = policy.agent
     o = torch.from_numpy(np.asarray(obs, dtype=np.float32)).to(policy.device).unsqueeze(0)
-    gen = torch.Generator(device=policy.device).manual_seed(seed)
+    gen = torch.Generator().manual_seed(seed)  # a policy's streams live on the CPU (trainer/policy.py)
     with fastest_kernels(policy.precision, policy.device), compute_precision(policy.precision, policy.device):
         d = agent.act(o, num_proposals, "argmax", gen)
         flat = d.proposals[0]
@@ -285,6 +286,7 @@ def add_arguments(p) -> None:
     p.add_argument("--horizon-steps", type=int, default=100, help="env steps the policy plays after the chunk")
     p.add_argument("--policy-proposals", type=int, default=None, help="the playing policy's K (default: its own)")
     p.add_argument("--delta", type=float, default=None, help="the playing policy's refinement scale")
+    add_device_argument(p)
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--json", help="write the result here")
 
@@ -301,7 +303,7 @@ def run(args) -> dict:
     paths = run_checkpoints(args.checkpoint or str(EMBEDDED_POLICY), args.all_snapshots)
     results = []
     for path in paths:
-        policy = Policy.load(path, num_proposals=args.policy_proposals, delta=args.delta)
+        policy = Policy.load(path, args.device, num_proposals=args.policy_proposals, delta=args.delta)
         r = diagnose(policy, args.env, args.states, args.episodes, args.every, args.seed, args.num_proposals,
                      args.horizon_steps, progress=not args.no_progress)
         results.append({"checkpoint": str(path), **r})

@@ -45,11 +45,11 @@ def record_name(step: int, seed: int, episodes: int, k: int, delta: float) -> st
 
 def cached_evaluation(cache_dir: str | Path | None, checkpoint: str | Path, episodes: int, seed: int,
                       load: Callable[[], object], k: int | None = None, delta: float | None = None,
-                      progress: bool = False) -> dict:
+                      progress: bool = False, batch: int = 1) -> dict:
     """The evaluation of `checkpoint` at (K, delta) (default: its own) on `episodes` seeded episodes from
     `seed`, from the cache when a record with the same checkpoint fingerprint exists, else played and stored.
     `load()` builds the policy (at the wanted K and delta); it is called only on a miss. `cache_dir` None:
-    always played, nothing stored."""
+    always played, nothing stored. `batch`: episodes side by side (the record does not depend on it)."""
     config = read_config(checkpoint)
     k = int(config["num_proposals"] if k is None else k)
     delta = round(float(config.get("delta", 0.0) if delta is None else delta), 6)  # float32 in config.json
@@ -63,7 +63,7 @@ def cached_evaluation(cache_dir: str | Path | None, checkpoint: str | Path, epis
                 return record
         except json.JSONDecodeError:
             pass  # a damaged record is played again and replaced
-    result = evaluate(load(), episodes=episodes, seed=seed, progress=progress)
+    result = evaluate(load(), episodes=episodes, seed=seed, progress=progress, batch=batch)
     record = {"step": step, "seed": seed, "episodes": episodes, "K": k, "delta": delta,
               "success": result.success_rate, "ci95": list(result.success_ci95),
               "mean_length": result.mean_episode_length, "successes": result.successes,

@@ -32,7 +32,9 @@ import numpy as np
 import torch
 import yaml
 
+from trainer.agents.base import standard_normal
 from trainer.data.dataset import dataset_paths
+from trainer.device import add_device_argument
 from trainer.envs import parse_env_name
 from trainer.errors import ConfigError
 from trainer.policy import Policy
@@ -63,15 +65,15 @@ def gain_per_state(policy: Policy, obs: np.ndarray, behavior_samples: int, seed:
     """Per state: the policy's Q, its gain over the behavior chunks, their spread, the policy's rank among them,
     and the critic's action-gradient norm at the behavior chunks (averaged over them)."""
     agent, M = policy.agent, behavior_samples
-    gen = torch.Generator().manual_seed(seed)
+    gen = torch.Generator().manual_seed(seed)  # on the CPU: the same draws on every device
     rows = {k: [] for k in METRICS}
     for start in range(0, len(obs), BLOCK):
-        o = torch.from_numpy(obs[start:start + BLOCK])
+        o = torch.from_numpy(obs[start:start + BLOCK]).to(policy.device)
         B = len(o)
         with torch.no_grad():
             chunk = agent.act(o, policy.num_proposals, policy.selection, gen).action
             o_rep = o.repeat_interleave(M, 0)
-            behavior = agent.propose(o_rep, torch.randn(B * M, agent.chunk_dim, generator=gen))
+            behavior = agent.propose(o_rep, standard_normal(B * M, (agent.chunk_dim,), gen, o.device))
             q_pi, q_beta = agent.q_mean(o, chunk), agent.q_mean(o_rep, behavior).view(B, M)
         rows["q_policy"].append(q_pi)
         rows["gain"].append(q_pi - q_beta.mean(1))
@@ -80,7 +82,7 @@ def gain_per_state(policy: Policy, obs: np.ndarray, behavior_samples: int, seed:
         rows["grad"].append(agent.q_gradient(agent.critic, o_rep, behavior).norm(dim=-1).view(B, M).mean(1))
         if agent.method == "qam":
             rows["target_rank"].append(tilted_rank(q_beta, agent.cfg.qam_inv_temp))
-    return {k: torch.cat(v).numpy() for k, v in rows.items() if v}
+    return {k: torch.cat(v).cpu().numpy() for k, v in rows.items() if v}
 
 
 def tilted_rank(q: torch.Tensor, inv_temp: float) -> torch.Tensor:
@@ -104,7 +106,7 @@ def summarize(per_state: dict[str, np.ndarray]) -> dict:
 
 
 def measure(trials: list[Trial], states: int, behavior_samples: int, seed: int,
-            dataset_path: str | None = None) -> list[dict]:
+            dataset_path: str | None = None, device: str = "cpu") -> list[dict]:
     rows = []
     for trial in trials:
         obs = None
@@ -112,7 +114,7 @@ def measure(trials: list[Trial], states: int, behavior_samples: int, seed: int,
             if path is None:
                 continue
             obs = validation_states(trial.path, states, seed, dataset_path) if obs is None else obs
-            policy = Policy.load(path)
+            policy = Policy.load(path, device)
             summary = summarize(gain_per_state(policy, obs, behavior_samples, seed))
             step = int(policy.config.get("step", 0))
             rows.append({"run": str(trial.path), "method": trial.method, "seed": trial.seed, "end": end,
@@ -139,11 +141,11 @@ def markdown(rows: list[dict], states: int, behavior_samples: int, seed: int) ->
 
 
 def q_gain(paths: list[Path], states: int = 1024, behavior_samples: int = 32, seed: int = 0,
-           out: Path | None = None, dataset_path: str | None = None) -> dict:
+           out: Path | None = None, dataset_path: str | None = None, device: str = "cpu") -> dict:
     if states < 2 or behavior_samples < 2:
         raise ConfigError(f"--states and --behavior-samples must be at least 2, got {states} and {behavior_samples}")
     torch.manual_seed(seed)
-    rows = measure(find_trials(paths), states, behavior_samples, seed, dataset_path)
+    rows = measure(find_trials(paths), states, behavior_samples, seed, dataset_path, device)
     if not rows:
         raise ConfigError("no trial has reached the end of offline yet: nothing to measure")
     text = markdown(rows, states, behavior_samples, seed)
@@ -162,9 +164,10 @@ def add_arguments(p) -> None:
     p.add_argument("--dataset-path", help="the training .npz whose -val.npz holds the states "
                                           "(default: each run's own dataset_path)")
     p.add_argument("--out", help="write q_gain.md here")
+    add_device_argument(p)
     p.add_argument("--json", help="write the numbers here")
 
 
 def run(args) -> dict:
     return q_gain([Path(p).expanduser() for p in args.paths], args.states, args.behavior_samples, args.seed,
-                  Path(args.out) if args.out else None, args.dataset_path)
+                  Path(args.out) if args.out else None, args.dataset_path, args.device)

@@ -1,6 +1,7 @@
 """Is PReFlow's refinement timid, noisy or wrong? One checkpoint probed three ways, cheapest first.
 
-    preflow refine-probe --checkpoint RUN/snapshots/step_0050000 --dataset-path data/cube-double-1000/cube-double-play-v0.npz \
+    preflow refine-probe --checkpoint RUN/snapshots/step_0050000 \
+        --dataset-path data/cube-double-1000/cube-double-play-v0.npz \
         --metrics RUN/metrics.csv --match-move FEDIT_RUN/checkpoint --eta 0.01,0.03 --action-noise 0,0.5 \
         --episodes 100 --seed 10000 --out docs/results/cube-double/refine-probe
 
@@ -29,8 +30,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from trainer.agents.base import ChunkDecision
+from trainer.agents.base import ChunkDecision, standard_normal
 from trainer.data.dataset import dataset_paths
+from trainer.device import CPU, Compute, add_device_argument
 from trainer.envs import parse_env_name
 from trainer.errors import ConfigError
 from trainer.evaluation import evaluate
@@ -66,16 +68,16 @@ def mean_field(policy: Policy, obs: np.ndarray, samples: int, seed: int) -> dict
     agent = policy.agent
     if agent.method != "preflow":
         raise ConfigError(f"the mean-field probe needs a PReFlow checkpoint, got method {agent.method!r}")
-    gen = torch.Generator().manual_seed(seed)
+    gen = torch.Generator().manual_seed(seed)  # on the CPU: the same draws on every device
     delta, tau, D = float(agent.delta), float(agent.tau), agent.chunk_dim
     rows = {k: [] for k in ("m_norm", "target_norm", "cosine", "ratio", "noise_std", "gain_directed",
                             "gain_target", "gain_acting", "move_acting", "grad_norm")}
     for start in range(0, len(obs), BLOCK):
-        o = torch.from_numpy(obs[start:start + BLOCK])
+        o = torch.from_numpy(obs[start:start + BLOCK]).to(policy.device)
         B = len(o)
-        a = agent.propose(o, torch.randn(B, D, generator=gen))
+        a = agent.propose(o, standard_normal(B, (D,), gen, o.device))
         y1 = agent.refiner.sample(o.repeat_interleave(samples, 0), a.repeat_interleave(samples, 0),
-                                  torch.randn(B * samples, D, generator=gen)).view(B, samples, D)
+                                  standard_normal(B * samples, (D,), gen, o.device)).view(B, samples, D)
         m = y1.mean(1)
         grad = agent.target_q_gradient(o, a)
         target = tau * delta * grad                                   # first-order mean of the tilt (eq. vtgt)
@@ -92,7 +94,7 @@ def mean_field(policy: Policy, obs: np.ndarray, samples: int, seed: int) -> dict
         rows["gain_acting"].append(q(o, acting) - q_a)
         rows["move_acting"].append((acting - a).norm(dim=-1))
         rows["grad_norm"].append(agent.q_gradient(agent.critic, o, a).norm(dim=-1))
-    return {k: torch.cat(v).numpy() for k, v in rows.items()}
+    return {k: torch.cat(v).cpu().numpy() for k, v in rows.items()}
 
 
 @torch.no_grad()
@@ -104,7 +106,7 @@ def edit_move(policy: Policy, obs: np.ndarray, seed: int) -> float:
     gen = torch.Generator().manual_seed(seed)
     moves = []
     for start in range(0, len(obs), BLOCK):
-        o = torch.from_numpy(obs[start:start + BLOCK])
+        o = torch.from_numpy(obs[start:start + BLOCK]).to(policy.device)
         d = agent.act(o, num_proposals=1, generator=gen)
         moves.append((d.action - d.proposals[:, 0]).norm(dim=-1))
     return float(torch.cat(moves).mean())
@@ -133,7 +135,7 @@ class GradientStepPolicy(Policy):
     """`Policy` over `GradientStep`; decides outside inference mode, since grad_a Q needs autograd."""
 
     def __init__(self, base: Policy, eta: float):
-        super().__init__(GradientStep(base.agent, eta), base.config, num_proposals=1)
+        super().__init__(GradientStep(base.agent, eta), base.config, base.device, num_proposals=1)
 
     def decide(self, obs, committed=None, guidance: float = 0.0):
         with torch.no_grad():   # q_gradient enables autograd for its own step
@@ -141,7 +143,7 @@ class GradientStepPolicy(Policy):
 
 
 def acting_rows(base: Policy, etas: list[float], noises: list[float], episodes: int, seed: int,
-                progress: bool) -> list[dict]:
+                progress: bool, batch: int = 1) -> list[dict]:
     delta, noise0 = base.delta, base.agent.action_noise
     variants = [("behavior flow alone", dict(delta=0.0)), ("refinement as trained", dict(delta=delta))]
     variants += [(f"refinement, noise x{s:g}", dict(delta=delta, action_noise=s)) for s in noises]
@@ -151,9 +153,9 @@ def acting_rows(base: Policy, etas: list[float], noises: list[float], episodes: 
         if "eta" in v:
             policy = GradientStepPolicy(base, v["eta"])
         else:
-            policy = Policy(base.agent, base.config, num_proposals=1, delta=v["delta"],
+            policy = Policy(base.agent, base.config, base.device, num_proposals=1, delta=v["delta"],
                             action_noise=v.get("action_noise", noise0))
-        r = evaluate(policy, episodes=episodes, seed=seed, progress=progress)
+        r = evaluate(policy, episodes=episodes, seed=seed, progress=progress, batch=1 if "eta" in v else batch)
         rows.append({"variant": label, **v, "success": r.success_rate, "ci95": list(r.success_ci95),
                      "mean_length": r.mean_episode_length, "successes": r.successes})
         print(f"{label}: {r.success_rate:.2f}", flush=True)
@@ -205,11 +207,11 @@ def markdown(result: dict) -> str:
 def refine_probe(checkpoint: str, dataset_path: str, metrics: str | None = None, match_move: str | None = None,
                  etas: tuple[float, ...] = (), noises: tuple[float, ...] = (), states: int = 1024, samples: int = 32,
                  episodes: int = 100, seed: int = 10000, every: int = 5000, out: Path | None = None,
-                 progress: bool = True) -> dict:
+                 progress: bool = True, compute: Compute = CPU) -> dict:
     if states < 2 or samples < 2:
         raise ConfigError(f"--states and --samples must be at least 2, got {states} and {samples}")
     torch.manual_seed(seed)
-    base = Policy.load(checkpoint)
+    base = Policy.load(checkpoint, compute.device)
     _, val = dataset_paths(parse_env_name(base.env), dataset_path, None)
     obs = states_from(val, states, seed)
     result = {"checkpoint": str(checkpoint), "step": int(base.config.get("step", 0)), "tau": float(base.agent.tau),
@@ -220,11 +222,11 @@ def refine_probe(checkpoint: str, dataset_path: str, metrics: str | None = None,
     etas = list(etas)
     if match_move:
         result["match_move"] = str(match_move)
-        result["edit_move"] = edit_move(Policy.load(match_move), obs, seed)
+        result["edit_move"] = edit_move(Policy.load(match_move, compute.device), obs, seed)
         result["matched_eta"] = result["edit_move"] / result["mean_field"]["grad_norm"]["mean"]
         etas.append(round(result["matched_eta"], 4))
     if episodes > 0:
-        result["acting"] = acting_rows(base, etas, list(noises), episodes, seed, progress)
+        result["acting"] = acting_rows(base, etas, list(noises), episodes, seed, progress, compute.batch)
     text = markdown(result)
     print(text)
     if out is not None:
@@ -250,6 +252,7 @@ def add_arguments(p) -> None:
     p.add_argument("--samples", type=int, default=32, help="refinement samples per state")
     p.add_argument("--episodes", type=int, default=100, help="episodes per acting row (0: no acting)")
     p.add_argument("--seed", type=int, default=10000, help="first episode seed (default: validation seeds)")
+    add_device_argument(p, batch=True)
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--out", help="write refine_probe.md here")
     p.add_argument("--json", help="write the numbers here")
@@ -258,4 +261,4 @@ def add_arguments(p) -> None:
 def run(args) -> dict:
     return refine_probe(args.checkpoint, args.dataset_path, args.metrics, args.match_move, args.eta,
                         args.action_noise, args.states, args.samples, args.episodes, args.seed, args.every,
-                        Path(args.out) if args.out else None, not args.no_progress)
+                        Path(args.out) if args.out else None, not args.no_progress, Compute.from_args(args))

@@ -22,6 +22,7 @@ import json
 from pathlib import Path
 
 from trainer.checkpoint import load_checkpoint, read_config, resolve_checkpoint, run_checkpoints, save_checkpoint
+from trainer.device import CPU, Compute, add_device_argument
 from trainer.errors import ConfigError
 from trainer.policy import Policy
 from trainer.studies.ablate import print_table, settings
@@ -31,9 +32,9 @@ HELP = "choose the checkpoint, then K and delta, on validation seeds"
 
 
 def _row(path, episodes: int, seed: int, progress: bool, load, k: int | None = None,
-         delta: float | None = None, **extra) -> dict:
+         delta: float | None = None, batch: int = 1, **extra) -> dict:
     """One evaluation, cached in `RUN/select-eval/` beside the checkpoint's run (studies/eval_cache.py)."""
-    record = cached_evaluation(select_cache(path), path, episodes, seed, load, k, delta, progress)
+    record = cached_evaluation(select_cache(path), path, episodes, seed, load, k, delta, progress, batch)
     return {**extra, "K": record["K"], "delta": record["delta"], "success": record["success"],
             "ci95": record["ci95"], "mean_length": record["mean_length"]}
 
@@ -47,13 +48,14 @@ def select_cache(checkpoint) -> Path | None:
     return path.parent / "select-eval" if path.name == "checkpoint" else None
 
 
-def best_checkpoint(run: str, episodes: int, seed: int, min_step: int, progress: bool) -> list[dict]:
+def best_checkpoint(run: str, episodes: int, seed: int, min_step: int, progress: bool,
+                    compute: Compute = CPU) -> list[dict]:
     rows = []
     for path in run_checkpoints(run, all_snapshots=True):
         step = int(read_config(path)["step"])
         if step >= min_step:
-            rows.append(_row(path, episodes, seed, progress, lambda p=path: Policy.load(p), step=step,
-                             checkpoint=str(path)))
+            rows.append(_row(path, episodes, seed, progress, lambda p=path: Policy.load(p, compute.device),
+                             batch=compute.batch, step=step, checkpoint=str(path)))
             print(f"step {step}: {rows[-1]['success']:.2f}", flush=True)
     if not rows:
         raise ConfigError(f"no checkpoint of {run} at step >= {min_step}")
@@ -61,13 +63,14 @@ def best_checkpoint(run: str, episodes: int, seed: int, min_step: int, progress:
 
 
 def grid(checkpoint: str, ks: list[int], deltas: list[float], episodes: int, seed: int,
-         progress: bool) -> list[dict]:
-    base = Policy.load(checkpoint)  # loaded once: every row sets its own K and delta on the same agent
+         progress: bool, compute: Compute = CPU) -> list[dict]:
+    base = Policy.load(checkpoint, compute.device)  # loaded once: every row sets its own K and delta on it
     rows = []
     for k in sorted(set(ks) | {1}):
         for delta in sorted(set(deltas) | {0.0}):
             rows.append(_row(checkpoint, episodes, seed, progress, lambda k=k, d=delta: Policy(
-                base.agent, base.config, num_proposals=k, delta=d), k=k, delta=delta))
+                base.agent, base.config, base.device, num_proposals=k, delta=d), k=k, delta=delta,
+                batch=compute.batch))
             print(f"K {k} delta {delta:g}: {rows[-1]['success']:.2f}", flush=True)
     return rows
 
@@ -125,21 +128,22 @@ def add_arguments(p) -> None:
     p.add_argument("--markdown", default=None, help="write the tables here")
     p.add_argument("--export", default=None, help="write the chosen checkpoint, with the chosen K and delta as its "
                                                   "own, to this directory")
+    add_device_argument(p, batch=True)
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--json", help="write the result here")
 
 
 def run(args) -> dict:
-    progress = not args.no_progress
+    progress, compute = not args.no_progress, Compute.from_args(args)
     ckpt_rows = ([] if args.checkpoint else
-                 best_checkpoint(args.run, args.episodes, args.seed, args.min_step, progress))
+                 best_checkpoint(args.run, args.episodes, args.seed, args.min_step, progress, compute))
     if args.checkpoint:
         policy = Policy.load(args.checkpoint)
         best = {"step": int(policy.config["step"]), "checkpoint": args.checkpoint}
     else:
         best = max(ckpt_rows, key=lambda r: (r["success"], r["step"]))
     rows = grid(best["checkpoint"], [int(k) for k in args.num_proposals.split(",")],
-                [float(d) for d in args.delta.split(",")], args.episodes, args.seed, progress)
+                [float(d) for d in args.delta.split(",")], args.episodes, args.seed, progress, compute)
     composing = composing_setting(rows)
     setting = composing or max(rows, key=lambda r: (r["success"], -r["K"], -r["delta"]))
     result = {"run": args.run, "episodes": args.episodes, "seed": args.seed, "checkpoints": ckpt_rows,

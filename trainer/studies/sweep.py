@@ -5,12 +5,17 @@ r"""Grids of training runs as Ray tasks: a local Ray instance by default, or an 
         --grid seed=0,1,2 --grid agent.refinement=flow,gaussian,none \
         --set steps=20000 --set dataset_dir=data/cube-single
     preflow sweep --grid-file grid.yaml --out runs/sweep1 --address ray://head:10001   # a cluster
+    preflow sweep --grid-file grid.yaml --out runs/sweep1 --gpus-per-trial 0.5        # two trials per GPU
     preflow report runs/sweep1
 
 Each trial is one `preflow train` in a fresh subprocess writing `<out>/<trial>/`. A trial is finished
 when its `summary.json` exists; running the same command again skips finished trials and retries the
 failed or killed ones (with `--resume` where a checkpoint exists). `<out>/sweep.json` records the
 status, return code, wall time and log file of every trial.
+
+With `--gpus-per-trial G` each trial asks Ray for G GPUs (0.5: two trials share one) and trains with
+`device=cuda` (Ray sets CUDA_VISIBLE_DEVICES for it, so `cuda` is the GPU it was given); without it trials
+ask for one CPU each and train on the CPU.
 
 Ray binds its servers to this machine's IP address even for a local instance (it resolves 127.0.0.1
 to the node IP). To keep a local sweep private, run it in a loopback-only network namespace, as the
@@ -98,8 +103,22 @@ def _init_ray(address: str | None, workers: int):
     return ray
 
 
+def check_gpus(gpus_per_trial: float, available: float) -> None:
+    """Before any trial starts: a task asking for GPUs a cluster lacks would wait forever."""
+    if gpus_per_trial < 0:
+        raise ConfigError(f"--gpus-per-trial must be >= 0, got {gpus_per_trial}")
+    if gpus_per_trial > 0 and available < gpus_per_trial:
+        raise ConfigError(f"--gpus-per-trial {gpus_per_trial:g}, but Ray sees {available:g} GPU(s): a trial could "
+                          "never be scheduled (drop --gpus-per-trial to train on the CPU)")
+
+
+def with_device(trial: dict[str, str], gpus_per_trial: float) -> dict[str, str]:
+    """A trial on its Ray resources: `device=cuda` when it was given GPUs and does not name a device itself."""
+    return {"device": "cuda", **trial} if gpus_per_trial > 0 else trial
+
+
 def sweep(trials: list[dict[str, str]], grid_keys: list[str], out: Path, workers: int = 2,
-          address: str | None = None) -> list[dict]:
+          address: str | None = None, gpus_per_trial: float = 0.0) -> list[dict]:
     out.mkdir(parents=True, exist_ok=True)
     status_path = out / "sweep.json"
     previous = {t["name"]: t for t in json.loads(status_path.read_text())} if status_path.exists() else {}
@@ -109,11 +128,12 @@ def sweep(trials: list[dict[str, str]], grid_keys: list[str], out: Path, workers
         if (out / name / "summary.json").exists():
             results.append({**previous.get(name, {}), "name": name, "status": "done", "skipped": True})
         else:
-            todo.append((name, train_command(trial, out / name), str(out / name)))
+            todo.append((name, train_command(with_device(trial, gpus_per_trial), out / name), str(out / name)))
     if todo:
         ray = _init_ray(address, workers)
         try:
-            remote = ray.remote(num_cpus=1)(run_trial)
+            check_gpus(gpus_per_trial, ray.cluster_resources().get("GPU", 0.0))
+            remote = ray.remote(num_cpus=1, num_gpus=gpus_per_trial)(run_trial)
             pending = {remote.remote(*t): t[0] for t in todo}
             while pending:
                 done, _ = ray.wait(list(pending), num_returns=1)
@@ -145,6 +165,9 @@ def add_arguments(p) -> None:
                                        "`per_value: {key: {value: {key: value}}}` (settings that go with one value)")
     p.add_argument("--workers", type=int, default=2, help="parallel trials on a local Ray instance")
     p.add_argument("--address", default=None, help="an existing Ray cluster (e.g. ray://head:10001)")
+    p.add_argument("--gpus-per-trial", type=float, default=0.0, metavar="G",
+                   help="GPUs each trial asks Ray for (fractions share a GPU); trials then train with device=cuda. "
+                        "Default 0: CPU trials, one CPU each")
     p.add_argument("--json", help="write the trial results here")
 
 
@@ -160,7 +183,8 @@ def run(args) -> dict:
     base.update({k: v[0] for k, v in parse_assignments(args.set).items()})
     if not grid:
         raise ConfigError("nothing to sweep: give --grid key=v1,v2 or --grid-file")
-    results = sweep(expand_grid(grid, base, per_value), list(grid), Path(args.out), args.workers, args.address)
+    results = sweep(expand_grid(grid, base, per_value), list(grid), Path(args.out), args.workers, args.address,
+                    args.gpus_per_trial)
     failed = [r["name"] for r in results if r["status"] != "done"]
     print(f"[sweep] {len(results) - len(failed)}/{len(results)} trials done" +
           (f"; failed (rerun the same command to retry): {failed}" if failed else ""))

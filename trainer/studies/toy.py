@@ -30,6 +30,7 @@ import torch
 from torch import nn
 
 from trainer.agents.qam import memoryless_sigma, qam_adjoint_targets
+from trainer.device import resolve_device
 from trainer.errors import ConfigError
 from trainer.flows import euler_rollout
 from trainer.networks import VelocityField
@@ -68,6 +69,7 @@ class ToyConfig:
     curve_samples: int = 2000           # samples per intermediate KL estimate (the exact trace costs 2 backward passes)
     eval_points: int = 12               # log-spaced KL evaluations (Fig. toy-kl has log axes)
     threads: int = 1
+    device: str = "cpu"                 # where the networks train and sample (trainer/device.py)
 
     def __post_init__(self):
         if self.method not in METHODS:
@@ -384,9 +386,11 @@ def run_toy(cfg: ToyConfig, out: str | Path, log=print) -> dict:
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
-    _, history = train_toy(cfg, log)
+    with torch.device(resolve_device(cfg.device)):  # every tensor the toy makes, on the chosen device
+        _, history = train_toy(cfg, log)
     wall = time.perf_counter() - start
     final = history[-1]
+    final["actions"] = final["actions"].cpu()
     actions = final["actions"].double().numpy()
     np.savez(out / "samples.npz", actions=actions)
     with open(out / "kl.csv", "w", newline="") as f:
