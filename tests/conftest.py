@@ -15,7 +15,7 @@ ROS_MODULES = {"test_ros_fuzz", "test_ros_install", "test_ros_lockstep", "test_r
                "test_replay",
                "test_shipped_policies"}
 SLOW_MODULES = {"test_methods", "test_sweep_report", "test_training", "test_bench", "test_toy", "test_errors",
-                "test_bag_finetune", "test_data"}
+                "test_bag_finetune", "test_data", "test_device", "test_refine_probe"}
 
 
 def pytest_collection_modifyitems(items):

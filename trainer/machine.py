@@ -43,6 +43,36 @@ def machine_info(threads: int | None = None) -> dict:
             "platform": platform.platform()}
 
 
+def gpu_info(device: str | torch.device) -> dict | None:
+    """The GPU a CUDA benchmark ran on: model, memory, compute capability, driver, and torch's CUDA and cuDNN
+    builds; None for the CPU."""
+    device = torch.device(device)
+    if device.type != "cuda":
+        return None
+    props = torch.cuda.get_device_properties(device)
+    return {"gpu_model": props.name, "memory_gib": round(props.total_memory / 2 ** 30, 1),
+            "compute_capability": f"{props.major}.{props.minor}", "driver": _nvidia_driver(),
+            "cuda": torch.version.cuda, "cudnn": torch.backends.cudnn.version(), "torch": torch.__version__}
+
+
+def _nvidia_driver() -> str | None:
+    import subprocess
+
+    try:
+        out = subprocess.run(["nvidia-smi", "--query-gpu=driver_version", "--format=csv,noheader"],
+                             capture_output=True, text=True, timeout=20)
+    except (OSError, subprocess.TimeoutExpired):
+        return None
+    return out.stdout.strip().splitlines()[0] if out.returncode == 0 and out.stdout.strip() else None
+
+
+def describe_gpu(info: dict | None) -> str:
+    if not info:
+        return "cpu"
+    return (f"{info['gpu_model']} ({info['memory_gib']} GiB, compute {info['compute_capability']}; driver "
+            f"{info.get('driver') or '?'}; CUDA {info.get('cuda')}, cuDNN {info.get('cudnn')}, torch {info['torch']})")
+
+
 def same_kernels(a: dict | None, b: dict | None) -> bool:
     """True when two `machine_info` records run the same kernels, so the same inputs give the same bits.
     A missing record (a bag from before machines were recorded) is never the same."""

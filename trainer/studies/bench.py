@@ -25,8 +25,9 @@ import numpy as np
 import torch
 
 from trainer.cli import standalone
+from trainer.device import device_name, resolve_device
 from trainer.errors import ConfigError
-from trainer.machine import describe, machine_info
+from trainer.machine import describe, describe_gpu, gpu_info, machine_info
 from trainer.precision import compute_precision, fastest_kernels, gradient_cosines
 
 HELP = "time training updates (PReFlow, QAM, editor) and action generation"
@@ -41,6 +42,24 @@ METHODS = {"preflow": {"method": "preflow"}, "qam": {"method": "qam"},
 # The reference row: the update as it was before the fast paths (fp32, tanh-GELU, every loss drawing its
 # own samples, no fused oneDNN linear, no fused Adam), so each speed-up is a ratio within one run.
 REFERENCE = {"precision": "fp32", "activation": "gelu_tanh", "reference": True}
+
+
+def pipelined(fn, calls: int) -> float:
+    """Seconds per call of `calls` calls issued back to back with one synchronisation at the end: a training
+    loop's throughput on a GPU, where the host queues the next update while the device runs this one."""
+    for _ in range(3):
+        fn()
+    synchronize_all()
+    t0 = time.perf_counter()
+    for _ in range(calls):
+        fn()
+    synchronize_all()
+    return (time.perf_counter() - t0) / calls
+
+
+def synchronize_all() -> None:
+    if torch.cuda.is_available():
+        torch.cuda.synchronize()
 
 
 def timed(fn, warmup: int, calls: int) -> float:
@@ -116,8 +135,13 @@ def profile_update(fn, calls: int = 5) -> dict[str, float]:
             "of which the Adam step": adam_ms}
 
 
-def matmul_peak_gflops(device: str = "cpu", n: int = 2048, calls: int = 10) -> float:
-    a, b = torch.randn(n, n, device=device), torch.randn(n, n, device=device)
+def matmul_peak_gflops(device: str = "cpu", n: int = 2048, calls: int = 10, precision: str = "fp32") -> float:
+    """This machine's measured dense-matmul rate (an n x n product) at `precision` (fp32: TF32 as torch's
+    default leaves it; bf16: bf16 inputs), the yardstick for an update's share of the hardware."""
+    if torch.device(device).type == "cuda":
+        n = max(n, 8192)  # a GPU needs a big product to reach its peak
+    dtype = torch.bfloat16 if precision == "bf16" else torch.float32
+    a, b = torch.randn(n, n, device=device, dtype=dtype), torch.randn(n, n, device=device, dtype=dtype)
     return 2 * n ** 3 / timed(lambda: a @ b, 2, calls) / 1e9
 
 
@@ -184,9 +208,29 @@ def measure_update(method: str, flow_steps: int, size: str = "paper", calls: int
         out[f"{name}_ms"] = 1000 * timed(fn, 5, calls)
         out[f"{name}_gflop"] = counted_flops(fn) / 1e9
     out["full_update_gflops_per_s"] = out["full_update_gflop"] / (out["full_update_ms"] / 1000)
+    if torch.device(device).type == "cuda" and not reference:
+        out.update(measure_captured(method, size, flow_steps, device, precision, activation, calls,
+                                    out["full_update_gflop"]))
     if profile:
         out["profile_ms"] = profile_update(full, calls=min(calls, 5))
     return out
+
+
+def measure_captured(method: str, size: str, flow_steps: int, device: str, precision: str, activation: str,
+                     calls: int, gflop: float) -> dict:
+    """The update as training runs it on a GPU: one CUDA graph replay (trainer/update.py), timed per call and
+    back to back (the throughput), on a fresh agent."""
+    from trainer.update import CapturedUpdate, make_optimizer
+
+    torch.manual_seed(0)
+    agent, batch = _agent_and_batch(method, size, flow_steps, device=device, precision=precision,
+                                    activation=activation)
+    update = CapturedUpdate(agent, make_optimizer(agent, capturable=True), batch)
+    step = lambda: update(batch)  # noqa: E731
+    per_call = timed(step, 5, calls)
+    throughput = pipelined(step, max(calls, 100))
+    return {"captured_update_ms": 1000 * per_call, "captured_pipelined_ms": 1000 * throughput,
+            "updates_per_s": 1 / throughput, "captured_gflops_per_s": gflop / throughput}
 
 
 # What a decision costs per execution strategy (trainer/execution.py): hold and naive decide plainly;
@@ -344,19 +388,29 @@ def measure_equivalence(checkpoint: str | None, dataset_path: str, states: int =
 
 
 def markdown(result: dict) -> str:
+    peaks = result.get("matmul_peaks_gflops") or {"fp32": result["matmul_peak_gflops"]}
+    gpu = result.get("gpu")
     lines = [f"Machine: {describe(result.get('machine'))}.",
-             f"Device: {result['device']}; measured matmul peak {result['matmul_peak_gflops']:.1f} GFLOP/s (fp32).", "",
-             "| method | size | threads | precision | activation | flow steps | critic grad (ms) | actor grad (ms) "
-             "| full update (ms) | speed-up | GFLOP/update | under load (ms, slowdown) |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             f"Device: {describe_gpu(gpu) if gpu else result['device']}; measured matmul peak "
+             + ", ".join(f"{v:,.0f} GFLOP/s ({p})" for p, v in peaks.items()) + ".", ""]
+    captured = any("captured_update_ms" in r for r in result["updates"])
+    extra = " captured graph (ms) | back to back (ms) | updates/s |" if captured else ""
+    lines += ["| method | size | threads | precision | activation | flow steps | critic grad (ms) | actor grad (ms) "
+              "| full update (ms) |" + extra
+              + " % of matmul peak | speed-up | GFLOP/update | under load (ms, slowdown) |",
+              "|---" * (13 + 3 * captured) + "|"]
     for r in result["updates"]:
         name = r["method"] + (" (compiled)" if r.get("compiled") else "") + (" **reference**" if r["reference"] else "")
         load = (f"{r['contended_full_update_ms']:.1f} ({r['contention_slowdown']:.1f}x)"
                 if "contention_slowdown" in r else "")
         speedup = f"{r['speedup_vs_reference']:.2f}x" if "speedup_vs_reference" in r else ""
+        cells = (f" {r['captured_update_ms']:.2f} | {r['captured_pipelined_ms']:.2f} | {r['updates_per_s']:.0f} |"
+                 if "captured_update_ms" in r else (" | | |" if captured else ""))
+        share = f"{100 * r['peak_share']:.1f}" if "peak_share" in r else ""
         lines.append(f"| {name} | {r['size']} | {r['threads']} | {r['precision']} | {r['activation']} | "
                      f"{r['flow_steps']} | {r['critic_grad_ms']:.1f} | {r['actor_grad_ms']:.1f} | "
-                     f"{r['full_update_ms']:.1f} | {speedup} | {r['full_update_gflop']:.2f} | {load} |")
+                     f"{r['full_update_ms']:.2f} |{cells} {share} | {speedup} | {r['full_update_gflop']:.2f} "
+                     f"| {load} |")
     profiled = [r for r in result["updates"] if "profile_ms" in r]
     if profiled:
         kinds = list(dict.fromkeys(k for r in profiled for k in r["profile_ms"] if k != "wall_ms"))
@@ -420,7 +474,9 @@ def add_arguments(p) -> None:
     p.add_argument("--profile", action="store_true", help="also split each full update by kind of op")
     p.add_argument("--compile", action="store_true",
                    help="torch.compile the networks for the update timings (slow start; no gain measured on CPU)")
-    p.add_argument("--device", default="cpu", help="cpu or cuda[:N] (timings synchronise the device)")
+    p.add_argument("--device", default="cpu", metavar="cpu|cuda|cuda:N|auto",
+                   help="where to time (default cpu). On a GPU each update row adds the captured CUDA graph's time "
+                        "per call and back to back (updates/s), and decisions move obs and noise to it")
     p.add_argument("--json", help="write the results here")
 
 
@@ -438,15 +494,19 @@ def run(args) -> dict:
     threads = _ints(args.threads)
     if threads[0]:
         torch.set_num_threads(threads[0])
-    if args.device.startswith("cuda") and not torch.cuda.is_available():
-        raise SystemExit(f"--device {args.device}: no CUDA device is visible to torch")
+    args.device = device_name(resolve_device(args.device))  # a one-line error for a device this machine lacks
     updates = measure_rows(args)
+    peaks = {p: matmul_peak_gflops(args.device, precision=p) for p in args.precision.split(",")}
+    for row in updates:  # the share of this device's own matmul rate at the row's precision
+        rate = row.get("captured_gflops_per_s", row["full_update_gflops_per_s"])
+        row["peak_share"] = rate / peaks.get(row["precision"], peaks[next(iter(peaks))])
     latency = [row for p in args.precision.split(",") for a in args.activation.split(",")
                for row in measure_latency(sizes[0], calls=args.latency_calls, device=args.device, precision=p,
                                           activation=a, executions=args.executions.split(","))]
     result = {"size": args.size, "threads": threads, "machine": machine_info(threads[0] or None),
-              "device": torch.cuda.get_device_name(args.device) if args.device.startswith("cuda") else "cpu",
-              "matmul_peak_gflops": matmul_peak_gflops(args.device), "updates": updates, "latency": latency,
+              "device": args.device, "gpu": gpu_info(args.device),
+              "matmul_peak_gflops": peaks.get("fp32") or next(iter(peaks.values())), "matmul_peaks_gflops": peaks,
+              "updates": updates, "latency": latency,
               "train_loop": measure_train_loop(args) if args.train_loop else [],
               "equivalence": (measure_equivalence(None if args.equivalence == "embedded" else args.equivalence,
                                                   args.dataset_path) if args.equivalence else None)}
