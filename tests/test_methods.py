@@ -73,6 +73,30 @@ def test_fedit_edit_scale_is_its_delta_at_action_time(tiny_dataset, tmp_path):
         Policy.load(tmp_path / "checkpoint", delta=-0.1)
 
 
+def test_fedit_at_k_above_one_keeps_the_best_edited_chunk_as_qam_does(tiny_dataset, tmp_path):
+    """editor_selection edited (QAM's best_of_n): every proposal is edited and the chunk sent is the edited one the
+    critic rates highest; proposals (the older rule): the best proposal by Q, then its edit."""
+    train(tiny_config(tiny_dataset, tmp_path, steps=4, eval_interval=4, save_interval=4, eval_episodes=0,
+                      **{"agent.method": "editor", "agent.edit_scale": 0.2, "agent.num_proposals": 4}),
+          progress=False)
+    agent, _ = load_checkpoint(tmp_path / "checkpoint")
+    obs = torch.randn(6, 28, generator=torch.Generator().manual_seed(0))
+    assert agent.cfg.editor_selection == "edited"
+    d = agent.act(obs, generator=torch.Generator().manual_seed(1))
+    with torch.no_grad():
+        q_sent = agent.q_mean(obs, d.action)
+    torch.testing.assert_close(q_sent, d.q_values.max(1).values)         # the best of the edited chunks
+    assert torch.equal(d.selected, d.q_values.argmax(1))
+    assert (d.action - d.proposals[torch.arange(6), d.selected]).abs().max() <= 0.2 + 1e-6
+    agent.cfg.editor_selection = "proposals"
+    p = agent.act(obs, generator=torch.Generator().manual_seed(1))
+    with torch.no_grad():
+        q_base = agent.q_mean(obs.repeat_interleave(4, 0), p.proposals.reshape(24, -1)).view(6, 4)
+    torch.testing.assert_close(p.q_values, q_base)                          # ranked before the edit
+    with pytest.raises(ConfigError, match="editor_selection must be one of"):
+        tiny_config(tiny_dataset, tmp_path, **{"agent.editor_selection": "after"})
+
+
 def test_online_finetuning_with_resume(tiny_dataset, tmp_path):
     """Offline 10 steps, online 120 env steps with updates after 40, killed at 60 and resumed."""
     common = dict(steps=10, eval_interval=60, log_interval=20, save_interval=60, online_warmup=40,

@@ -2,9 +2,11 @@
 bounded edit (`trainer/editor.py`). Same critic, behavior flow and data pipeline as PReFlow (`base.py`).
 `editor_decision` (choose among K base samples by Q, then edit) is also QAM-E's (`qam.py`).
 
-Knobs: `edit_scale` (the edit's bound, > 0; preset 0.2), with K = `num_proposals` base samples. At action time
-the bound is FEdit's delta: `set_delta` changes it as it changes PReFlow's refinement scale (0: the behavior
-flow alone), so `preflow eval --delta`, `preflow ablate` and the policy node's `delta` read the same on both.
+Knobs: `edit_scale` (the edit's bound, > 0; preset 0.2), with K = `num_proposals` base samples, and with K > 1
+`editor_selection`: `edited` (the default) edits every base sample and keeps the edited chunk with the highest Q,
+as QAM's FEdit does with `best_of_n`; `proposals` keeps the base sample with the highest Q and edits that one.
+At action time the bound is FEdit's delta: `set_delta` changes it as it changes PReFlow's refinement scale (0: the
+behavior flow alone), so `preflow eval --delta`, `preflow ablate` and the policy node's `delta` read the same on both.
 """
 from __future__ import annotations
 
@@ -16,16 +18,22 @@ from trainer.agents.base import ActorCritic, ChunkDecision, standard_normal
 from trainer.editor import GaussianEditor
 from trainer.errors import ConfigError
 
+EDITOR_SELECTIONS = ("edited", "proposals")
+
 
 @dataclass
 class EditorKnobs:
     """The Gaussian editor's knob (FEdit, and QAM-E on top of QAM); part of `AgentConfig`."""
 
     edit_scale: float = 0.0        # Gaussian editor scale (QAM-E, FEdit); 0 = no editor
+    editor_selection: str = "edited"  # K > 1: edited (edit all K, best edited chunk by Q: QAM's best_of_n) |
+                                      # proposals (best base sample by Q, then edit it)
 
     def check_editor_knobs(self) -> None:
         if getattr(self, "method", None) == "editor" and self.edit_scale <= 0:
             raise ConfigError(f"the editor method needs edit_scale > 0, got {self.edit_scale}")
+        if self.editor_selection not in EDITOR_SELECTIONS:
+            raise ConfigError(f"editor_selection must be one of {EDITOR_SELECTIONS}, got {self.editor_selection!r}")
 
 
 class EditorAgent(ActorCritic):
@@ -71,13 +79,33 @@ class EditorAgent(ActorCritic):
 
 def editor_decision(agent: ActorCritic, base_sample, obs, num_proposals, selection, generator,
                     with_q, edit_scale: float, noise_scale: float = 1.0) -> ChunkDecision:
-    """Choose among K base samples by Q, then apply the agent's Gaussian editor if it has one, bounded by
-    edit_scale, its noise scaled by noise_scale (0: the editor's mean, tanh(mu))."""
-    proposals, q, selected, a = agent.choose(base_sample, obs, num_proposals, selection, generator, with_q)
+    """K base samples, the agent's Gaussian editor (if it has one) bounded by edit_scale, its noise scaled by
+    noise_scale (0: the editor's mean, tanh(mu)), and one chunk per state chosen by Q: among the edited chunks
+    (`editor_selection: edited`, QAM's best_of_n) or among the base samples before the edit (`proposals`)."""
     editor = getattr(agent, "editor", None)
+    k = num_proposals or agent.cfg.num_proposals
+    if editor is not None and edit_scale > 0 and k > 1 and agent.cfg.editor_selection == "edited":
+        return best_of_edited(agent, editor, base_sample, obs, k, selection, generator, edit_scale, noise_scale)
+    proposals, q, selected, a = agent.choose(base_sample, obs, num_proposals, selection, generator, with_q)
     if editor is None or edit_scale == 0:
         refinement = torch.zeros_like(a)
     else:
         noise = noise_scale * standard_normal(a.shape[0], a.shape[1:], generator, obs.device)
         refinement = edit_scale * editor.sample(obs, a, noise)[0]
     return ChunkDecision(agent.clip(a + refinement), proposals, q, selected, refinement)
+
+
+def best_of_edited(agent: ActorCritic, editor, base_sample, obs, k: int, selection, generator, edit_scale: float,
+                   noise_scale: float) -> ChunkDecision:
+    """QAM's FEdit `sample_actions` with best_of_n = k: every base sample edited, the edited chunk with the highest
+    critic mean kept. `proposals` are the base samples, `q_values` the edited chunks' Q, `refinement` the edit."""
+    B, D = obs.shape[0], agent.chunk_dim
+    obs_k = obs.repeat_interleave(k, dim=0)
+    base = base_sample(obs_k, standard_normal(B, (k, D), generator, obs.device).view(B * k, D))
+    noise = noise_scale * standard_normal(B, (k, D), generator, obs.device).view(B * k, D)
+    edited = agent.clip(base + edit_scale * editor.sample(obs_k, base, noise)[0]).view(B, k, D)
+    q = agent.q_mean(obs_k, edited.view(B * k, D)).view(B, k)
+    selected = agent.select(q, selection or agent.cfg.selection, generator)
+    rows = torch.arange(B, device=obs.device)
+    proposals, action = base.view(B, k, D), edited[rows, selected]
+    return ChunkDecision(action, proposals, q, selected, action - proposals[rows, selected])
