@@ -12,6 +12,7 @@
     preflow compare runs/cube-double --episodes 100      # methods at equal budget: offline -> online, paired
     preflow q-gain runs/cube-double                      # how hard each policy pushes on its own critic
     preflow refine-probe --checkpoint RUN/snapshots/step_0050000 --dataset-path D.npz   # is the refinement timid?
+    preflow screen runs/cube-double-screen               # each method's configuration from offline validation
 
 Every command is a module with `HELP`, `add_arguments(parser)` and `run(args) -> dict` (which calls a typed
 function), imported only when used, so `preflow train` never loads rclpy; preflow_ros adds its own
@@ -38,7 +39,8 @@ TRAINER_COMMANDS = {"data": "trainer.commands.data", "train": "trainer.commands.
                     "diagnose": "trainer.studies.diagnose", "toy-study": "trainer.studies.toy_study",
                     "bench": "trainer.studies.bench", "sweep": "trainer.studies.sweep",
                     "report": "trainer.studies.report", "compare": "trainer.studies.compare",
-                    "q-gain": "trainer.studies.q_gain", "refine-probe": "trainer.studies.refine_probe"}
+                    "q-gain": "trainer.studies.q_gain", "refine-probe": "trainer.studies.refine_probe",
+                    "screen": "trainer.studies.screen"}
 
 
 class LazyCommand:

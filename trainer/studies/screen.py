@@ -1,0 +1,123 @@
+"""Which configuration of each method goes online? Offline screening runs read from their validation curves.
+
+    preflow screen ~/preflow-runs/cube-double-screen --last 2 --out docs/results/cube-double/screen
+
+A screening trial is an offline-only run (a cell of `preflow sweep`) evaluated every `eval_interval` steps on
+validation seeds (10000+, trainer/train.py): no test seed is played here. Each trial is scored by the mean of its
+last `--last` validation evaluations (one evaluation of 20 episodes is noisy; the mean of the end of the curve is
+what the run has learned, not a lucky draw), and the best-scoring trial of each method is chosen. A trial still
+training is listed with its curve so far and is not chosen until it reaches its last offline step. The knobs that
+differ between trials are read from their resolved config.yaml, so the table says what each trial changed.
+
+Writes `<out>/screen.md`: one row per trial (its differing knobs, the curve, the score, chosen or not).
+"""
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import yaml
+
+from trainer.errors import ConfigError
+from trainer.studies.compare_runs import read_csv
+from trainer.studies.report import method_label
+
+HELP = "choose each method's configuration from offline screening runs' validation curves"
+
+IGNORED_KNOBS = {"out", "seed", "dataset_path", "dataset_dir", "device", "threads", "agent.method", "agent.precision"}
+
+
+@dataclasses.dataclass
+class ScreenTrial:
+    path: Path
+    method: str
+    steps: int
+    knobs: dict          # flattened config
+    curve: list[tuple[int, float]]  # (step, validation success), offline evaluations only
+
+    @property
+    def finished(self) -> bool:
+        return bool(self.curve) and self.curve[-1][0] >= self.steps
+
+    def score(self, last: int) -> float | None:
+        return sum(s for _, s in self.curve[-last:]) / len(self.curve[-last:]) if self.curve else None
+
+
+def _flatten(d: dict, prefix: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        out.update(_flatten(v, f"{prefix}{k}.") if isinstance(v, dict) else {f"{prefix}{k}": v})
+    return out
+
+
+def load(run: Path) -> ScreenTrial:
+    cfg = yaml.safe_load((run / "config.yaml").read_text())
+    rows = read_csv(run / "eval.csv") if (run / "eval.csv").exists() else []
+    curve = [(int(float(r["step"])), float(r["success"])) for r in rows if r["phase"] == "offline"]
+    return ScreenTrial(run, method_label(cfg), int(cfg["steps"]), _flatten(cfg), curve)
+
+
+def differing(trials: list[ScreenTrial]) -> list[str]:
+    """The config keys whose values are not the same in every trial (what the screen varies)."""
+    keys = sorted({k for t in trials for k in t.knobs} - IGNORED_KNOBS)
+    return [k for k in keys if len({repr(t.knobs.get(k)) for t in trials}) > 1]
+
+
+def choose(trials: list[ScreenTrial], last: int) -> dict[str, ScreenTrial]:
+    best: dict[str, ScreenTrial] = {}
+    for t in trials:
+        if t.finished and (t.method not in best or t.score(last) > best[t.method].score(last)):
+            best[t.method] = t
+    return best
+
+
+def markdown(trials: list[ScreenTrial], last: int) -> str:
+    keys, best = differing(trials), choose(trials, last)
+    steps = sorted({s for t in trials for s, _ in t.curve})
+    lines = [f"Offline screening: validation success (20 episodes per evaluation, seeds 10000+) every evaluation; "
+             f"score = mean of the last {last}; the best finished trial of each method is chosen.", "",
+             "| trial | method | " + " | ".join(k.removeprefix("agent.") for k in keys) + " | "
+             + " | ".join(f"{s // 1000}k" for s in steps) + " | score | chosen |",
+             "|---" * (4 + len(keys) + len(steps)) + "|"]
+    for t in trials:
+        at = dict(t.curve)
+        score = t.score(last)
+        lines.append(f"| {t.path.name} | {t.method} | " + " | ".join(str(t.knobs.get(k, "")) for k in keys) + " | "
+                     + " | ".join(f"{at[s]:.2f}" if s in at else "" for s in steps) + " | "
+                     + ("" if score is None else f"{score:.2f}" + ("" if t.finished else " (running)")) + " | "
+                     + ("**yes**" if best.get(t.method) is t else "") + " |")
+    return "\n".join(lines) + "\n"
+
+
+def screen(paths: list[Path], last: int = 2, out: Path | None = None) -> dict:
+    if last < 1:
+        raise ConfigError(f"--last must be at least 1, got {last}")
+    dirs = []
+    for root in paths:
+        if not root.exists():
+            raise ConfigError(f"no such directory: {root}")
+        dirs += [root] if (root / "config.yaml").exists() else sorted(p.parent for p in root.glob("*/config.yaml"))
+    if not dirs:
+        raise ConfigError(f"no run directories (with config.yaml) in {', '.join(map(str, paths))}")
+    trials = [load(d) for d in dirs]
+    text = markdown(trials, last)
+    print(text)
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "screen.md").write_text(text)
+    best = choose(trials, last)
+    return {"last": last, "knobs": differing(trials),
+            "trials": [{"run": str(t.path), "method": t.method, "curve": t.curve, "score": t.score(last),
+                        "finished": t.finished, "chosen": best.get(t.method) is t} for t in trials],
+            "chosen": {m: str(t.path) for m, t in best.items()}}
+
+
+def add_arguments(p) -> None:
+    p.add_argument("paths", nargs="+", help="a sweep directory (one run directory per trial) or run directories")
+    p.add_argument("--last", type=int, default=2, help="validation evaluations averaged into a trial's score")
+    p.add_argument("--out", help="write screen.md here")
+    p.add_argument("--json", help="write the numbers here")
+
+
+def run(args) -> dict:
+    return screen([Path(p).expanduser() for p in args.paths], args.last, Path(args.out) if args.out else None)
