@@ -207,7 +207,7 @@ def markdown(result: dict) -> str:
 def refine_probe(checkpoint: str, dataset_path: str, metrics: str | None = None, match_move: str | None = None,
                  etas: tuple[float, ...] = (), noises: tuple[float, ...] = (), states: int = 1024, samples: int = 32,
                  episodes: int = 100, seed: int = 10000, every: int = 5000, out: Path | None = None,
-                 progress: bool = True, compute: Compute = CPU) -> dict:
+                 progress: bool = True, compute: Compute = CPU, match_multiples: tuple[float, ...] = (1.0,)) -> dict:
     if states < 2 or samples < 2:
         raise ConfigError(f"--states and --samples must be at least 2, got {states} and {samples}")
     torch.manual_seed(seed)
@@ -224,7 +224,7 @@ def refine_probe(checkpoint: str, dataset_path: str, metrics: str | None = None,
         result["match_move"] = str(match_move)
         result["edit_move"] = edit_move(Policy.load(match_move, compute.device), obs, seed)
         result["matched_eta"] = result["edit_move"] / result["mean_field"]["grad_norm"]["mean"]
-        etas.append(round(result["matched_eta"], 4))
+        etas += [round(m * result["matched_eta"], 4) for m in match_multiples]
     if episodes > 0:
         result["acting"] = acting_rows(base, etas, list(noises), episodes, seed, progress, compute.batch)
     text = markdown(result)
@@ -246,6 +246,8 @@ def add_arguments(p) -> None:
     p.add_argument("--every", type=int, default=5000, help="trace one row every this many steps")
     p.add_argument("--match-move", metavar="FEDIT_CHECKPOINT",
                    help="a FEdit checkpoint: measure its edit's size and act with the eta that matches it")
+    p.add_argument("--match-multiples", type=_floats, default=(1.0,),
+                   help="with --match-move: act with these multiples of the matching eta (default 1)")
     p.add_argument("--eta", type=_floats, default=(), help="comma-separated step sizes for a + eta grad_a Q")
     p.add_argument("--action-noise", type=_floats, default=(), help="comma-separated scales of y0 when acting")
     p.add_argument("--states", type=int, default=1024, help="validation states for the mean-field probe")
@@ -261,4 +263,5 @@ def add_arguments(p) -> None:
 def run(args) -> dict:
     return refine_probe(args.checkpoint, args.dataset_path, args.metrics, args.match_move, args.eta,
                         args.action_noise, args.states, args.samples, args.episodes, args.seed, args.every,
-                        Path(args.out) if args.out else None, not args.no_progress, Compute.from_args(args))
+                        Path(args.out) if args.out else None, not args.no_progress, Compute.from_args(args),
+                        args.match_multiples)

@@ -1,0 +1,28 @@
+#!/usr/bin/env bash
+# Issue 32's diagnosis, cheapest first: why is PReFlow's refinement timid offline on cube-double, where FEdit's
+# editor adds 20 points? Every number lands in docs/results/cube-double/diagnosis/.
+#   RUNS=~/preflow-runs/grid-old DATA=~/preflow-data/cube-double-1000 bash scripts/cube_double_diagnose.sh
+# RUNS holds the equal-budget grid's trials (their end-of-offline snapshots and metrics.csv: commit 9a590f2's
+# runs-archive/cube-double, `git archive 9a590f2 runs-archive/cube-double | tar -x -C "$RUNS"`); DATA the
+# 1000-episode play data (scripts/cube_double.sh step 1; its -val.npz gives the held-out states).
+set -euo pipefail
+ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+# shellcheck disable=SC1091
+. "$ROOT/scripts/setup_env.sh"
+cd "$ROOT"
+export OMP_NUM_THREADS=1
+RUNS="${RUNS:?the grid's trials}"
+DATA="${DATA:-$ROOT/data/cube-double-1000}"
+GRID="$RUNS/runs-archive/cube-double"
+OUT=docs/results/cube-double/diagnosis
+mkdir -p "$OUT"
+
+# 1 + 2 + 3. The refinement's trace over training, its learned mean against the tilt's at 1024 validation states,
+# and acting at K = 1 on 100 validation episodes: as trained, with y0 scaled by 0 and 0.5, and a + eta grad Q with
+# the eta that matches FEdit's own move (measured on FEdit seed 0's offline checkpoint, step 40,000, the latest
+# offline one archived) and with twice that.
+preflow refine-probe --checkpoint "$GRID/seed=0__method=preflow/snapshots/step_0050000" \
+    --dataset-path "$DATA/cube-double-play-v0.npz" --metrics "$GRID/seed=0__method=preflow/metrics.csv" \
+    --match-move "$GRID/seed=0__method=editor/checkpoint" --match-multiples 1,2 --action-noise 0,0.5 \
+    --episodes 100 --seed 10000 \
+    --out "$OUT" --json "$OUT/refine-probe.json" --no-progress
