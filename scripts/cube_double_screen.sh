@@ -1,0 +1,41 @@
+#!/usr/bin/env bash
+# Issue 32's screening: configurations of each method on offline-only runs of the cube-double recipe (50k steps,
+# validation every 5k on seeds 10000+), the best of each method chosen with `preflow screen`, and only those go
+# online in the rerun comparison. Equal tuning: FEdit gets as many tried configurations on its own knobs as PReFlow.
+#   SCREEN=~/preflow-runs/cube-double-screen DATA=~/preflow-data/cube-double-1000 bash scripts/cube_double_screen.sh TRIAL
+#   bash scripts/cube_double_screen.sh --list      # the trials and their departures from the recipe
+# A trial resumes from its checkpoint when it has one, so the same command continues it after a stop (copy a trial
+# from runs-archive/cube-double-screen/ into SCREEN first on a new machine). One thread per trial.
+set -euo pipefail
+ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+RECIPE=$ROOT/trainer/configs/embedded/cube-double-task1.yaml
+
+# name | method and overrides on top of the recipe (the recipe is PReFlow's c2 settings: tau 3, delta 0.1, K 8,
+# kappa 0.7; FEdit runs as in the grid: K 1, kappa 0.5, edit scale 0.2 unless changed here)
+TRIALS=(
+  "preflow-tau10|--method preflow --agent.tau 10"
+  "preflow-auto5|--method preflow --agent.auto_tau true --agent.tau 10 --agent.dispersion_target 5"
+  "fedit-edit0.1|--method editor --agent.num_proposals 1 --agent.kappa 0.5 --agent.edit_scale 0.1"
+  "fedit-edit0.4|--method editor --agent.num_proposals 1 --agent.kappa 0.5 --agent.edit_scale 0.4"
+)
+
+if [ "${1:-}" = "--list" ] || [ -z "${1:-}" ]; then
+  printf '%s\n' "${TRIALS[@]}" | column -t -s '|'
+  exit 0
+fi
+# shellcheck disable=SC1091
+. "$ROOT/scripts/setup_env.sh"
+export OMP_NUM_THREADS=1
+SCREEN="${SCREEN:-$ROOT/runs/cube-double-screen}"
+DATA="${DATA:-$ROOT/data/cube-double-1000}"
+for entry in "${TRIALS[@]}"; do
+  name=${entry%%|*}
+  [ "$name" = "$1" ] || continue
+  resume=()
+  [ -f "$SCREEN/$name/checkpoint/train_state.json" ] && resume=(--resume)
+  # shellcheck disable=SC2086
+  exec preflow train --config "$RECIPE" ${entry#*|} --online-steps 0 --dataset-path "$DATA/cube-double-play-v0.npz" \
+      --out "$SCREEN/$name" --no-progress "${resume[@]}"
+done
+echo "no trial named $1; bash $0 --list" >&2
+exit 2
