@@ -8,6 +8,11 @@ ROS lockstep evaluation and in-process evaluation step the env identically.
 
 Sim clock: `stamp_ns` = MuJoCo time of the state plus an offset that carries over from episode to
 episode, so stamps never repeat and a chunk answering an old episode's state is always stale.
+
+The robot's view (`RobotState`): what the bridge publishes in standard messages as a robot's drivers would
+(joint_states under the arm's own joint names, the effector and cube poses, the gripper): OGBench's own raw
+quantities (`compute_ob_info`, the numbers its observation vector is computed from), so the observation
+spec `standard` rebuilds that vector exactly (preflow_ros/interface/observation_spec.py).
 """
 from __future__ import annotations
 
@@ -17,7 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from preflow_ros.interface.conversions import NS
-from preflow_ros.interface.labels import action_labels, observation_labels
+from preflow_ros.interface.labels import action_labels, num_cubes, observation_labels
 from trainer.envs import make_env, mujoco_model_data, parse_env_name
 from trainer.rollout import chunk_steps
 
@@ -32,6 +37,18 @@ class StepResult:
     qvel: np.ndarray
     action: np.ndarray | None = None   # the action applied (after clipping to the action space)
     start_stamp_ns: int | None = None  # stamp of the state it was applied in
+    robot: RobotState | None = None    # the effector, gripper and cubes after the step (manipulation envs)
+
+
+@dataclass
+class RobotState:
+    """OGBench manipulation's raw state in world coordinates (metres, unit quaternions w, x, y, z)."""
+
+    effector_pos: np.ndarray         # (3,) the gripper's pinch point
+    effector_quat: np.ndarray        # (4,) its orientation, whose yaw OGBench observes
+    gripper_opening: float           # 0 closed .. 1 open
+    gripper_contact: float           # 0 .. 1: the pad's contact force / 50 N, clipped
+    cubes: list[tuple[np.ndarray, np.ndarray]]   # (position, quaternion) per cube
 
 
 @dataclass
@@ -49,13 +66,32 @@ class EpisodeOutcome:
 
 
 def _robot_joints(model) -> list[tuple[str, int, int]]:
-    """(name, qpos address, dof address) of every hinge/slide joint: the robot's real joints.
-    Free joints are the objects (cubes), not the robot."""
+    """(name, qpos address, dof address) of every hinge/slide joint: the robot's real joints, named as the
+    robot's own description names them (`shoulder_pan_joint`: MuJoCo's attachment prefixes such as `ur5e/`
+    dropped). Free joints are the objects (cubes), not the robot."""
     import mujoco
 
     kinds = {int(mujoco.mjtJoint.mjJNT_HINGE), int(mujoco.mjtJoint.mjJNT_SLIDE)}  # mujoco enums != numpy ints
-    return [(model.joint(j).name, int(model.jnt_qposadr[j]), int(model.jnt_dofadr[j]))
+    return [(model.joint(j).name.rpartition("/")[2], int(model.jnt_qposadr[j]), int(model.jnt_dofadr[j]))
             for j in range(model.njnt) if int(model.jnt_type[j]) in kinds]
+
+
+PINCH_SITE = "ur5e/robotiq/pinch"  # OGBench manipulation's effector point (ManipSpaceEnv._pinch_site_id)
+
+
+def _robot_state(env, data, cubes: int) -> RobotState | None:
+    """The raw state OGBench builds its observation from; None outside its manipulation envs."""
+    unwrapped = env.unwrapped
+    if data is None or not hasattr(unwrapped, "compute_ob_info"):
+        return None
+    from ogbench.manipspace import lie
+
+    info = unwrapped.compute_ob_info()
+    site = unwrapped._model.site(PINCH_SITE).id
+    quat = lie.SO3.from_matrix(data.site_xmat[site].reshape(3, 3)).wxyz  # OGBench takes the effector yaw from it
+    return RobotState(info["proprio/effector_pos"], np.asarray(quat, dtype=np.float64),
+                      float(info["proprio/gripper_opening"][0]), float(info["proprio/gripper_contact"][0]),
+                      [(info[f"privileged/block_{i}_pos"], info[f"privileged/block_{i}_quat"]) for i in range(cubes)])
 
 
 class EpisodeRunner:
@@ -71,6 +107,7 @@ class EpisodeRunner:
         self.action_labels = action_labels(self.task, self.action_dim)
         self._model, self._data = mujoco_model_data(self.env)
         self._joints = _robot_joints(self._model) if self._model is not None else []
+        self.num_cubes = num_cubes(self.task)
         self.episode = -1          # index of the current episode; -1 before the first
         self.seed = None
         self.active = False
@@ -121,7 +158,7 @@ class EpisodeRunner:
                 self.active = False
                 self.end_reason = "terminated" if step.terminated else "truncated"
             results.append(StepResult(self.stamp_ns, step.obs, step.reward, step.done, *self.joint_state(),
-                                      step.action, start_ns))
+                                      step.action, start_ns, self.robot_state()))
             start_ns = self.stamp_ns
         return results
 
@@ -137,6 +174,13 @@ class EpisodeRunner:
     @property
     def joint_names(self) -> list[str]:
         return [n for n, _, _ in self._joints]
+
+    def robot_state(self) -> RobotState | None:
+        return _robot_state(self.env, self._data, self.num_cubes)
+
+    def initial_step(self) -> StepResult:
+        """The state an episode starts in, as a step without reward or action (what the bridge publishes first)."""
+        return StepResult(self.stamp_ns, self.obs, 0.0, False, *self.joint_state(), robot=self.robot_state())
 
     def joint_state(self) -> tuple[np.ndarray, np.ndarray]:
         """(positions, velocities) of the robot joints now."""

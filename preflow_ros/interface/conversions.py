@@ -76,6 +76,37 @@ def joint_state_msg(names: list[str], positions, velocities, stamp_ns: int):
     return msg
 
 
+# ---- the robot in standard messages (the sim bridge as a robot; docs/ros.md#on-your-robot) ----
+GRIPPER_JOINT = "gripper"  # the one joint of gripper/state and command/gripper
+
+
+def pose_msg(position, quat_wxyz, frame_id: str, stamp_ns: int):
+    """geometry_msgs/PoseStamped from a position and a (w, x, y, z) quaternion."""
+    from geometry_msgs.msg import PoseStamped
+
+    msg = PoseStamped()
+    msg.header.stamp, msg.header.frame_id = ns_to_stamp(stamp_ns), frame_id
+    p, q = msg.pose.position, msg.pose.orientation
+    p.x, p.y, p.z = (float(v) for v in position)
+    q.w, q.x, q.y, q.z = (float(v) for v in quat_wxyz)
+    return msg
+
+
+def gripper_state_msg(opening: float, contact: float, stamp_ns: int):
+    """sensor_msgs/JointState of the gripper: position = opening (0 closed .. 1 open), effort = contact (0 .. 1)."""
+    from sensor_msgs.msg import JointState
+
+    msg = JointState(name=[GRIPPER_JOINT], position=[float(opening)], effort=[float(contact)])
+    msg.header.stamp = ns_to_stamp(stamp_ns)
+    return msg
+
+
+def clock_msg(stamp_ns: int):
+    from rosgraph_msgs.msg import Clock
+
+    return Clock(clock=ns_to_stamp(stamp_ns))
+
+
 # ---- action chunk: trajectory_msgs/JointTrajectory, points[k].positions = action k ----
 def chunk_msg(chunk: np.ndarray, stamp_ns: int, dt_ns: int, joint_names: list[str]):
     from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
