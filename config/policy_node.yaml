@@ -44,6 +44,16 @@
     # action_lower: [-1.0, -1.0, -1.0, -1.0, -1.0]   # unset = the checkpoint's action bounds
     # action_upper: [1.0, 1.0, 1.0, 1.0, 1.0]        # unset = the checkpoint's action bounds
     # max_action_change: [0.5]                       # bound on |a_k - a_(k-1)|, inside a chunk and across the switch; unset = none
+    # where the observation comes from: flat (the whole vector in one JointState on observation, one decision per message), standard (the sim bridge's standard topics) or a spec YAML file (docs/ros.md#on-your-robot): decisions on the node's control clock
+    observation_spec: "flat"
+    # what a decision is sent as: chunk (JointTrajectory of actions, per decision), twist / pose (TwistStamped / PoseStamped per control tick, gripper on command/gripper), joint_trajectory (absolute joint positions per decision); all but chunk need an observation_spec (chunk, twist, pose, joint_trajectory)
+    command_interface: "chunk"
+    # frame_id of twist commands (OGBench's actions move the effector in the world frame: the robot base at the origin)
+    command_frame: "world"
+    # QoS of any topic, by parameter (docs/ros.md#qos), e.g. a best-effort driver's joint_states read reliably:
+    # qos_overrides:
+    #   /joint_states:
+    #     subscription: {reliability: reliable, depth: 1}
     # publish policy/proposal_markers (visualization_msgs/MarkerArray) per decision
     markers: true
     # frame_id of the markers (OGBench's world frame: the robot base at the origin)

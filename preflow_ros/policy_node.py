@@ -3,6 +3,12 @@
     policy_node                                     # embedded default policy, autostart: configured and active
     policy_node --ros-args -p checkpoint:=runs/preflow/checkpoint -p num_proposals:=8 -p record_dir:=bags/run1
     policy_node --ros-args -p autostart:=false      # wait for a supervisor's configure / activate
+    policy_node --ros-args -p observation_spec:=my_robot.yaml -p command_interface:=twist -p use_sim_time:=true
+
+Observations: `flat` (the default) answers each message on `observation` as it comes; with an observation spec
+(`preflow_ros.interface.observation_spec`) the node reads standard topics and decides on its own control clock
+when the running chunk needs a successor (`preflow_ros.control_loop`). Commands: `command_interface` picks the
+adapter (`preflow_ros.interface.commands`): the chunk itself, a twist or a pose per tick, or a joint trajectory.
 
 States (docs/ros.md): *configure* loads and warms up the policy, checks the motion limits and opens
 recording; *activate* starts answering observations; *deactivate* sends one hold chunk and stops;
@@ -11,7 +17,8 @@ leaves the node unconfigured with the reason logged and in diagnostics. Paramete
 while unconfigured and take effect at the next configure.
 
 Thin adapter: decisions come from `trainer.policy.Policy` through `preflow_ros.policy_runtime`; limits and
-the watchdog from `preflow_ros.safety`; health from `preflow_ros.node_health`; episode bags through
+the watchdog from `preflow_ros.safety`; the control clock from `preflow_ros.control_loop`; health from
+`preflow_ros.node_health`; episode bags through
 `preflow_ros.bags.recording`; the Rerun view through `preflow_ros.viz.rerun_viz.LiveView`; markers through
 `preflow_ros.viz.markers`.
 """
@@ -25,15 +32,16 @@ from pathlib import Path
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray
 from rcl_interfaces.msg import SetParametersResult
+from rclpy.clock import Clock, ClockType
 from rclpy.lifecycle import LifecycleNode, TransitionCallbackReturn
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float32, Float32MultiArray, String
 from std_srvs.srv import SetBool, Trigger
-from trajectory_msgs.msg import JointTrajectory
 from visualization_msgs.msg import MarkerArray
 
 from preflow_ros.interface import conversions as cv
 from preflow_ros.interface import topics as tp
+from preflow_ros.interface.commands import INTERFACES
 from preflow_ros.interface.guard import CallbackGuard
 from preflow_ros.interface.params import Param, declare, read
 from preflow_ros.node_health import HealthReport, NodeState
@@ -82,6 +90,16 @@ PARAMS = (
     Param("max_action_change", None, "bound on |a_k - a_(k-1)| between consecutive sent actions, inside a chunk "
                                      "and across the switch (one value or one per dimension); unset = none",
           numbers=True),
+    Param("observation_spec", "flat", "where the observation comes from: flat (the whole vector in one JointState on "
+                                      "observation, one decision per message), standard (the sim bridge's standard "
+                                      "topics) or a spec YAML file (docs/ros.md#on-your-robot): decisions on the "
+                                      "node's control clock"),
+    Param("command_interface", "chunk", "what a decision is sent as: chunk (JointTrajectory of actions, per "
+                                        "decision), twist / pose (TwistStamped / PoseStamped per control tick, "
+                                        "gripper on command/gripper), joint_trajectory (absolute joint positions "
+                                        "per decision); all but chunk need an observation_spec", choices=INTERFACES),
+    Param("command_frame", "world", "frame_id of twist commands (OGBench's actions move the effector in the world "
+                                    "frame: the robot base at the origin)"),
     Param("markers", True, "publish policy/proposal_markers (visualization_msgs/MarkerArray) per decision"),
     Param("marker_frame", "world", "frame_id of the markers (OGBench's world frame: the robot base at the origin)"),
     Param("autostart", True, "configure and activate on start (as a lifecycle manager would)", fixed=True),
@@ -99,6 +117,7 @@ class PolicyNode(LifecycleNode):
         self.add_on_set_parameters_callback(self.on_set_parameters)
         self.state, self.configure_error, self.enabled = "unconfigured", "", True
         self.runtime = self.recording = self.viz = None
+        self.spec = self.loop = self.commands = None  # with an observation spec: its control loop; the adapter
         self.watchdog, self.watchdog_tripped, self.last_obs_stamp = Watchdog(0), False, None
         # Inside an episode? None: no episode events seen (a robot without them: every answer arms the
         # watchdog); True between a start and its end event; False after an end (silence is expected).
@@ -107,11 +126,14 @@ class PolicyNode(LifecycleNode):
         self.health = HealthReport("policy_node")
         self.guard = CallbackGuard(self.get_logger(), lambda: self.runtime.counts if self.runtime else None)
         self.reject = self.guard.reject
+        # Housekeeping runs on the steady clock: under use_sim_time a paused simulation must not pause the
+        # watchdog, and diagnostics go on while the sim clock stands still.
+        self.steady = Clock(clock_type=ClockType.STEADY_TIME)
         # Health, enable and reset exist in every state: a supervisor sees why a node is not active.
-        self.diag_pub = self.create_publisher(DiagnosticArray, tp.DIAGNOSTICS, qos[tp.DIAGNOSTICS])
+        self.diag_pub = self.create_publisher(DiagnosticArray, tp.DIAGNOSTICS, **tp.entity_qos(qos[tp.DIAGNOSTICS]))
         self.create_service(SetBool, tp.ENABLE_SERVICE, self.on_enable)
         self.create_service(Trigger, tp.RESET_SERVICE, self.on_reset)
-        self.create_timer(self.p.diagnostics_period, lambda: self.guard("diagnostics", self.publish_diagnostics))
+        self.steady_timer(self.p.diagnostics_period, lambda: self.guard("diagnostics", self.publish_diagnostics))
         if self.p.autostart and self.trigger_configure() == TransitionCallbackReturn.SUCCESS:
             self.trigger_activate()
 
@@ -120,6 +142,7 @@ class PolicyNode(LifecycleNode):
         try:
             self.p = read(self, PARAMS)
             self.runtime = self.load_runtime()
+            self.make_control()
             self.recording = self.make_recording()
             self.viz = self.make_viz()
             self.create_interface()
@@ -131,12 +154,15 @@ class PolicyNode(LifecycleNode):
         self.configure_error, self.state = "", "inactive"
         pol = self.runtime.policy
         self.get_logger().info(f"configured {self.p.checkpoint or 'the embedded policy'} ({pol.env}): "
-                               f"K={pol.num_proposals} selection={pol.selection} {pol.agent.summary()}")
+                               f"K={pol.num_proposals} selection={pol.selection} {pol.agent.summary()}; "
+                               f"observation {self.p.observation_spec}, commands {self.p.command_interface}")
         return super().on_configure(state)
 
     def on_activate(self, state) -> TransitionCallbackReturn:
         self.state, self.watchdog_tripped = "active", False
         self.watchdog.disarm()  # armed by the first fresh observation
+        if self.loop is not None:
+            self.loop.restart()
         return super().on_activate(state)
 
     def on_deactivate(self, state) -> TransitionCallbackReturn:
@@ -208,6 +234,19 @@ class PolicyNode(LifecycleNode):
         return PolicyRuntime(policy, self.p.seed, self.p.strict_labels, warn=self.get_logger().warn,
                              execution=self.p.execution, inference_delay=self.p.inference_delay, limits=limits)
 
+    def make_control(self) -> None:
+        """The observation spec (validated against the checkpoint), its control loop, and the command adapter."""
+        from preflow_ros.control_loop import ControlLoop
+        from preflow_ros.interface.commands import make_commands
+        from preflow_ros.interface.observation_spec import ObservationAssembler, load_spec
+
+        pol = self.runtime.policy
+        self.spec = load_spec(self.p.observation_spec, pol.env, pol.obs_dim)
+        assembler = ObservationAssembler(self.spec) if self.spec is not None else None
+        self.commands = make_commands(self.p.command_interface, self.spec, pol.action_dim, self.p.command_frame,
+                                      assembler.messages if assembler is not None else {})
+        self.loop = ControlLoop(self.runtime, assembler) if assembler is not None else None
+
     def make_recording(self):
         if not self.p.record_dir:
             return None
@@ -240,31 +279,43 @@ class PolicyNode(LifecycleNode):
 
     def create_interface(self) -> None:
         qos, add = self.qos, self.entities.append
-        # Lifecycle publishers publish only while active (a hold on deactivate goes out before they stop).
-        self.chunk_pub = self.create_lifecycle_publisher(JointTrajectory, tp.ACTION_CHUNK, qos[tp.ACTION_CHUNK])
-        self.trace_pubs = {t: self.create_lifecycle_publisher(Float32MultiArray, t, qos[t])
-                           for t in (tp.PROPOSALS, tp.Q_VALUES, tp.REFINEMENT, tp.LIMITS)}
-        self.latency_pub = self.create_lifecycle_publisher(Float32, tp.LATENCY, qos[tp.LATENCY])
-        self.hold_pub = self.create_lifecycle_publisher(String, tp.HOLD, qos[tp.HOLD])
-        self.marker_pub = self.create_lifecycle_publisher(MarkerArray, tp.PROPOSAL_MARKERS, qos[tp.PROPOSAL_MARKERS])
-        for pub in (self.chunk_pub, *self.trace_pubs.values(), self.latency_pub, self.hold_pub, self.marker_pub):
+
+        def publisher(kind, topic):  # lifecycle: publishes only while active (a hold on deactivate goes out first)
+            pub = self.create_lifecycle_publisher(kind, topic, **tp.entity_qos(qos[topic]))
             add(("publisher", pub))
+            return pub
+
+        def subscription(kind, topic, callback, profile, entity_id=None):
+            add(("subscription", self.create_subscription(kind, topic, callback, **tp.entity_qos(profile, entity_id))))
+
+        self.command_pubs = {topic: publisher(cv.message_class(kind), topic)
+                             for topic, kind in self.commands.topics.items()}
+        self.trace_pubs = {t: publisher(Float32MultiArray, t) for t in (tp.PROPOSALS, tp.Q_VALUES, tp.REFINEMENT,
+                                                                        tp.LIMITS)}
+        self.latency_pub = publisher(Float32, tp.LATENCY)
+        self.hold_pub = publisher(String, tp.HOLD)
+        self.marker_pub = publisher(MarkerArray, tp.PROPOSAL_MARKERS)
         # The executor serves ready subscriptions in creation order and the bridge delivers (acked)
         # a start event before the episode's first observation: the seed is applied before answering.
         # The bridge's step topics are for the bags; rewards also feed the Rerun view.
         for topic, kind, callback in ((tp.JOINT_STATES, JointState, None), (tp.REWARD, Float32, self.on_reward),
                                       (tp.EXECUTED_ACTION, JointState, None)):
             if self.recording is not None or (callback is not None and self.viz is not None):
-                add(("subscription", self.create_subscription(
-                    kind, topic, callback or (lambda m, t=topic: self.record(t, m)), qos[f"{topic}:record"])))
+                subscription(kind, topic, callback or (lambda m, t=topic: self.record(t, m)), qos[f"{topic}:record"],
+                             "record")
         if self.recording is not None:
-            add(("timer", self.create_timer(0.1, lambda: self.guard("recording",
-                                                                     lambda: self.recording.poll(self.now_ns())))))
-        add(("subscription", self.create_subscription(String, tp.EPISODE_EVENT, self.on_event, qos[tp.EPISODE_EVENT])))
-        add(("subscription", self.create_subscription(JointState, tp.OBSERVATION, self.on_observation,
-                                                      qos[tp.OBSERVATION])))
-        add(("timer", self.create_timer(self.p.stats_period, self.log_latency)))
-        add(("timer", self.create_timer(self.watchdog_period(), lambda: self.guard("watchdog", self.check_watchdog))))
+            add(("timer", self.steady_timer(0.1, lambda: self.guard("recording",
+                                                                     lambda: self.recording.poll(self.system_ns())))))
+        subscription(String, tp.EPISODE_EVENT, self.on_event, qos[tp.EPISODE_EVENT])
+        if self.loop is None:
+            subscription(JointState, tp.OBSERVATION, self.on_observation, qos[tp.OBSERVATION])
+        else:
+            for topic, kind in self.spec.sources.items():
+                subscription(cv.message_class(kind), topic, lambda m, t=topic: self.on_source(t, m), tp.sensor_qos())
+            poll = self.steady_timer(self.control_poll_period(), lambda: self.guard("control", self.serve_tick))
+            add(("timer", poll))
+        add(("timer", self.steady_timer(self.p.stats_period, self.log_latency)))
+        add(("timer", self.steady_timer(self.watchdog_period(), lambda: self.guard("watchdog", self.check_watchdog))))
 
     def release(self) -> None:
         """Close the bag and the Rerun view, destroy what configure created, drop the policy."""
@@ -278,6 +329,7 @@ class PolicyNode(LifecycleNode):
                 self.destroy_timer(entity)
         self.entities.clear()
         self.runtime = self.recording = self.viz = None
+        self.spec = self.loop = self.commands = None
         self.state, self.watchdog_tripped, self.last_obs_stamp, self.in_episode = "unconfigured", False, None, None
         self.watchdog.disarm()
 
@@ -294,6 +346,10 @@ class PolicyNode(LifecycleNode):
 
     def on_observation(self, msg: JointState) -> None:
         self.guard("observation_callback", lambda: self.serve_observation(msg))
+
+    def on_source(self, topic: str, msg) -> None:
+        """A message of an observation spec's source: kept as that topic's newest reading (decisions come at ticks)."""
+        self.guard("observation_callback", lambda: self.loop.assembler.update(topic, msg, self.now_ns()))
 
     def on_reward(self, msg: Float32) -> None:
         self.record(tp.REWARD, msg)
@@ -320,8 +376,10 @@ class PolicyNode(LifecycleNode):
             self.watchdog_tripped, self.in_episode = False, False
         elif event["event"] == "start":
             self.in_episode = True
+            if self.loop is not None:
+                self.loop.forget_chunk()  # the runtime forgot it too: the episode's first tick decides
         if self.recording is not None:
-            self.guard("recording", lambda: self.recording.on_event(event, msg, self.now_ns()))
+            self.guard("recording", lambda: self.recording.on_event(event, msg, self.system_ns()))
         if self.viz is not None:
             self.guard("rerun", lambda: self.viz.on_event(event))
         if event["event"] == "end":
@@ -345,15 +403,42 @@ class PolicyNode(LifecycleNode):
                 self.record(tp.OBSERVATION, msg)
             return
         self.last_obs_stamp = answer.stamp_ns
-        wait_s = self.p.min_decision_ms / 1e3 - (time.perf_counter_ns() - received) / 1e9
-        if wait_s > 0 and not answer.repeated:
+        if answer.repeated:
+            self.publish_commands(self.commands.decision(answer, self.runtime.dt_ns))
+            return
+        self.send_decision(answer, msg, received)
+
+    def serve_tick(self) -> None:
+        """A due control tick (spec mode): a decision if the running chunk needs a successor, then its command."""
+        started = time.perf_counter_ns()
+        deciding = self.state == "active" and self.enabled and self.in_episode is not False
+        tick = self.loop.tick(self.now_ns(), round(self.p.max_observation_age * 1e9), deciding)
+        if tick is None or self.state != "active":
+            return
+        if tick.rejected is not None:
+            self.reject("observation", tick.rejected)
+        commands = self.commands.tick(tick.stamp_ns, tick.action, self.runtime.dt_ns)
+        if tick.answer is None:
+            self.publish_commands(commands)
+            return
+        self.last_obs_stamp = tick.stamp_ns
+        observed = cv.observation_msg(tick.observation, self.runtime.expected_labels, tick.stamp_ns)
+        self.send_decision(tick.answer, observed, started, commands)
+
+    def send_decision(self, answer, observed: JointState, received_ns: int, tick_commands=()) -> None:
+        """A new decision's commands (and the tick's, with a spec), then the watchdog, the trace, the bag, the views."""
+        wait_s = self.p.min_decision_ms / 1e3 - (time.perf_counter_ns() - received_ns) / 1e9
+        if wait_s > 0:
             time.sleep(wait_s)
-        self.chunk_pub.publish(answer.chunk)
-        if not answer.repeated:
-            if self.in_episode is not False:
-                self.watchdog.fresh(time.monotonic_ns())  # waiting for the next state starts now
-            self.watchdog_tripped = False
-            self.publish_decision(answer, msg, time.perf_counter_ns() - received)
+        self.publish_commands([*self.commands.decision(answer, self.runtime.dt_ns), *tick_commands])
+        if self.in_episode is not False:
+            self.watchdog.fresh(time.monotonic_ns())  # waiting for the next state starts now
+        self.watchdog_tripped = False
+        self.publish_decision(answer, observed, time.perf_counter_ns() - received_ns)
+
+    def publish_commands(self, messages: list) -> None:
+        for topic, msg in messages:
+            self.command_pubs[topic].publish(msg)
 
     def publish_decision(self, answer, msg: JointState, latency_ns: int) -> None:
         """After the chunk is out: latency, trace, markers, bag and Rerun (none of it delays the chunk)."""
@@ -381,6 +466,8 @@ class PolicyNode(LifecycleNode):
         if self.runtime is None:
             return f"the node is {self.state}: nothing to reset"
         self.runtime.forget_episode()
+        if self.loop is not None:
+            self.loop.restart()
         self.watchdog.disarm()
         self.watchdog_tripped, self.last_obs_stamp, self.in_episode = False, None, None
         return f"episode state cleared; seed {self.runtime.seed} until the next start event"
@@ -399,6 +486,10 @@ class PolicyNode(LifecycleNode):
             return int(self.p.observation_timeout * 1e9)
         return 2 * self.runtime.policy.horizon * self.runtime.dt_ns
 
+    def control_poll_period(self) -> float:
+        """How often the steady clock looks whether a control tick is due: a tenth of the period (5 ms at 20 Hz)."""
+        return self.runtime.dt_ns / 10e9
+
     def watchdog_period(self) -> float:
         """A twentieth of the timeout (5-25 ms): the hold goes out well within one control period of it."""
         return min(max(self.observation_timeout_ns() / 20e9, 0.005), 0.025)
@@ -415,11 +506,15 @@ class PolicyNode(LifecycleNode):
             self.publish_diagnostics()
 
     def send_hold(self, reason: str, stamp_ns: int | None = None, silence_ms: float | None = None) -> None:
-        """One hold chunk (the zero action) answering `stamp_ns` (default: the last observation's)."""
+        """One hold (the zero action: each command interface's stay) answering `stamp_ns` (default: the last
+        observation's, or the last decision's tick)."""
         if self.runtime is None:
             return
         stamp = stamp_ns if stamp_ns is not None else (self.last_obs_stamp or 0)
-        self.chunk_pub.publish(self.runtime.hold(stamp, reason))
+        hold_chunk = self.runtime.hold(stamp, reason)
+        if self.loop is not None:
+            self.loop.forget_chunk()
+        self.guard("hold", lambda: self.publish_commands(self.commands.hold(stamp, hold_chunk, self.runtime.dt_ns)))
         info = {"reason": reason.removesuffix("_holds").removesuffix("_observations"), "stamp_ns": stamp,
                 **({"silence_ms": round(silence_ms, 3)} if silence_ms is not None else {})}
         hold = String(data=json.dumps(info))
@@ -435,11 +530,20 @@ class PolicyNode(LifecycleNode):
         return proposal_markers(paths, self.p.marker_frame, answer.chunk.header.stamp)
 
     def now_ns(self) -> int:
+        """The node's clock: the sim clock under use_sim_time (freshness and control ticks follow it)."""
         return self.get_clock().now().nanoseconds
+
+    @staticmethod
+    def system_ns() -> int:
+        """Wall time for bag log times and diagnostics stamps: they go on while a simulation pauses."""
+        return time.time_ns()
+
+    def steady_timer(self, period_s: float, callback):
+        return self.create_timer(period_s, callback, clock=self.steady)
 
     def record(self, topic: str, msg) -> None:
         if self.recording is not None:
-            self.guard("recording", lambda: self.recording.write(topic, msg, self.now_ns()))
+            self.guard("recording", lambda: self.recording.write(topic, msg, self.system_ns()))
 
     def log_latency(self) -> None:
         lat = self.runtime.latency.summary() if self.runtime is not None else {"count": 0}
@@ -452,6 +556,8 @@ class PolicyNode(LifecycleNode):
         if rt is None:
             return NodeState(self.state, self.enabled, {}, {"count": 0}, 0.0, self.configure_error)
         extra = {**rt.settings(), "observation_timeout_ms": self.observation_timeout_ns() / 1e6}
+        if self.loop is not None:
+            extra.update(observation_spec=self.p.observation_spec, command_interface=self.p.command_interface)
         return NodeState(self.state, self.enabled, dict(rt.counts), rt.latency.summary(), rt.dt_ns / 1e6,
                          watchdog_tripped=self.watchdog_tripped, limits=rt.limits.describe(),
                          recording=self.p.record_dir if self.recording is not None else "", extra=extra)
@@ -459,7 +565,7 @@ class PolicyNode(LifecycleNode):
     def publish_diagnostics(self) -> None:
         hardware = self.runtime.policy.env if self.runtime is not None else "policy_node"
         statuses = self.health.statuses(self.node_state())
-        self.diag_pub.publish(cv.diagnostics_array(statuses, hardware, self.now_ns()))
+        self.diag_pub.publish(cv.diagnostics_array(statuses, hardware, self.system_ns()))
 
     def close(self) -> None:
         """Process exit (SIGINT/SIGTERM): a hold if active, then the bag and the view closed cleanly."""

@@ -152,12 +152,17 @@ class PolicyRuntime:
             self.warn(f"observation labels differ from the policy's (read by position anyway): got "
                       f"{list(names)[:4]}..., expected {self.expected_labels[:4]}...")
 
-    def parse(self, msg) -> tuple[int, np.ndarray]:
-        """Observation message -> (stamp, obs); raises MessageRejected for input the node must not act on."""
-        stamp, obs = cv.observation_from_msg(msg, self.policy.obs_dim)
+    @staticmethod
+    def check_observation(obs: np.ndarray) -> None:
+        """MessageRejected for entries no physical state has (however the vector was built)."""
         if np.abs(obs).max() > OBS_ABS_LIMIT:
             bad = np.flatnonzero(np.abs(obs) > OBS_ABS_LIMIT)[:5].tolist()
             raise cv.MessageRejected("out_of_range", f"observation entries {bad} exceed |x| <= {OBS_ABS_LIMIT:g}")
+
+    def parse(self, msg) -> tuple[int, np.ndarray]:
+        """Observation message -> (stamp, obs); raises MessageRejected for input the node must not act on."""
+        stamp, obs = cv.observation_from_msg(msg, self.policy.obs_dim)
+        self.check_observation(obs)
         self.check_labels(msg.name)
         return stamp, obs
 
@@ -168,6 +173,10 @@ class PolicyRuntime:
             # A re-sent observation: answering again would consume noise and diverge from evaluation.
             self.counts["repeated"] += 1
             return replace(self.last, repeated=True)
+        return self.decide(stamp, obs)
+
+    def decide(self, stamp: int, obs: np.ndarray) -> Answer:
+        """A decision on a checked observation taken at `stamp` (the flat message's stamp, or the control tick)."""
         try:
             if self.execution == "naive":
                 decision = self.policy.decide(obs)

@@ -27,6 +27,14 @@ class MessageRejected(ValueError):
         return f"rejected_{self.reason}"
 
 
+def message_class(name: str):
+    """The message class of `package/msg/Type` (or `package/Type`)."""
+    import importlib
+
+    package, *_, type_name = name.split("/")
+    return getattr(importlib.import_module(f"{package}.msg"), type_name)
+
+
 # ---- time ----
 def stamp_to_ns(stamp) -> int:
     return int(stamp.sec) * NS + int(stamp.nanosec)
