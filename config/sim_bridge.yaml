@@ -22,5 +22,11 @@
     request_lead: 0
     # longest chunk accepted; longer ones are rejected
     max_chunk_points: 64
+    # what drives the arm: chunk (action_chunk, JointTrajectory) or twist (command/twist TwistStamped + command/gripper per control tick) (chunk, twist)
+    command_interface: "chunk"
+    # frame of the published poses and of the twists accepted (OGBench's world: the robot base at the origin)
+    frame_id: "world"
+    # publish the sim time on /clock (nodes with use_sim_time follow it)
+    publish_clock: true
     # seconds between diagnostics messages
     diagnostics_period: 1.0

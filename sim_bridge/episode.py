@@ -104,6 +104,9 @@ class EpisodeRunner:
         self.dt_ns = round(float(getattr(self.env.unwrapped, "_control_timestep", None)
                                  or self.env.unwrapped.dt) * NS)
         self.labels = observation_labels(self.task, self.obs_dim)
+        # physical units per unit of normalised action (OGBench manipulation's action_range): the twist scale
+        self.action_scale = np.asarray(getattr(self.env.unwrapped, "action_high", np.ones(self.action_dim)),
+                                       dtype=np.float64)
         self.action_labels = action_labels(self.task, self.action_dim)
         self._model, self._data = mujoco_model_data(self.env)
         self._joints = _robot_joints(self._model) if self._model is not None else []

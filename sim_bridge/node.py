@@ -1,9 +1,14 @@
 """`sim_bridge`: an OGBench single-task env speaking the PReFlow ROS interface (docs/design.md).
 
     sim_bridge --ros-args --params-file config/sim_bridge.yaml -p mode:=realtime
+    sim_bridge --ros-args -p command_interface:=twist       # driven by TwistStamped commands, as a robot arm
 
-Thin adapter: env logic lives in `sim_bridge.episode`, chunk acceptance and the real-time rule in
-`sim_bridge.schedule`, message conversion in `preflow_ros.interface.conversions`.
+As a robot (docs/ros.md#on-your-robot) it also publishes the sim clock on `/clock` (for `use_sim_time`),
+`joint_states` under the arm's own joint names, the effector and cube poses (PoseStamped in `frame_id`) and
+the gripper's state, and takes either action chunks or the twist interface (`command_interface`).
+
+Thin adapter: env logic lives in `sim_bridge.episode`, chunk acceptance, twist pairing and the real-time rule
+in `sim_bridge.schedule`, message conversion in `preflow_ros.interface.conversions` and `.commands`.
 """
 from __future__ import annotations
 
@@ -13,20 +18,23 @@ from collections import Counter
 
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import PoseStamped, TwistStamped
 from rclpy.duration import Duration
 from rclpy.node import Node
+from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float32, String
 from std_srvs.srv import Trigger
 from trajectory_msgs.msg import JointTrajectory
 
+from preflow_ros.interface import commands as cmd
 from preflow_ros.interface import conversions as cv
 from preflow_ros.interface import topics as tp
 from preflow_ros.interface.guard import CallbackGuard
 from preflow_ros.interface.params import Param, declare
 from preflow_ros.interface.spin import DISCOVERY_SETTLE_S
 from sim_bridge.episode import EpisodeRunner, StepResult
-from sim_bridge.schedule import ChunkGate, RealtimeSchedule, TimedChunk
+from sim_bridge.schedule import ChunkGate, CommandPairs, RealtimeSchedule, TimedChunk
 
 PARAMS = (
     Param("env", "cube-single-play-singletask-task1-v0",
@@ -44,6 +52,12 @@ PARAMS = (
           "answer out of the queue)", min=0.01),
     Param("request_lead", 0, "realtime: publish the next observation when this many points are left to run", min=0),
     Param("max_chunk_points", 64, "longest chunk accepted; longer ones are rejected", min=1),
+    Param("command_interface", "chunk", "what drives the arm: chunk (action_chunk, JointTrajectory) or twist "
+                                        "(command/twist TwistStamped + command/gripper per control tick)",
+          choices=("chunk", "twist")),
+    Param("frame_id", "world", "frame of the published poses and of the twists accepted (OGBench's world: the "
+                               "robot base at the origin)"),
+    Param("publish_clock", True, "publish the sim time on /clock (nodes with use_sim_time follow it)"),
     Param("diagnostics_period", 1.0, "seconds between diagnostics messages", min=0.1),
 )
 ACK_TIMEOUT = Duration(seconds=2.0)
@@ -62,13 +76,33 @@ class SimBridge(Node):
         self.policy_seen_at: float | None = None  # when policy_present() first held
         self.rejected_since_obs = 0
         self.episode_holds = 0  # hold ticks of the current episode (realtime), reported in its end event
-        self.obs_pub = self.create_publisher(JointState, tp.OBSERVATION, qos[tp.OBSERVATION])
-        self.joints_pub = self.create_publisher(JointState, tp.JOINT_STATES, qos[tp.JOINT_STATES])
-        self.reward_pub = self.create_publisher(Float32, tp.REWARD, qos[tp.REWARD])
-        self.executed_pub = self.create_publisher(JointState, tp.EXECUTED_ACTION, qos[tp.EXECUTED_ACTION])
-        self.event_pub = self.create_publisher(String, tp.EPISODE_EVENT, qos["episode/event:publisher"])
-        self.diag_pub = self.create_publisher(DiagnosticArray, tp.DIAGNOSTICS, qos[tp.DIAGNOSTICS])
-        self.create_subscription(JointTrajectory, tp.ACTION_CHUNK, self.on_chunk, qos[tp.ACTION_CHUNK])
+        def publisher(kind, topic, profile=None):
+            return self.create_publisher(kind, topic, **tp.entity_qos(qos[profile or topic]))
+
+        self.obs_pub = publisher(JointState, tp.OBSERVATION)
+        self.joints_pub = publisher(JointState, tp.JOINT_STATES)
+        self.reward_pub = publisher(Float32, tp.REWARD)
+        self.executed_pub = publisher(JointState, tp.EXECUTED_ACTION)
+        self.event_pub = publisher(String, tp.EPISODE_EVENT, "episode/event:publisher")
+        self.diag_pub = publisher(DiagnosticArray, tp.DIAGNOSTICS)
+        self.clock_pub = publisher(Clock, tp.CLOCK) if self.p.publish_clock else None
+        # the robot's state in standard messages (manipulation envs): what an observation spec reads
+        self.robot_pubs = {}
+        if self.runner.robot_state() is not None:
+            topics = [tp.EFFECTOR_POSE, *(tp.cube_pose(i) for i in range(self.runner.num_cubes))]
+            self.robot_pubs = {t: publisher(PoseStamped, t, tp.EFFECTOR_POSE) for t in topics}
+            self.robot_pubs[tp.GRIPPER_STATE] = publisher(JointState, tp.GRIPPER_STATE)
+        self.pairs = CommandPairs()
+        if self.p.command_interface == "chunk":
+            self.command_topic = tp.ACTION_CHUNK
+            self.create_subscription(JointTrajectory, tp.ACTION_CHUNK, self.on_chunk,
+                                     **tp.entity_qos(qos[tp.ACTION_CHUNK]))
+        else:
+            self.command_topic = tp.TWIST_COMMAND
+            self.create_subscription(TwistStamped, tp.TWIST_COMMAND, self.on_twist,
+                                     **tp.entity_qos(qos[tp.TWIST_COMMAND]))
+            self.create_subscription(JointState, tp.GRIPPER_COMMAND, self.on_gripper,
+                                     **tp.entity_qos(qos[tp.GRIPPER_COMMAND]))
         self.create_service(Trigger, tp.RESET_SERVICE, self.on_reset)
         self.create_timer(0.05, lambda: self.guard("watchdog", self.on_watchdog))
         self.tick_timer = None
@@ -100,6 +134,33 @@ class SimBridge(Node):
         else:
             self.schedule.add(TimedChunk(stamp, self.runner.dt_ns, actions))
 
+    def on_twist(self, msg: TwistStamped) -> None:
+        self.guard("twist_callback", lambda: self.serve_command("twist", *cmd.twist_from_msg(msg, self.p.frame_id)))
+
+    def on_gripper(self, msg: JointState) -> None:
+        self.guard("gripper_callback", lambda: self.serve_command("gripper", *cmd.gripper_rate_from_msg(msg)))
+
+    def serve_command(self, part: str, stamp: int, value) -> None:
+        """Half of a tick's command (the twist interface); the action it makes once the other half is here."""
+        pair = self.pairs.add(part, stamp, value)
+        if pair is None:
+            return
+        action = cmd.action_from_twist(pair[1]["twist"], pair[1]["gripper"], self.runner.action_scale,
+                                       self.runner.dt_ns)
+        if self.p.mode == "realtime":
+            self.counts["commands_accepted"] += 1
+            if stamp < self.runner.stamp_ns:
+                self.counts["late_commands"] += 1  # its tick has passed: never applied late
+            self.schedule.add(TimedChunk(stamp, self.runner.dt_ns, action[None]))
+            return
+        try:
+            self.gate.accept(stamp)
+        except cv.MessageRejected as e:
+            self.counts["duplicate_commands" if e.reason == "duplicate" else f"rejected_{e.reason}"] += 1
+            return
+        self.counts["commands_accepted"] += 1
+        self.execute(action[None])
+
     def on_reset(self, request, response):
         response.success = False
         response.message = "reset failed (see the bridge's log)"
@@ -115,7 +176,7 @@ class SimBridge(Node):
         return response
 
     def on_watchdog(self) -> None:
-        """Starts episode 0 once a policy is there; re-publishes an unanswered observation."""
+        """Starts episode 0 once a policy is there; re-publishes an unanswered observation (and the clock)."""
         if not self.started:
             if not self.p.wait_for_policy or self.policy_settled():
                 self.started = True
@@ -126,6 +187,7 @@ class SimBridge(Node):
         if self.runner.active and self.gate.pending_ns is not None and waited > timeout:
             self.counts["resends"] += 1  # lost in discovery, or the policy rejected it; same state in lockstep
             self.publish_observation()
+            self.advance_clock()
 
     def on_tick(self) -> None:
         if not self.runner.active:
@@ -135,19 +197,24 @@ class SimBridge(Node):
             action = np.zeros(self.runner.action_dim)  # hold: see sim_bridge.schedule
             self.counts["hold_ticks"] += 1
             self.episode_holds += 1
-            if self.gate.pending_ns is not None and not self.late_flagged:
+            if self.p.command_interface == "chunk" and self.gate.pending_ns is not None and not self.late_flagged:
                 self.counts["late_chunks"] += 1
                 self.late_flagged = True
         step = self.runner.step(action)
         self.publish_step(step)
         if step.done:
             self.end_episode(self.runner.outcome())
-        elif self.gate.pending_ns is None and self.schedule.needs_observation(self.runner.stamp_ns):
+            return
+        if self.p.command_interface == "twist" or (self.gate.pending_ns is None and
+                                                   self.schedule.needs_observation(self.runner.stamp_ns)):
             self.publish_observation()
+        self.advance_clock()
 
     # ---- episode flow ----
     def policy_present(self) -> bool:
-        return self.obs_pub.get_subscription_count() > 0 and self.count_publishers(tp.ACTION_CHUNK) > 0
+        """Someone reads the state (the flat observation or the standard topics) and publishes commands."""
+        readers = (self.obs_pub, self.joints_pub, *self.robot_pubs.values())
+        return any(p.get_subscription_count() for p in readers) and self.count_publishers(self.command_topic) > 0
 
     def policy_settled(self) -> bool:
         """The policy is there and has had DISCOVERY_SETTLE_S to discover this bridge as well: otherwise the
@@ -164,11 +231,12 @@ class SimBridge(Node):
         event = self.runner.start()
         self.gate.clear()
         self.schedule.clear()
+        self.pairs.clear()
         self.episode_holds = 0
         self.publish_event(event)
-        self.publish_step(StepResult(self.runner.stamp_ns, self.runner.obs, 0.0, False, *self.runner.joint_state()),
-                          reward=False)
+        self.publish_step(self.runner.initial_step(), reward=False)
         self.publish_observation()
+        self.advance_clock()
         if self.tick_timer is not None:
             # The first tick comes one full period after the first observation, as in every later
             # episode: episode 0 starts from the watchdog, off the tick phase, and after the first
@@ -181,6 +249,7 @@ class SimBridge(Node):
             self.publish_step(step)
         if self.runner.active:
             self.publish_observation()
+            self.advance_clock()
         else:
             self.end_episode(self.runner.outcome())
 
@@ -206,13 +275,35 @@ class SimBridge(Node):
         self.last_obs_wall, self.late_flagged, self.rejected_since_obs = time.monotonic(), False, 0
         self.obs_pub.publish(cv.observation_msg(self.runner.obs, self.runner.labels, stamp))
 
+    def advance_clock(self) -> None:
+        """/clock to the state just published, once that state has reached every reliable reader: a node on sim
+        time then never sees its clock at t before it holds the state at t (what lockstep over standard topics
+        needs; acks are waited for only while a node follows the clock)."""
+        if self.clock_pub is None:
+            return
+        if self.clock_pub.get_subscription_count():
+            for pub in (self.joints_pub, *self.robot_pubs.values()):
+                if not pub.wait_for_all_acked(ACK_TIMEOUT):
+                    self.counts["state_ack_timeouts"] += 1
+        self.clock_pub.publish(cv.clock_msg(self.runner.stamp_ns))
+
     def publish_step(self, step: StepResult, reward: bool = True) -> None:
         self.joints_pub.publish(cv.joint_state_msg(self.runner.joint_names, step.qpos, step.qvel, step.stamp_ns))
+        if step.robot is not None and self.robot_pubs:
+            self.publish_robot(step.robot, step.stamp_ns)
         if step.action is not None:
             self.executed_pub.publish(cv.joint_state_msg(self.runner.action_labels, step.action, [],
                                                          step.start_stamp_ns))
         if reward:
             self.reward_pub.publish(Float32(data=step.reward))
+
+    def publish_robot(self, robot, stamp_ns: int) -> None:
+        frame = self.p.frame_id
+        self.robot_pubs[tp.EFFECTOR_POSE].publish(cv.pose_msg(robot.effector_pos, robot.effector_quat, frame, stamp_ns))
+        self.robot_pubs[tp.GRIPPER_STATE].publish(cv.gripper_state_msg(robot.gripper_opening, robot.gripper_contact,
+                                                                       stamp_ns))
+        for i, (position, quat) in enumerate(robot.cubes):
+            self.robot_pubs[tp.cube_pose(i)].publish(cv.pose_msg(position, quat, frame, stamp_ns))
 
     def publish_event(self, event: dict) -> None:
         self.event_pub.publish(cv.event_msg(event))
@@ -222,7 +313,8 @@ class SimBridge(Node):
             self.counts["event_ack_timeouts"] += 1
 
     def publish_diagnostics(self) -> None:
-        values = {"mode": self.p.mode, "episode": self.runner.episode, **dict(sorted(self.counts.items()))}
+        values = {"mode": self.p.mode, "command_interface": self.p.command_interface, "episode": self.runner.episode,
+                  **dict(sorted(self.counts.items()))}
         warn = any(k.startswith("rejected_") for k in self.counts)
         self.diag_pub.publish(cv.diagnostics_msg("sim_bridge", self.runner.task, values,
                                                  self.get_clock().now().nanoseconds, warn))

@@ -20,7 +20,7 @@ from __future__ import annotations
 from preflow_ros.interface.conversions import MessageRejected
 from trainer.execution import RealtimeSchedule, TimedChunk
 
-__all__ = ["ChunkGate", "RealtimeSchedule", "TimedChunk"]
+__all__ = ["ChunkGate", "CommandPairs", "RealtimeSchedule", "TimedChunk"]
 
 
 class ChunkGate:
@@ -45,3 +45,26 @@ class ChunkGate:
 
     def clear(self) -> None:
         self.pending_ns = None
+
+
+class CommandPairs:
+    """The twist interface sends each tick's command as two messages of one stamp, the gripper rate and the twist
+    (preflow_ros/interface/commands.py); they make one action once both are here, in either order. Only the
+    newest `keep` stamps wait for their other half."""
+
+    def __init__(self, keep: int = 8):
+        self.keep = keep
+        self.halves: dict[int, dict] = {}
+
+    def add(self, part: str, stamp_ns: int, value) -> tuple[int, dict] | None:
+        """`part` is 'twist' or 'gripper'; returns (stamp, both parts) when this completes a pair."""
+        halves = self.halves.setdefault(stamp_ns, {})
+        halves[part] = value
+        if len(halves) == 2:
+            return stamp_ns, self.halves.pop(stamp_ns)
+        while len(self.halves) > self.keep:
+            self.halves.pop(min(self.halves))
+        return None
+
+    def clear(self) -> None:
+        self.halves.clear()

@@ -2,6 +2,7 @@
 
     preflow demo                                  # 5 lockstep episodes of cube-single, embedded policy
     preflow demo --episodes 20 --seed 100 --out /tmp/demo --checkpoint runs/preflow/checkpoint
+    preflow demo --observation-spec standard --command-interface twist   # the same episodes as a robot's topics
 
 Both nodes run on a private ROS graph (a leased ROS_DOMAIN_ID, localhost-only DDS). Writes
 <out>/bags/episode_NNNN.mcap (one per episode), <out>/preflow.rrd (Rerun) and <out>/logs/;
@@ -37,6 +38,13 @@ def add_arguments(p) -> None:
                         "observation (emulated: min_decision_ms = (D - 0.5) periods); default: lockstep")
     p.add_argument("--execution", default="naive", choices=("hold", "naive", "replace", "rtc"),
                    help="with --inference-delay: the execution strategy (docs/realtime.md; default naive)")
+    p.add_argument("--observation-spec", default="flat", metavar="SPEC",
+                   help="flat (default: the observation vector, one decision per message), standard (the bridge's "
+                        "joint_states, poses and gripper state) or a spec YAML file; with a spec the node runs on "
+                        "the bridge's /clock (use_sim_time) and decides on its control clock")
+    p.add_argument("--command-interface", default="chunk", choices=("chunk", "twist"),
+                   help="what the policy sends the bridge: action chunks (default) or a TwistStamped per tick "
+                        "(needs --observation-spec)")
     p.add_argument("--no-rerun", action="store_true", help="do not write the .rrd")
     p.add_argument("--timeout", type=float, default=600.0, help="give up after this many seconds")
     p.add_argument("--json", help="write the summary here")
@@ -100,6 +108,8 @@ class DemoOptions:
     num_proposals: int = 0              # K override (0 = the checkpoint's)
     inference_delay: int | None = None  # None: lockstep; d: real time with d control periods of delay
     execution: str | None = None        # hold | naive | replace | rtc (real time only)
+    observation_spec: str = "flat"      # flat | standard | a spec YAML path
+    command_interface: str = "chunk"    # chunk | twist
 
 
 def serve(o: DemoOptions) -> dict:
@@ -121,6 +131,7 @@ def serve(o: DemoOptions) -> dict:
     bridge_params = {"env": env_name, "mode": "lockstep", "seed": o.seed, "episodes": o.episodes}
     if o.inference_delay is not None:
         policy_params, bridge_params = realtime_params(policy_params, bridge_params, o.inference_delay, o.execution)
+    policy_params, bridge_params = robot_params(policy_params, bridge_params, o, env_name)
     with PrivateGraph(out / "logs", node_name="preflow_demo_monitor") as g:  # logs/<node>.log
         g.observer.follow_events()
         g.observer.follow_diagnostics()
@@ -128,8 +139,8 @@ def serve(o: DemoOptions) -> dict:
             for name, params in (("policy_node", policy_params), ("sim_bridge", bridge_params)):
                 g.start(name, params)
             mode = "lockstep" if o.inference_delay is None else f"real-time (d = {o.inference_delay}, {o.execution})"
-            print(f"preflow demo: {o.episodes} {mode} episodes of {env_name}, seed {o.seed}, "
-                  f"ROS_DOMAIN_ID {g.domain_id} (localhost only)")
+            print(f"preflow demo: {o.episodes} {mode} episodes of {env_name}, seed {o.seed}, observation "
+                  f"{o.observation_spec}, commands {o.command_interface}, ROS_DOMAIN_ID {g.domain_id} (localhost only)")
             ends = _run_episodes(g, o.episodes, o.timeout)
             g.observer.spin_once(0.5)  # the policy node publishes its diagnostics on the last end event
             latency = g.observer.diagnostics.get("policy_node", {})
@@ -140,7 +151,28 @@ def serve(o: DemoOptions) -> dict:
 
 def run(args) -> dict:
     return serve(DemoOptions(args.episodes, args.out, args.seed, args.checkpoint, args.env, not args.no_rerun,
-                             args.timeout, args.num_proposals, args.inference_delay, args.execution))
+                             args.timeout, args.num_proposals, args.inference_delay, args.execution,
+                             args.observation_spec, args.command_interface))
+
+
+def robot_params(policy: dict, bridge: dict, o: DemoOptions, env_name: str) -> tuple[dict, dict]:
+    """With an observation spec: the node reads the spec's topics on the bridge's sim clock, RELIABLE (each state
+    must arrive for lockstep to be exact; a spec's sensor topics default to best effort), and commands the bridge
+    through `command_interface`."""
+    from preflow_ros.interface import topics as tp
+    from preflow_ros.interface.observation_spec import FLAT, load_spec
+    from trainer.checkpoint import read_config
+    from trainer.policy import EMBEDDED_POLICY
+
+    if o.observation_spec == FLAT:
+        if o.command_interface != "chunk":
+            raise ConfigError(f"--command-interface {o.command_interface} needs --observation-spec (not flat)")
+        return policy, bridge
+    obs_dim = read_config(o.checkpoint or EMBEDDED_POLICY)["obs_dim"]
+    spec = load_spec(o.observation_spec, env_name, obs_dim)
+    policy = {**policy, "observation_spec": str(o.observation_spec), "command_interface": o.command_interface,
+              "use_sim_time": True, **tp.qos_overrides(spec.sources, "subscription", reliability="reliable")}
+    return policy, {**bridge, "command_interface": o.command_interface}
 
 
 def realtime_params(policy: dict, bridge: dict, delay: int, execution: str,
@@ -161,6 +193,7 @@ def _summary(o: DemoOptions, env_name, ends, latency, out: Path, rrd, codes) -> 
     successes = [bool(e["success"]) for e in ends]
     result = {"env": env_name, "episodes": len(ends), "seed": o.seed,
               "inference_delay": o.inference_delay, "execution": o.execution,
+              "observation_spec": o.observation_spec, "command_interface": o.command_interface,
               "hold_ticks": [e.get("hold_ticks") for e in ends],
               "success_rate": sum(successes) / max(1, len(ends)), "successes": [int(s) for s in successes],
               "returns": [e["return"] for e in ends], "lengths": [e["length"] for e in ends],
