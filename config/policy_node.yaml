@@ -50,6 +50,8 @@
     command_interface: "chunk"
     # frame_id of twist commands (OGBench's actions move the effector in the world frame: the robot base at the origin)
     command_frame: "world"
+    # with a spec: seconds a deciding tick waits for every stamped source to reach the tick's time before it decides on the newest it has (lockstep: a simulator's state and clock arrive in either order)
+    observation_wait: 0.01
     # QoS of any topic, by parameter (docs/ros.md#qos), e.g. a best-effort driver's joint_states read reliably:
     # qos_overrides:
     #   /joint_states:

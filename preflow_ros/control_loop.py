@@ -17,6 +17,10 @@ stream therefore gives one decision per chunk whatever its message rate.
   turns into that tick's command. A needed decision the observation does not allow is counted by reason
   (`incomplete_ticks`, `stale_ticks`, `before_episode_ticks`) and not made: the running chunk runs out, the
   adapter holds, and the watchdog (armed by each decision) sends its hold after its timeout.
+- A tick that must decide first waits, up to `wait_ns` of steady time, for every stamped source to reach the
+  tick (a reading stamped at or after it): a simulator publishes the state at t and then its clock at t, and the
+  two arrive in either order, so without the wait a decision could take the state of the tick before. On a
+  robot it costs at most `wait_ns` per decision where a source lags the clock (a camera's capture stamps).
 """
 from __future__ import annotations
 
@@ -65,11 +69,12 @@ class ControlLoop:
         self.runtime, self.assembler = runtime, assembler
         self.clock = ControlClock()
         self.running: TimedChunk | None = None   # the last decision's chunk (a hold is none)
+        self.waiting: tuple[int, int] | None = None  # (tick, steady ns since) of a decision tick awaiting its state
 
     def restart(self) -> None:
-        """Activation, reset, an episode's start: no chunk running, a new grid at the next observation."""
+        """Activation, reset: no chunk running, a new grid at the next observation."""
         self.clock.restart()
-        self.running = None
+        self.running = self.waiting = None
 
     def forget_chunk(self) -> None:
         """After a hold: the next tick may decide at once."""
@@ -89,13 +94,37 @@ class ControlLoop:
             return None
         return max(r.stamp_ns for r in readings.values())
 
-    def tick(self, now_ns: int, max_age_ns: int, deciding: bool) -> Tick | None:
-        anchor = self.anchor()
-        t = self.clock.due(now_ns, self.runtime.dt_ns, None if anchor is None else max(anchor, now_ns))
-        if t is None:
+    def caught_up(self, t_ns: int) -> bool:
+        """Every stamped source has a reading of the tick's time or later (a Float64MultiArray, aged by its
+        arrival, never counts against this)."""
+        kinds = self.assembler.spec.sources
+        return all(r.stamp_ns >= t_ns for topic, r in self.assembler.readings.items()
+                   if kinds[topic] != "Float64MultiArray")
+
+    def due(self, now_ns: int, steady_ns: int, wait_ns: int, deciding: bool) -> tuple[int, bool] | None:
+        """(the tick to serve now, whether it decides), or None: no tick due, or a decision tick still waiting."""
+        if self.waiting is None:
+            anchor = self.anchor()
+            t = self.clock.due(now_ns, self.runtime.dt_ns, None if anchor is None else max(anchor, now_ns))
+            if t is None:
+                return None
+            if not (deciding and self.needs_decision(t)):
+                return t, False
+            self.waiting = (t, steady_ns)
+        t, since = self.waiting
+        if not self.caught_up(t) and steady_ns - since < wait_ns:
             return None
+        self.waiting = None
+        return t, deciding
+
+    def tick(self, now_ns: int, steady_ns: int, max_age_ns: int, wait_ns: int, deciding: bool) -> Tick | None:
+        """The tick due now, if any: its decision (when needed and possible) and the action it runs."""
+        due = self.due(now_ns, steady_ns, wait_ns, deciding)
+        if due is None:
+            return None
+        t, decides = due
         tick = Tick(t, None)
-        if deciding and self.needs_decision(t):
+        if decides:
             self.decide(tick, now_ns, max_age_ns)
         sent = self.runtime.sent
         k = None if sent is None else sent.index_at(t)

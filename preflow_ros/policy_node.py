@@ -100,6 +100,9 @@ PARAMS = (
                                         "per decision); all but chunk need an observation_spec", choices=INTERFACES),
     Param("command_frame", "world", "frame_id of twist commands (OGBench's actions move the effector in the world "
                                     "frame: the robot base at the origin)"),
+    Param("observation_wait", 0.01, "with a spec: seconds a deciding tick waits for every stamped source to reach "
+                                    "the tick's time before it decides on the newest it has (lockstep: a simulator's "
+                                    "state and clock arrive in either order)", min=0.0),
     Param("markers", True, "publish policy/proposal_markers (visualization_msgs/MarkerArray) per decision"),
     Param("marker_frame", "world", "frame_id of the markers (OGBench's world frame: the robot base at the origin)"),
     Param("autostart", True, "configure and activate on start (as a lifecycle manager would)", fixed=True),
@@ -310,8 +313,11 @@ class PolicyNode(LifecycleNode):
         if self.loop is None:
             subscription(JointState, tp.OBSERVATION, self.on_observation, qos[tp.OBSERVATION])
         else:
+            from preflow_ros.interface.observation_spec import MESSAGE_TYPES
+
             for topic, kind in self.spec.sources.items():
-                subscription(cv.message_class(kind), topic, lambda m, t=topic: self.on_source(t, m), tp.sensor_qos())
+                subscription(cv.message_class(MESSAGE_TYPES[kind]), topic, lambda m, t=topic: self.on_source(t, m),
+                             tp.sensor_qos())
             poll = self.steady_timer(self.control_poll_period(), lambda: self.guard("control", self.serve_tick))
             add(("timer", poll))
         add(("timer", self.steady_timer(self.p.stats_period, self.log_latency)))
@@ -412,7 +418,8 @@ class PolicyNode(LifecycleNode):
         """A due control tick (spec mode): a decision if the running chunk needs a successor, then its command."""
         started = time.perf_counter_ns()
         deciding = self.state == "active" and self.enabled and self.in_episode is not False
-        tick = self.loop.tick(self.now_ns(), round(self.p.max_observation_age * 1e9), deciding)
+        tick = self.loop.tick(self.now_ns(), time.monotonic_ns(), round(self.p.max_observation_age * 1e9),
+                              round(self.p.observation_wait * 1e9), deciding)
         if tick is None or self.state != "active":
             return
         if tick.rejected is not None:

@@ -276,16 +276,10 @@ class SimBridge(Node):
         self.obs_pub.publish(cv.observation_msg(self.runner.obs, self.runner.labels, stamp))
 
     def advance_clock(self) -> None:
-        """/clock to the state just published, once that state has reached every reliable reader: a node on sim
-        time then never sees its clock at t before it holds the state at t (what lockstep over standard topics
-        needs; acks are waited for only while a node follows the clock)."""
-        if self.clock_pub is None:
-            return
-        if self.clock_pub.get_subscription_count():
-            for pub in (self.joints_pub, *self.robot_pubs.values()):
-                if not pub.wait_for_all_acked(ACK_TIMEOUT):
-                    self.counts["state_ack_timeouts"] += 1
-        self.clock_pub.publish(cv.clock_msg(self.runner.stamp_ns))
+        """/clock to the state just published (after it: a node on sim time that sees its clock at t has the state
+        at t on its way; the policy node waits for it before deciding, preflow_ros/control_loop.py)."""
+        if self.clock_pub is not None:
+            self.clock_pub.publish(cv.clock_msg(self.runner.stamp_ns))
 
     def publish_step(self, step: StepResult, reward: bool = True) -> None:
         self.joints_pub.publish(cv.joint_state_msg(self.runner.joint_names, step.qpos, step.qvel, step.stamp_ns))

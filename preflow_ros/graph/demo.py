@@ -18,6 +18,9 @@ from trainer.errors import ConfigError, UserError
 
 HELP = "run sim_bridge + policy_node over ROS 2 (lockstep episodes, bags + .rrd written)"
 STARTUP_TIMEOUT_S = 120.0
+# Lockstep through standard topics: the bridge publishes each state before its /clock and waits for the command,
+# so a decision tick can wait for its state as long as it takes; the bound only matters if the state were lost.
+LOCKSTEP_OBSERVATION_WAIT_S = 2.0
 
 
 class DemoError(UserError, ValueError):
@@ -172,6 +175,8 @@ def robot_params(policy: dict, bridge: dict, o: DemoOptions, env_name: str) -> t
     spec = load_spec(o.observation_spec, env_name, obs_dim)
     policy = {**policy, "observation_spec": str(o.observation_spec), "command_interface": o.command_interface,
               "use_sim_time": True, **tp.qos_overrides(spec.sources, "subscription", reliability="reliable")}
+    if o.inference_delay is None:  # lockstep: every decision waits for the state of its tick, however long
+        policy["observation_wait"] = LOCKSTEP_OBSERVATION_WAIT_S
     return policy, {**bridge, "command_interface": o.command_interface}
 
 

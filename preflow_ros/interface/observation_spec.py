@@ -49,10 +49,11 @@ from preflow_ros.interface.labels import UR5E_JOINTS, num_cubes
 from trainer.errors import UserError
 
 FLAT, STANDARD = "flat", "standard"
-# Message kinds by the names a spec may give them (package/msg/Type or package/Type).
-KINDS = {"sensor_msgs/msg/JointState": "JointState", "geometry_msgs/msg/PoseStamped": "PoseStamped",
-         "geometry_msgs/msg/TwistStamped": "TwistStamped", "std_msgs/msg/Float64MultiArray": "Float64MultiArray"}
-KINDS.update({name.replace("/msg/", "/"): kind for name, kind in list(KINDS.items())})
+# The message kinds a source may have, and the names a spec may give them (package/msg/Type or package/Type).
+MESSAGE_TYPES = {"JointState": "sensor_msgs/msg/JointState", "PoseStamped": "geometry_msgs/msg/PoseStamped",
+                 "TwistStamped": "geometry_msgs/msg/TwistStamped",
+                 "Float64MultiArray": "std_msgs/msg/Float64MultiArray"}
+KINDS = {name: kind for kind, full in MESSAGE_TYPES.items() for name in (full, full.replace("/msg/", "/"))}
 JOINT_FIELDS = ("position", "velocity", "effort")
 POSE_FIELDS = tuple(f"position.{c}" for c in "xyz") + tuple(f"orientation.{c}" for c in "xyzw") + ("yaw_cos",
                                                                                                     "yaw_sin")
@@ -113,7 +114,7 @@ class ObservationSpec:
 
     @property
     def sources(self) -> dict[str, str]:
-        """topic -> message kind, in the order the topics first appear."""
+        """topic -> message kind (a key of MESSAGE_TYPES), in the order the topics first appear."""
         return {e.topic: e.kind for e in self.entries}
 
     def labels(self) -> list[str]:
