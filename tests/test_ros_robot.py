@@ -78,3 +78,107 @@ def test_demo_through_standard_topics_and_twists_decides_as_the_flat_vector(tmp_
         for stamp, chunk in zip(e.chunk_stamp_ns, e.chunks):
             ticks = [t for t in (int(stamp) + k * dt_ns for k in range(len(chunk))) if t in executed]  # ends cut
             assert np.array_equal(np.stack([executed[t] for t in ticks]), chunk[:len(ticks)].astype(np.float64))
+
+
+def standard_messages(stamp_ns: int) -> dict:
+    """The bridge's standard topics for a real state of the env (the first of seed 0), stamped `stamp_ns`."""
+    from sim_bridge.episode import EpisodeRunner
+
+    runner = EpisodeRunner(ENV, 0)
+    runner.start()
+    step, robot = runner.initial_step(), runner.initial_step().robot
+    position, quat = robot.cubes[0]
+    return {tp.JOINT_STATES: cv.joint_state_msg(runner.joint_names, step.qpos, step.qvel, stamp_ns),
+            tp.EFFECTOR_POSE: cv.pose_msg(robot.effector_pos, robot.effector_quat, "world", stamp_ns),
+            tp.GRIPPER_STATE: cv.gripper_state_msg(robot.gripper_opening, robot.gripper_contact, stamp_ns),
+            tp.cube_pose(0): cv.pose_msg(position, quat, "world", stamp_ns)}
+
+
+def publish_like_a_driver(observer, stop, counts: dict, rate_hz: float = 500.0, pose_every: int = 10) -> None:
+    """joint_states best effort at `rate_hz` (a thread, paced by the clock), the other topics every `pose_every`
+    messages, all stamped with the system time, as a robot's drivers stamp them."""
+    messages = standard_messages(0)
+    best_effort = QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT)
+    pubs = {t: observer.node.create_publisher(type(m), t, best_effort if t == tp.JOINT_STATES else 10)
+            for t, m in messages.items()}
+    start = time.perf_counter()
+    while not stop.is_set():
+        stamp = cv.ns_to_stamp(time.time_ns())
+        n = counts[tp.JOINT_STATES] = counts.get(tp.JOINT_STATES, 0) + 1
+        for topic, msg in messages.items():
+            if topic == tp.JOINT_STATES or n % pose_every == 0:
+                msg.header.stamp = stamp
+                pubs[topic].publish(msg)
+        time.sleep(max(0.0, start + n / rate_hz - time.perf_counter()))
+
+
+def test_joint_states_at_500_hz_best_effort_give_one_decision_per_chunk(tmp_path, checkpoint):
+    import threading
+
+    window_s = 5.0
+    with RosGraph(tmp_path) as g:
+        decisions = []
+        g.observer.subscribe(tp.LATENCY, Float32, lambda m: decisions.append(time.perf_counter()))
+        g.start("policy_node", checkpoint=str(checkpoint), observation_spec="standard", max_observation_age=0.5)
+        counts, stop = {}, threading.Event()
+        driver = threading.Thread(target=publish_like_a_driver, args=(g.observer, stop, counts), daemon=True)
+        assert g.observer.wait_for_subscriber(tp.JOINT_STATES, JointState)
+        readers = g.observer.node.get_subscriptions_info_by_topic("/" + tp.JOINT_STATES)
+        assert [r.qos_profile.reliability for r in readers] == [ReliabilityPolicy.BEST_EFFORT]  # the default
+        driver.start()
+        try:
+            assert g.observer.spin_until(lambda: len(decisions) >= 3, 60), g.log("policy_node")[-2000:]
+            first, sent = time.perf_counter(), counts[tp.JOINT_STATES]
+            g.observer.spin_for(window_s)
+            in_window = sum(first < t <= first + window_s for t in decisions)
+            rate = (counts[tp.JOINT_STATES] - sent) / window_s
+        finally:
+            stop.set()
+            driver.join(5)
+        assert g.observer.wait_for_diagnostics("policy_node")
+        diag = g.observer.diagnostics["policy_node"]
+    per_chunk = window_s / (HORIZON * DT_S)   # 20 decisions in 5 s at h = 5, 20 Hz
+    print(json.dumps({"joint_states_hz": round(rate, 1), "decisions_per_s": in_window / window_s,
+                      "expected_per_s": per_chunk / window_s, "stale_ticks": diag.get("stale_ticks", "0")}))
+    assert rate >= 400, f"the driver published joint_states at {rate:.0f} Hz only"
+    assert abs(in_window - per_chunk) <= 0.1 * per_chunk, (in_window, per_chunk)
+    assert not any(k.startswith("rejected_") for k in diag), diag
+
+
+def test_sim_time_freshness_and_a_stale_source_bring_the_watchdog_hold(tmp_path, checkpoint):
+    """The bridge in real time publishes /clock; the node on use_sim_time judges max_observation_age by it (on its
+    wall clock every sim stamp would be decades old: no decision at all). The cube pose reaches the node through
+    a relay here; when the relay stops, that source goes stale, decisions stop, and the watchdog's hold follows
+    its timeout after the last decision, within one control period."""
+    timeout = 0.3
+    data = standard_spec_data(1)
+    for entry in data["observation"]:
+        entry["topic"] = entry["topic"].replace(tp.cube_pose(0), "relay/" + tp.cube_pose(0))
+    spec = tmp_path / "relayed.yaml"
+    spec.write_text(yaml.safe_dump(data))
+    with RosGraph(tmp_path) as g:
+        relaying, decisions, holds = [True], [], []
+
+        def relay(msg) -> None:
+            if relaying[0]:
+                g.observer.publish("relay/" + tp.cube_pose(0), msg)
+
+        g.observer.subscribe(tp.cube_pose(0), PoseStamped, relay)
+        g.observer.subscribe(tp.LATENCY, Float32, lambda m: decisions.append(time.perf_counter()))
+        g.observer.subscribe(tp.HOLD, String, lambda m: holds.append((time.perf_counter(), json.loads(m.data))))
+        g.start("policy_node", checkpoint=str(checkpoint), observation_spec=str(spec), command_interface="twist",
+                use_sim_time=True, max_observation_age=0.2, observation_timeout=timeout)
+        g.start("sim_bridge", episodes=1, mode="realtime", command_interface="twist")
+        assert g.observer.spin_until(lambda: len(decisions) >= 8, 90), g.log("policy_node")[-3000:]
+        relaying[0] = False
+        assert g.observer.spin_until(lambda: holds, 10), g.log("policy_node")[-3000:]
+        g.observer.spin_for(0.5)
+        last_decision = max(t for t in decisions if t < holds[0][0])
+        assert g.observer.wait_for_diagnostics("policy_node", "sim_bridge")
+        policy, bridge = g.observer.diagnostics["policy_node"], g.observer.diagnostics["sim_bridge"]
+    waited_ms = (holds[0][0] - last_decision) * 1e3
+    print(json.dumps({"last_decision_to_hold_ms": round(waited_ms, 1), "stale_ticks": policy.get("stale_ticks")}))
+    assert [h["reason"] for _, h in holds] == ["watchdog"]
+    assert timeout * 1e3 - 10 <= waited_ms <= timeout * 1e3 + DT_S * 1e3, waited_ms
+    assert int(policy["stale_ticks"]) >= 1 and int(policy["watchdog_holds"]) == 1
+    assert int(bridge["commands_accepted"]) >= 8 * HORIZON // 2  # the twists drove the arm meanwhile
