@@ -11,7 +11,9 @@ from dataclasses import dataclass, field
 
 OK, WARN, ERROR = 0, 1, 2  # diagnostic_msgs/DiagnosticStatus levels
 CONCERNS = ("decisions", "input", "limits", "recording")
-INPUT_KEYS = ("watchdog_holds", "stale_observations", "ignored_inactive", "repeated")
+# With an observation spec: control ticks that needed a decision and had no observation for it, by reason.
+TICK_KEYS = ("stale_ticks", "incomplete_ticks", "before_episode_ticks")
+INPUT_KEYS = ("watchdog_holds", "stale_observations", "ignored_inactive", "repeated", *TICK_KEYS)
 LIMIT_KEYS = ("limited_chunks", "limited_bound_values", "limited_rate_values")
 RECORDING_KEYS = ("recording_errors", "rerun_errors")
 
@@ -93,7 +95,7 @@ class HealthReport:
     def input(self, s: NodeState, counts: dict) -> Status:
         if s.watchdog_tripped:
             return self._status("input", ERROR, "no fresh observation: holding (watchdog)", counts)
-        bad = self.moved(s.counts, "watchdog_holds", "stale_observations", prefix="rejected_")
+        bad = self.moved(s.counts, "watchdog_holds", "stale_observations", "stale_ticks", prefix="rejected_")
         bad += self.moved(s.counts, *[k for k in counts if k.endswith("_callback_errors")])
         if bad:
             return self._status("input", WARN, f"{', '.join(sorted(bad))} since the last report", counts)

@@ -408,6 +408,6 @@ def test_joint_states_name_the_robot_joints(bags):
     from preflow_ros.bags.reader import read_episode
 
     ep = read_episode(bags[0])
-    assert ep.joint_names[:6] == [f"ur5e/{j}_joint" for j in ("shoulder_pan", "shoulder_lift", "elbow", "wrist_1",
-                                                               "wrist_2", "wrist_3")]
+    assert ep.joint_names[:6] == [f"{j}_joint" for j in ("shoulder_pan", "shoulder_lift", "elbow", "wrist_1",
+                                                          "wrist_2", "wrist_3")]  # the arm's own names (UR's)
     assert ep.joint_positions.shape == (len(ep.rewards) + 1, len(ep.joint_names))

@@ -70,6 +70,32 @@ def test_the_manifest_parses_as_a_ros_package():
     assert pkg.maintainers and "@" in pkg.maintainers[0].email and pkg.licenses == ["Apache-2.0"]
 
 
+def ros_packages_imported() -> set[str]:
+    """The ROS packages the product's code imports (at any depth): rclpy and the interface packages (`*_msgs`,
+    `*_srvs`, `*_interfaces`), the names rosdep resolves."""
+    import ast
+
+    names = set()
+    for room in ("preflow_ros", "sim_bridge", "trainer"):
+        for path in (REPO / room).rglob("*.py"):
+            for node in ast.walk(ast.parse(path.read_text())):
+                if isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+                    names.add(node.module.split(".")[0])
+                elif isinstance(node, ast.Import):
+                    names |= {a.name.split(".")[0] for a in node.names}
+    return {n for n in names if n == "rclpy" or n.endswith(("_msgs", "_srvs", "_interfaces"))}
+
+
+def test_the_manifest_lists_every_ros_package_the_code_imports():
+    from catkin_pkg.package import parse_package
+
+    pkg = parse_package(str(REPO / "package.xml"))
+    listed = {d.name for d in pkg.exec_depends}
+    imported = ros_packages_imported()
+    assert {"rclpy", "geometry_msgs", "rosgraph_msgs", "lifecycle_msgs"} <= imported  # the scan sees them
+    assert imported <= listed, f"imported but not in package.xml: {sorted(imported - listed)}"
+
+
 def test_ros2_run_finds_the_executables_after_a_colcon_build(colcon_prefix):
     exes = ros2_run_executables("preflow_ros", colcon_prefix)
     assert {"policy_node", "sim_bridge", "recorder_node"} <= set(exes)
