@@ -21,6 +21,7 @@ from rclpy.qos import QoSProfile, ReliabilityPolicy
 from ros_helpers import ENV, RosGraph, tiny_checkpoint
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float32, String
+from test_ros_lifecycle import change, set_string, state
 from test_ros_lockstep import RecordingPolicy
 
 from preflow_ros.bags.reader import episode_files, read_episode
@@ -113,13 +114,23 @@ def publish_like_a_driver(observer, stop, counts: dict, rate_hz: float = 500.0, 
 
 
 def test_joint_states_at_500_hz_best_effort_give_one_decision_per_chunk(tmp_path, checkpoint):
+    """Also: a malformed spec leaves the node unconfigured with the reason (fixed by parameter, configured again),
+    and a message on a source topic that does not fit is counted and ignored."""
     import threading
 
     window_s = 5.0
+    bad_spec = tmp_path / "bad.yaml"
+    bad_spec.write_text("observation:\n  - {topic: joint_states, type: sensor_msgs/msg/Imu}\n")
     with RosGraph(tmp_path) as g:
         decisions = []
         g.observer.subscribe(tp.LATENCY, Float32, lambda m: decisions.append(time.perf_counter()))
-        g.start("policy_node", checkpoint=str(checkpoint), observation_spec="standard", max_observation_age=0.5)
+        g.start("policy_node", checkpoint=str(checkpoint), observation_spec=str(bad_spec), max_observation_age=0.5)
+        level = lambda: g.observer.diagnostics_level.get("policy_node: decisions", (0, ""))  # noqa: E731
+        assert g.observer.spin_until(lambda: "observation entry 0" in level()[1], 60), g.log("policy_node")[-2000:]
+        assert "type 'sensor_msgs/msg/Imu' is not one of" in level()[1] and state(g) == "unconfigured"
+        assert set_string(g, "observation_spec", "standard").results[0].successful
+        assert change(g, "configure") and change(g, "activate")
+
         counts, stop = {}, threading.Event()
         driver = threading.Thread(target=publish_like_a_driver, args=(g.observer, stop, counts), daemon=True)
         assert g.observer.wait_for_subscriber(tp.JOINT_STATES, JointState)
@@ -137,6 +148,11 @@ def test_joint_states_at_500_hz_best_effort_give_one_decision_per_chunk(tmp_path
             driver.join(5)
         assert g.observer.wait_for_diagnostics("policy_node")
         diag = g.observer.diagnostics["policy_node"]
+        nan_pose = standard_messages(time.time_ns())[tp.EFFECTOR_POSE]
+        nan_pose.pose.position.x = float("nan")
+        g.observer.publish(tp.EFFECTOR_POSE, nan_pose)
+        assert g.observer.spin_until(lambda: g.observer.diagnostics["policy_node"].get("rejected_non_finite"), 10)
+        assert g.alive("policy_node")
     per_chunk = window_s / (HORIZON * DT_S)   # 20 decisions in 5 s at h = 5, 20 Hz
     print(json.dumps({"joint_states_hz": round(rate, 1), "decisions_per_s": in_window / window_s,
                       "expected_per_s": per_chunk / window_s, "stale_ticks": diag.get("stale_ticks", "0")}))
