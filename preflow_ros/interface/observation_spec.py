@@ -85,9 +85,6 @@ class Entry:
     def size(self) -> int:
         return len(self.names)
 
-    def labels(self) -> list[str]:
-        return [f"{self.topic}/{self.joint_field + '/' if self.joint_field else ''}{n}" for n in self.names]
-
 
 @dataclass(frozen=True)
 class JointCommand:
@@ -116,9 +113,6 @@ class ObservationSpec:
     def sources(self) -> dict[str, str]:
         """topic -> message kind (a key of MESSAGE_TYPES), in the order the topics first appear."""
         return {e.topic: e.kind for e in self.entries}
-
-    def labels(self) -> list[str]:
-        return [label for e in self.entries for label in e.labels()]
 
     def check_size(self, obs_dim: int) -> None:
         if self.size != obs_dim:
@@ -403,10 +397,3 @@ class ObservationAssembler:
                 raise ObservationUnavailable("before_episode", f"{early} stamped before the episode's start")
         parts = [self.readings[e.topic].values[i] for i, e in enumerate(self.spec.entries)]
         return min(r.stamp_ns for r in self.readings.values()), np.concatenate(parts)
-
-
-def describe(spec: ObservationSpec | None) -> str:
-    if spec is None:
-        return FLAT
-    return f"{spec.name} ({len(spec.sources)} topics, {spec.size} values)"
-
