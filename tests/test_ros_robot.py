@@ -139,9 +139,12 @@ def test_joint_states_at_500_hz_best_effort_give_one_decision_per_chunk(tmp_path
         driver.start()
         try:
             assert g.observer.spin_until(lambda: len(decisions) >= 3, 60), g.log("policy_node")[-2000:]
-            first, sent = time.perf_counter(), counts[tp.JOINT_STATES]
+            # from half a chunk after a decision: the window's edges lie between decisions, not on one
+            start = decisions[-1] + HORIZON * DT_S / 2
+            g.observer.spin_until(lambda: time.perf_counter() >= start, 5)
+            sent = counts[tp.JOINT_STATES]
             g.observer.spin_for(window_s)
-            in_window = sum(first < t <= first + window_s for t in decisions)
+            in_window = sum(start < t <= start + window_s for t in decisions)
             rate = (counts[tp.JOINT_STATES] - sent) / window_s
         finally:
             stop.set()
@@ -157,7 +160,7 @@ def test_joint_states_at_500_hz_best_effort_give_one_decision_per_chunk(tmp_path
     print(json.dumps({"joint_states_hz": round(rate, 1), "decisions_per_s": in_window / window_s,
                       "expected_per_s": per_chunk / window_s, "stale_ticks": diag.get("stale_ticks", "0")}))
     assert rate >= 400, f"the driver published joint_states at {rate:.0f} Hz only"
-    assert abs(in_window - per_chunk) <= 0.1 * per_chunk, (in_window, per_chunk)
+    assert abs(in_window - per_chunk) <= 0.1 * per_chunk, (in_window, per_chunk, diag)
     assert not any(k.startswith("rejected_") for k in diag), diag
 
 
