@@ -4,7 +4,8 @@ command interface, sim time from the bridge's /clock, freshness, and one decisio
 - `preflow demo --observation-spec standard --command-interface twist` (lockstep, use_sim_time on the node) makes
   the same decisions as the flat vector with the chunk interface, and as in-process evaluation, on the same seeds;
 - the real bridge in real time publishes /clock; with use_sim_time the node's max_observation_age holds against
-  it, and a source that goes stale stops the decisions and brings the watchdog's hold in time;
+  it, and a source that goes stale stops the decisions and brings the watchdog's hold in time; QoS set by
+  parameter on both nodes shows on the graph;
 - a best-effort driver's joint_states at 500 Hz connects, and the node decides once per chunk, not per message.
 """
 from __future__ import annotations
@@ -185,10 +186,18 @@ def test_sim_time_freshness_and_a_stale_source_bring_the_watchdog_hold(tmp_path,
         g.observer.subscribe(tp.cube_pose(0), PoseStamped, relay)
         g.observer.subscribe(tp.LATENCY, Float32, lambda m: decisions.append(time.perf_counter()))
         g.observer.subscribe(tp.HOLD, String, lambda m: holds.append((time.perf_counter(), json.loads(m.data))))
+        # QoS by parameter, on both nodes: the node reads gripper/state reliably, the bridge offers effector/pose
+        # best effort (which the node's best-effort default takes)
         g.start("policy_node", checkpoint=str(checkpoint), observation_spec=str(spec), command_interface="twist",
-                use_sim_time=True, max_observation_age=0.2, observation_timeout=timeout)
-        g.start("sim_bridge", episodes=1, mode="realtime", command_interface="twist")
+                use_sim_time=True, max_observation_age=0.2, observation_timeout=timeout,
+                **tp.qos_overrides([tp.GRIPPER_STATE], "subscription", reliability="reliable"))
+        g.start("sim_bridge", episodes=1, mode="realtime", command_interface="twist",
+                **tp.qos_overrides([tp.EFFECTOR_POSE], "publisher", reliability="best_effort"))
         assert g.observer.spin_until(lambda: len(decisions) >= 8, 90), g.log("policy_node")[-3000:]
+        reliability = {(t, kind): {i.qos_profile.reliability for i in info(f"/{t}")}
+                       for t in (tp.GRIPPER_STATE, tp.EFFECTOR_POSE) for kind, info in
+                       (("sub", g.observer.node.get_subscriptions_info_by_topic),
+                        ("pub", g.observer.node.get_publishers_info_by_topic))}
         relaying[0] = False
         assert g.observer.spin_until(lambda: holds, 10), g.log("policy_node")[-3000:]
         g.observer.spin_for(0.5)
@@ -197,6 +206,10 @@ def test_sim_time_freshness_and_a_stale_source_bring_the_watchdog_hold(tmp_path,
         policy, bridge = g.observer.diagnostics["policy_node"], g.observer.diagnostics["sim_bridge"]
     waited_ms = (holds[0][0] - last_decision) * 1e3
     print(json.dumps({"last_decision_to_hold_ms": round(waited_ms, 1), "stale_ticks": policy.get("stale_ticks")}))
+    assert reliability == {(tp.GRIPPER_STATE, "sub"): {ReliabilityPolicy.RELIABLE},
+                           (tp.GRIPPER_STATE, "pub"): {ReliabilityPolicy.RELIABLE},
+                           (tp.EFFECTOR_POSE, "sub"): {ReliabilityPolicy.BEST_EFFORT},
+                           (tp.EFFECTOR_POSE, "pub"): {ReliabilityPolicy.BEST_EFFORT}}, reliability
     assert [h["reason"] for _, h in holds] == ["watchdog"]
     assert timeout * 1e3 - 10 <= waited_ms <= timeout * 1e3 + DT_S * 1e3, waited_ms
     assert int(policy["stale_ticks"]) >= 1 and int(policy["watchdog_holds"]) == 1
