@@ -54,7 +54,6 @@ def add_arguments(p) -> None:
     p.add_argument("--rrd", default=None, help="write a Rerun .rrd (a directory when replaying several bags)")
     p.add_argument("--recover", action="store_true",
                    help="turn a crashed .mcap.partial into a valid .incomplete.mcap before replaying it")
-    p.add_argument("--json", default=None, help="write the report here")
 
 
 def _replay_policy(ep, checkpoint: str | None):

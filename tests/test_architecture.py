@@ -32,10 +32,20 @@ def _imports(path: Path) -> set[str]:
     return names
 
 
+def _named_commands(path: Path) -> set[str]:
+    """The modules a command table names, `Command("trainer.studies.bench", ...)`: imported when that command
+    runs (trainer/command_runner.py), so at run time an edge like any import."""
+    return {node.args[0].value for node in ast.walk(ast.parse(path.read_text()))
+            if isinstance(node, ast.Call) and getattr(node.func, "id", None) == "Command" and node.args
+            and isinstance(node.args[0], ast.Constant) and isinstance(node.args[0].value, str)}
+
+
 @pytest.mark.unit
 def test_no_import_cycle_between_project_modules():
+    """Command tables count: a command that imported the table naming it would be a loop at run time."""
     mods = _modules()
-    graph = {m: {d for d in _imports(p) if d in mods and d != m and d not in PACKAGES} for m, p in mods.items()}
+    graph = {m: {d for d in _imports(p) | _named_commands(p) if d in mods and d != m and d not in PACKAGES}
+             for m, p in mods.items()}
     done, cycles = set(), []
 
     def visit(m, stack):
@@ -77,22 +87,23 @@ def test_the_trainer_runs_without_ros():
 
 
 # The rooms of docs/design.md and what each may import (function-level imports included). A module's room is
-# the longest prefix listed; the entry points (the two `cli` modules) may import anything.
+# the longest prefix listed. No module is exempt: the two `cli` modules import only the command runner (and the
+# trainer's table); the commands they name are checked below.
 ROOMS = {
     "trainer": {"trainer"},                                  # the algorithm: never a study, never the ROS side
     "trainer.studies": {"trainer", "trainer.studies"},
     "trainer.commands": {"trainer", "trainer.studies", "trainer.commands"},
     "preflow_ros.interface": {"trainer", "preflow_ros.interface"},
-    "preflow_ros.bags": {"trainer", "trainer.commands", "preflow_ros.interface", "preflow_ros.bags"},
+    "preflow_ros.bags": {"trainer", "preflow_ros.interface", "preflow_ros.bags"},
     "preflow_ros.viz": {"trainer", "preflow_ros.interface", "preflow_ros.viz"},
     "preflow_ros": {"trainer", "preflow_ros.interface", "preflow_ros.bags", "preflow_ros.viz", "preflow_ros"},
-    "preflow_ros.graph": {"trainer", "trainer.commands", "preflow_ros.interface", "preflow_ros.bags",
-                          "preflow_ros.viz", "preflow_ros", "preflow_ros.graph", "sim_bridge"},
+    "preflow_ros.graph": {"trainer", "preflow_ros.interface", "preflow_ros.bags", "preflow_ros.viz", "preflow_ros",
+                          "preflow_ros.graph", "sim_bridge"},
     "preflow_ros.bench": {"trainer", "trainer.studies", "trainer.commands", "preflow_ros.interface", "preflow_ros.bags",
                           "preflow_ros.viz", "preflow_ros", "preflow_ros.graph", "preflow_ros.bench", "sim_bridge"},
     "sim_bridge": {"trainer", "preflow_ros.interface", "sim_bridge"},
 }
-ENTRY_POINTS = {"trainer.cli", "preflow_ros.cli"}
+ENTRY_POINTS = {"trainer.cli", "preflow_ros.cli"}  # the command tables: what `preflow` can run
 
 
 def room(module: str) -> str:
@@ -104,8 +115,6 @@ def test_every_import_goes_in_an_allowed_direction():
     mods = _modules()
     wrong = []
     for m, path in mods.items():
-        if m in ENTRY_POINTS:
-            continue
         for d in _imports(path):
             if d in mods and d not in PACKAGES and room(d) not in ROOMS[room(m)]:
                 wrong.append(f"{m} ({room(m)}) -> {d} ({room(d)})")
@@ -116,3 +125,19 @@ def test_every_import_goes_in_an_allowed_direction():
 def test_every_module_lives_in_a_room_the_design_names():
     design = (ROOT / "docs" / "design.md").read_text()
     assert all(f"`{r.replace('.', '/')}/`" in design for r in ROOMS), "docs/design.md must name every room"
+
+
+@pytest.mark.unit
+def test_nothing_imports_a_command_table_and_every_named_command_has_the_one_shape():
+    """The tables name commands as strings and nothing imports a table (a benchmark's `standalone` is in
+    trainer/command_runner.py), so the table is the top of the graph; each name is a module with
+    `add_arguments` and `run`."""
+    mods = _modules()
+    importers = sorted(f"{m} -> {d}" for m, p in mods.items() for d in _imports(p) & ENTRY_POINTS
+                       if m not in ENTRY_POINTS)
+    assert not importers, "a module imports a command table: " + "; ".join(importers)
+    named = set().union(*(_named_commands(mods[m]) for m in ENTRY_POINTS))
+    assert len(named) >= 19 and named <= set(mods), sorted(named - set(mods))
+    for m in named:
+        functions = {n.name for n in ast.parse(mods[m].read_text()).body if isinstance(n, ast.FunctionDef)}
+        assert {"add_arguments", "run"} <= functions, f"{m} is named as a command but lacks add_arguments/run"

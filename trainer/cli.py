@@ -14,95 +14,69 @@
     preflow refine-probe --checkpoint RUN/snapshots/step_0050000 --dataset-path D.npz   # is the refinement timid?
     preflow screen runs/cube-double-screen               # each method's configuration from offline validation
 
-Every command is a module with `HELP`, `add_arguments(parser)` and `run(args) -> dict` (which calls a typed
-function), imported only when used, so `preflow train` never loads rclpy; preflow_ros adds its own
-(`preflow_ros/cli.py`). A benchmark run as `python -m MODULE` has the same shape and `main = standalone(...)`.
+Every command is a module with `add_arguments(parser)` and `run(args) -> dict` (which calls a typed function;
+trainer/command_runner.py), listed below with its one-line help, and imported only when it is the command run:
+`preflow --help` imports none, `preflow train` never loads rclpy. preflow_ros adds its own (`preflow_ros/cli.py`).
 Errors the user can fix (trainer/errors.py: unknown env, missing/corrupt dataset, bad checkpoint, bad
 argument) print one clear line and exit 2; anything else is a bug and keeps its traceback.
 """
 from __future__ import annotations
 
 import argparse
-import importlib
-import json
 import sys
-from pathlib import Path
 
-from trainer.errors import UserError
+from trainer.command_runner import Command, add_command_arguments, run_command
 
-# Exactly the project's own errors (trainer/errors.py): anything else is a bug and keeps its traceback.
-USER_ERRORS = (UserError,)
-
-TRAINER_COMMANDS = {"data": "trainer.commands.data", "train": "trainer.commands.train",
-                    "eval": "trainer.commands.eval", "toy": "trainer.commands.toy",
-                    "select": "trainer.studies.select", "ablate": "trainer.studies.ablate",
-                    "diagnose": "trainer.studies.diagnose", "toy-study": "trainer.studies.toy_study",
-                    "bench": "trainer.studies.bench", "sweep": "trainer.studies.sweep",
-                    "report": "trainer.studies.report", "compare": "trainer.studies.compare",
-                    "q-gain": "trainer.studies.q_gain", "refine-probe": "trainer.studies.refine_probe",
-                    "screen": "trainer.studies.screen"}
-
-
-class LazyCommand:
-    """Stands in for a command module (HELP, add_arguments, run); imported only when used."""
-
-    def __init__(self, module: str):
-        self._name, self._module = module, None
-
-    def load(self):
-        if self._module is None:
-            self._module = importlib.import_module(self._name)
-        return self._module
-
-    def __getattr__(self, attr):
-        return getattr(self.load(), attr)
-
-
-def _write_json(path: str | None, payload: dict) -> None:
-    if path:
-        Path(path).parent.mkdir(parents=True, exist_ok=True)
-        Path(path).write_text(json.dumps(payload, indent=2))
+TRAINER_COMMANDS = {
+    "data": Command("trainer.commands.data", "datasets: `data generate` an OGBench play dataset with the oracles"),
+    "train": Command("trainer.commands.train",
+                     "offline training with periodic evaluation (then online with --online-steps)"),
+    "eval": Command("trainer.commands.eval", "evaluate a checkpoint (default: the embedded policy)"),
+    "toy": Command("trainer.commands.toy", "the three-peak bandit of App. toy-edit-family (flow / Gaussian / QAM)"),
+    "select": Command("trainer.studies.select", "choose the checkpoint, then K and delta, on validation seeds"),
+    "ablate": Command("trainer.studies.ablate", "ablation of selection and refinement on one checkpoint: "
+                                                "K=1/delta=0, K=1/delta, K/delta=0, K/delta"),
+    "diagnose": Command("trainer.studies.diagnose",
+                        "does the critic rank the behavior flow's K proposals like the returns that follow them?"),
+    "toy-study": Command("trainer.studies.toy_study", "the toy's mode-collapse investigation: variants of the "
+                                                      "refinement-flow update, several seeds"),
+    "bench": Command("trainer.studies.bench", "time training updates (PReFlow, QAM, editor) and action generation"),
+    "sweep": Command("trainer.studies.sweep", "run a grid of training runs as Ray tasks (local Ray or a cluster)"),
+    "report": Command("trainer.studies.report",
+                      "aggregate runs into success tables with 95% CIs and learning curves"),
+    "compare": Command("trainer.studies.compare",
+                       "PReFlow against the baselines: offline and online ends on the same test episodes, paired"),
+    "q-gain": Command("trainer.studies.q_gain",
+                      "how far each policy's chunk beats its behavior flow under its own critic (no simulator)"),
+    "refine-probe": Command("trainer.studies.refine_probe", "probe PReFlow's refinement: its training trace, its "
+                                                            "learned mean against the tilt's, acting variants"),
+    "screen": Command("trainer.studies.screen",
+                      "choose each method's configuration from offline screening runs' validation curves"),
+}
 
 
-def _call(prog: str, module, args) -> int:
-    """Run a parsed command: its result to `--json`, a user error as one line and exit code 2."""
-    try:
-        _write_json(getattr(args, "json", None), module.run(args) or {})
-    except USER_ERRORS as e:
-        print(f"{prog}: error: {e}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print("interrupted", file=sys.stderr)
-        return 130
-    return 0
+def _chosen(argv: list[str]) -> str | None:
+    """The command named on the line: the first word that is not an option (the top level takes no values)."""
+    return next((a for a in argv if not a.startswith("-")), None)
 
 
-def main(argv: list[str] | None = None, extra_commands: dict[str, str] | None = None) -> int:
-    """Run `preflow`. `extra_commands` maps name -> module path (how preflow_ros adds demo, replay, ...)."""
-    commands = {name: LazyCommand(path) for name, path in {**TRAINER_COMMANDS, **(extra_commands or {})}.items()}
+def main(argv: list[str] | None = None, extra_commands: dict[str, Command] | None = None) -> int:
+    """Run `preflow`. `extra_commands` adds name -> Command (how preflow_ros adds demo, replay, ...). Every
+    command gets a parser with its help line; only the chosen one's module is imported and its arguments added."""
+    argv = sys.argv[1:] if argv is None else list(argv)
+    commands = {**TRAINER_COMMANDS, **(extra_commands or {})}
     parser = argparse.ArgumentParser(prog="preflow", description="PReFlow trainer and ROS 2 tools.")
     sub = parser.add_subparsers(dest="command", required=True)
-    for name, module in commands.items():
-        module.add_arguments(sub.add_parser(name, help=module.HELP.replace("%", "%%"),
-                                            description=module.load().__doc__,
-                                            epilog=getattr(module.load(), "EPILOG", None),
-                                            formatter_class=argparse.RawDescriptionHelpFormatter))
-    args, extra = parser.parse_known_args(argv)
-    if extra and not getattr(commands[args.command].load(), "ACCEPTS_OVERRIDES", False):
+    parsers = {name: sub.add_parser(name, help=command.help.replace("%", "%%")) for name, command in commands.items()}
+    name = _chosen(argv)
+    module = commands[name].load() if name in commands else None
+    if module is not None:
+        add_command_arguments(parsers[name], module)
+    args, extra = parser.parse_known_args(argv)  # an unknown or missing command ends here, with argparse's message
+    if extra and not getattr(module, "ACCEPTS_OVERRIDES", False):
         parser.error(f"unrecognised arguments: {' '.join(extra)}")
     args.overrides = extra  # `--agent.x V` for the commands that train
-    return _call(f"preflow {args.command}", commands[args.command], args)
-
-
-def standalone(module_name: str):
-    """`main(argv)` for a command module run as `python -m MODULE` (the benchmarks): the same parser and run."""
-    def main(argv: list[str] | None = None) -> int:
-        module = importlib.import_module(module_name)
-        parser = argparse.ArgumentParser(prog=f"python -m {module_name}", description=module.__doc__,
-                                         formatter_class=argparse.RawDescriptionHelpFormatter)
-        module.add_arguments(parser)
-        return _call(parser.prog, module, parser.parse_args(argv))
-    return main
+    return run_command(f"preflow {args.command}", module, args)
 
 
 if __name__ == "__main__":

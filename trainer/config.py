@@ -1,6 +1,7 @@
 """Typed configs: plain dataclasses, per-domain YAML defaults, dotted command-line overrides.
 
 Precedence: dataclass defaults < `trainer/configs/<domain>.yaml` < `--config FILE` < `--agent.x=V`.
+Imports no torch (nor does anything it imports), so reading a config, and every command's `--help`, stays light.
 """
 from __future__ import annotations
 
@@ -12,22 +13,21 @@ from typing import Any
 import yaml
 
 from trainer.agents import METHOD_NAMES
-from trainer.agents.editor import EditorKnobs
-from trainer.agents.preflow import PReFlowKnobs
-from trainer.agents.qam import QAMKnobs
+from trainer.agents.knobs import EditorKnobs, PReFlowKnobs, QAMKnobs
 from trainer.errors import ConfigError
-from trainer.precision import PRECISIONS  # resolved and applied there
 
 CONFIG_DIR = Path(__file__).parent / "configs"
 ACTIVATION_NAMES = ("gelu_tanh", "gelu")
 SELECTIONS = ("argmax", "softmax", "uniform")
+PRECISIONS = ("fp32", "bf16", "auto")  # resolved and applied by trainer/precision.py
 
 
 @dataclass
 class AgentConfig(EditorKnobs, QAMKnobs, PReFlowKnobs):
-    """An agent's hyperparameters: the knobs every method shares, here, and each method's own, declared in
-    its agent file (`PReFlowKnobs`, `QAMKnobs`, `EditorKnobs`) and inherited, so a config, a checkpoint
-    and `--agent.x` stay one flat namespace (paper App. hparams, Table tab:app-domain; docs/qam-reference.md §8)."""
+    """An agent's hyperparameters: the knobs every method shares, here, and each method's own, declared under
+    its name in trainer/agents/knobs.py (`PReFlowKnobs`, `QAMKnobs`, `EditorKnobs`) and inherited, so a config, a
+    checkpoint and `--agent.x` stay one flat namespace (paper App. hparams, Table tab:app-domain; docs/qam-reference.md
+    §8)."""
 
     method: str = "preflow"        # preflow | qam (edit_scale > 0: QAM-E) | editor (FEdit/EXPO); see agents/
     hidden: tuple[int, ...] = (512, 512, 512, 512)  # every MLP's hidden layers (critic, both flows)

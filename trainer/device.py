@@ -7,16 +7,21 @@ Checkpoints are device-free (safetensors, trainer/checkpoint.py): whatever devic
 Random streams stay on the CPU where reproducibility is promised: a policy's per-episode generator draws its
 noise on the CPU and moves it (trainer/agents/base.py `standard_normal`), so an episode's chunks do not depend on
 the device or on the batch it is decided in. Training's own draws use the device's generator (fast, seeded).
+
+`add_device_argument` is called while a command's parser is built, for `--help` too, so this module loads torch
+only inside the functions that ask it about devices (`import torch` there costs nothing once torch is loaded).
 """
 from __future__ import annotations
 
 import argparse
 import re
 from dataclasses import dataclass
-
-import torch
+from typing import TYPE_CHECKING
 
 from trainer.errors import UserError
+
+if TYPE_CHECKING:
+    import torch
 
 DEVICE_CHOICES = "auto|cpu|cuda|cuda:N"
 DEVICE_HELP = "where to compute: auto (CUDA when present, else CPU), cpu, cuda or cuda:N (default auto)"
@@ -28,6 +33,8 @@ class DeviceError(UserError, ValueError):
 
 def resolve_device(name: str | torch.device | None = "auto") -> torch.device:
     """'auto' | 'cpu' | 'cuda' | 'cuda:N' -> a torch.device this machine has."""
+    import torch
+
     if isinstance(name, torch.device):
         name = str(name)
     name = (name or "auto").strip().lower()
@@ -63,11 +70,15 @@ def add_device_argument(p: argparse.ArgumentParser, default: str | None = "auto"
 
 
 def is_cuda(device: str | torch.device) -> bool:
+    import torch
+
     return torch.device(device).type == "cuda"
 
 
 def synchronize(device: str | torch.device) -> None:
     """Wait for the device's queued work (timings); nothing to wait for on the CPU."""
+    import torch
+
     if is_cuda(device):
         torch.cuda.synchronize(device)
 

@@ -19,11 +19,10 @@ import os
 import torch
 from torch.nn import functional as F
 
+from trainer.config import PRECISIONS  # `agent.precision`'s choices, declared with the config (no torch there)
 from trainer.errors import UserError
 
-PRECISIONS = ("fp32", "bf16", "auto")  # `agent.precision` (trainer/config.py) takes its choices from here
-
-__all__ = ["PRECISIONS", "PrecisionError", "bf16_supported", "compute_precision", "fastest_kernels", "gradient_cosines",
+__all__ = ["PrecisionError", "bf16_supported", "compute_precision", "fastest_kernels", "gradient_cosines",
            "preferred_precision", "resolve_precision"]
 
 # Set to 1 to behave as a CPU without bf16 kernels (tests the fallback on machines that have them).

@@ -17,9 +17,13 @@ import json
 from dataclasses import dataclass
 from pathlib import Path
 
+from preflow_ros.bags.transitions import FAMILY_KEYS, Expectation, load_bag_transitions
+from trainer.checkpoint import read_config
+from trainer.data.episodes import DecisionBuffer, UnionSampler
 from trainer.errors import ConfigError
+from trainer.run_config import add_train_arguments, config_from_args
+from trainer.train import TrainingData, dataset_training_data, train
 
-HELP = "fine-tune a checkpoint on recorded episode bags (alone or with its dataset)"
 ACCEPTS_OVERRIDES = True  # `--agent.x V` as for `preflow train`
 
 
@@ -35,11 +39,6 @@ class BagOptions:
 def bag_training_data(cfg, bags: BagOptions):
     """The recorded episodes as chunk transitions, in union with the offline dataset when the config names
     one (the online phase's rule). Writes `<out>/bags.json` once the bags have been read."""
-    from preflow_ros.bags.transitions import FAMILY_KEYS, Expectation, load_bag_transitions
-    from trainer.checkpoint import read_config
-    from trainer.data.episodes import DecisionBuffer, UnionSampler
-    from trainer.train import TrainingData, dataset_training_data
-
     ckpt = read_config(cfg.init_checkpoint)
     expect = Expectation(cfg.env, ckpt["obs_dim"], ckpt["action_dim"], {k: ckpt[k] for k in FAMILY_KEYS},
                          bags.any_checkpoint)
@@ -60,10 +59,8 @@ def bag_training_data(cfg, bags: BagOptions):
 
 
 def finetune(cfg, bags: BagOptions, resume: bool = False, progress: bool = True) -> dict:
-    """Train `cfg` (a config with `init_checkpoint`, e.g. `trainer.commands.train.train_config(checkpoint=...)`) on
+    """Train `cfg` (a config with `init_checkpoint`, e.g. `trainer.run_config.train_config(checkpoint=...)`) on
     the bags; returns the run summary."""
-    from trainer.train import train
-
     if not cfg.init_checkpoint:
         raise ConfigError("preflow finetune needs --checkpoint: the policy to start from (the one that "
                           "recorded the bags, or another of its family)")
@@ -73,8 +70,6 @@ def finetune(cfg, bags: BagOptions, resume: bool = False, progress: bool = True)
 
 
 def add_arguments(p) -> None:
-    from trainer.commands.train import add_train_arguments
-
     add_train_arguments(p)
     p.add_argument("--checkpoint", default=None, help="the checkpoint to fine-tune (a shipped policy's name or a "
                                                       "directory); required")
@@ -88,8 +83,6 @@ def add_arguments(p) -> None:
 
 
 def run(args) -> dict:
-    from trainer.commands.train import config_from_args
-
     if args.bags_share is not None and not 0 < args.bags_share < 1:
         raise ConfigError(f"--bags-share must be in (0, 1), got {args.bags_share}")
     bags = BagOptions(args.bags, args.bags_incomplete, args.bags_skip_bad, args.bags_any_checkpoint, args.bags_share)

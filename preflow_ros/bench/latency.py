@@ -27,7 +27,7 @@ import numpy as np
 
 from preflow_ros.graph.private_graph import PrivateGraph
 from preflow_ros.interface import conversions as cv
-from trainer.cli import standalone
+from trainer.command_runner import standalone
 from trainer.machine import describe, machine_info
 
 ENV = "cube-single-play-singletask-task1-v0"
@@ -144,7 +144,6 @@ def add_arguments(p) -> None:
     p.add_argument("--ks", default="1,8")
     p.add_argument("--checkpoint", default=None, help="a cube-single checkpoint (shipped name or directory) to "
                                                       "serve instead of the random-init paper-size one")
-    p.add_argument("--json", default=None)
 
 
 def run(args) -> dict:
@@ -161,14 +160,12 @@ def run(args) -> dict:
         print(json.dumps(out["latency"][-1]), flush=True)
         out["throughput"].append(measure_throughput(ckpt, k, args.episodes, args.threads, work))
         print(json.dumps(out["throughput"][-1]), flush=True)
-    return finish(out, args.json)
+    return finish(out)
 
 
-def finish(out: dict, json_path: str | None) -> dict:
-    """Stamp the end-of-run load average and write the results (shared by the ROS benchmarks)."""
+def finish(out: dict) -> dict:
+    """Stamp the end-of-run load average (shared by the ROS benchmarks); `--json` writes what `run` returns."""
     out["machine"]["load_avg_end"] = os.getloadavg()
-    if json_path:
-        Path(json_path).write_text(json.dumps(out, indent=2))
     return out
 
 

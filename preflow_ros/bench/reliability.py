@@ -23,7 +23,7 @@ from pathlib import Path
 from preflow_ros.bench.latency import DRIVER, ENV, _percentiles, finish, observation_pool
 from preflow_ros.graph.private_graph import PrivateGraph
 from preflow_ros.interface import conversions as cv
-from trainer.cli import standalone
+from trainer.command_runner import standalone
 from trainer.machine import describe, machine_info
 from trainer.studies.bench import busy_process
 
@@ -111,7 +111,6 @@ def add_arguments(p) -> None:
     p.add_argument("--episodes", type=int, default=3, help="episodes per flood measurement")
     p.add_argument("--flood-rate", type=float, default=1000.0, help="stale chunks per second in the flood")
     p.add_argument("--skip-threads", action="store_true", help="only the flood measurement")
-    p.add_argument("--json", default=None)
 
 
 def run(args) -> dict:
@@ -127,7 +126,7 @@ def run(args) -> dict:
     for rate, resend in ((0.0, 0.1), (args.flood_rate, 1.0), (args.flood_rate, 0.1)):
         out["flood"].append(measure_flood(rate, args.episodes, work, resend))
         print(json.dumps(out["flood"][-1]), flush=True)
-    return finish(out, args.json)
+    return finish(out)
 
 
 main = standalone("preflow_ros.bench.reliability")

@@ -21,7 +21,7 @@ import numpy as np
 from preflow_ros.bench.latency import DRIVER, ENV, _percentiles, finish, observation_pool
 from preflow_ros.graph.private_graph import PrivateGraph
 from preflow_ros.interface import conversions as cv
-from trainer.cli import standalone
+from trainer.command_runner import standalone
 from trainer.machine import describe, machine_info
 
 DT_NS = 50_000_000
@@ -95,7 +95,6 @@ def add_arguments(p) -> None:
     p.add_argument("--trials", type=int, default=50)
     p.add_argument("--timeout", type=float, default=0.5, help="the node's observation_timeout (s)")
     p.add_argument("--checkpoint", default="", help="policy to serve ('' = the embedded default)")
-    p.add_argument("--json", default=None)
 
 
 def run(args) -> dict:
@@ -105,7 +104,7 @@ def run(args) -> dict:
     out = {"machine": machine, **measure(args.trials, args.timeout, Path(tempfile.mkdtemp(prefix="preflow_watchdog_")),
                                      args.checkpoint)}
     print(json.dumps(out["summary"], indent=2), flush=True)
-    return finish(out, args.json)
+    return finish(out)
 
 
 main = standalone("preflow_ros.bench.watchdog")

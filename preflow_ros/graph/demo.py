@@ -39,7 +39,6 @@ def add_arguments(p) -> None:
                    help="with --inference-delay: the execution strategy (docs/realtime.md; default naive)")
     p.add_argument("--no-rerun", action="store_true", help="do not write the .rrd")
     p.add_argument("--timeout", type=float, default=600.0, help="give up after this many seconds")
-    p.add_argument("--json", help="write the summary here")
 
 
 def _policy_env(checkpoint: str | None) -> str:

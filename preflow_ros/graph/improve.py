@@ -22,7 +22,6 @@ from pathlib import Path
 
 from trainer.errors import ConfigError
 
-HELP = "deploy, record episode bags, fine-tune on them, redeploy (R rounds), with success per round"
 EVAL_SEED = 700_000  # held-out seeds: far from demo/eval defaults and from the served seeds
 
 
@@ -44,7 +43,6 @@ def add_arguments(p) -> None:
     p.add_argument("--device", default="auto", metavar="auto|cpu|cuda|cuda:N",
                    help="where fine-tuning and evaluation compute (default auto: CUDA when present); the served "
                         "policy node keeps its own `device` parameter")
-    p.add_argument("--json", help="write the summary here")
 
 
 def _serve(checkpoint: str | None, out: Path, episodes: int, seed: int) -> list[Path]:
@@ -62,8 +60,8 @@ def _serve(checkpoint: str | None, out: Path, episodes: int, seed: int) -> list[
 
 def _finetune(start: str | None, bag_dirs: list[Path], args, out: Path) -> Path:
     from preflow_ros.bags.finetune import BagOptions, finetune
-    from trainer.commands.train import train_config
     from trainer.policy import EMBEDDED_POLICY
+    from trainer.run_config import train_config
     from trainer.train import train
 
     ckpt = out / "checkpoint"

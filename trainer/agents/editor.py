@@ -2,38 +2,20 @@
 bounded edit (`trainer/editor.py`). Same critic, behavior flow and data pipeline as PReFlow (`base.py`).
 `editor_decision` (choose among K base samples by Q, then edit) is also QAM-E's (`qam.py`).
 
-Knobs: `edit_scale` (the edit's bound, > 0; preset 0.2), with K = `num_proposals` base samples, and with K > 1
-`editor_selection`: `edited` (the default) edits every base sample and keeps the edited chunk with the highest Q,
-as QAM's FEdit does with `best_of_n`; `proposals` keeps the base sample with the highest Q and edits that one.
+Knobs (`EditorKnobs`, in `knobs.py`): `edit_scale` (the edit's bound, > 0; preset 0.2), with K = `num_proposals`
+base samples, and with K > 1 `editor_selection`: `edited` (the default) edits every base sample and keeps the edited
+chunk with the highest Q, as QAM's FEdit does with `best_of_n`; `proposals` keeps the base sample with the highest Q
+and edits that one.
 At action time the bound is FEdit's delta: `set_delta` changes it as it changes PReFlow's refinement scale (0: the
 behavior flow alone), so `preflow eval --delta`, `preflow ablate` and the policy node's `delta` read the same on both.
 """
 from __future__ import annotations
-
-from dataclasses import dataclass
 
 import torch
 
 from trainer.agents.base import ActorCritic, ChunkDecision, standard_normal
 from trainer.editor import GaussianEditor
 from trainer.errors import ConfigError
-
-EDITOR_SELECTIONS = ("edited", "proposals")
-
-
-@dataclass
-class EditorKnobs:
-    """The Gaussian editor's knob (FEdit, and QAM-E on top of QAM); part of `AgentConfig`."""
-
-    edit_scale: float = 0.0        # Gaussian editor scale (QAM-E, FEdit); 0 = no editor
-    editor_selection: str = "edited"  # K > 1: edited (edit all K, best edited chunk by Q: QAM's best_of_n) |
-                                      # proposals (best base sample by Q, then edit it)
-
-    def check_editor_knobs(self) -> None:
-        if getattr(self, "method", None) == "editor" and self.edit_scale <= 0:
-            raise ConfigError(f"the editor method needs edit_scale > 0, got {self.edit_scale}")
-        if self.editor_selection not in EDITOR_SELECTIONS:
-            raise ConfigError(f"editor_selection must be one of {EDITOR_SELECTIONS}, got {self.editor_selection!r}")
 
 
 class EditorAgent(ActorCritic):

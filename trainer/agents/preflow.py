@@ -2,11 +2,10 @@
 
 Read next to the paper: `act` is Algorithm preflow-action, `actor_loss` is Algorithm PReFlow plus the
 temperature update (App. autotau); the critic and behavior-flow losses are shared (`base.py`) and
-together make Algorithm preflow-full. `trainer.update.update_step` owns optimizer and targets.
+together make Algorithm preflow-full. `trainer.update.update_step` owns optimizer and targets. Its knobs
+(`PReFlowKnobs`: refinement, delta, tau, auto_tau, dispersion_target) are in `knobs.py`.
 """
 from __future__ import annotations
-
-from dataclasses import dataclass
 
 import torch
 from torch import nn
@@ -15,27 +14,6 @@ from trainer.agents.base import ActorCritic, ChunkDecision, standard_normal
 from trainer.errors import ConfigError
 from trainer.flows import CommittedPrefix
 from trainer.refinement import REFINEMENT_CLASSES
-
-REFINEMENTS = ("flow", "gaussian", "none")
-
-
-@dataclass
-class PReFlowKnobs:
-    """The knobs only PReFlow reads (paper App. hparams, Table tab:app-domain); part of `AgentConfig`."""
-
-    refinement: str = "flow"       # flow | gaussian (App. abl-edit-family) | none (delta = 0)
-    delta: float = 0.1             # refinement scale: a~ = a + delta * y
-    tau: float = 3.0               # inverse temperature (fixed, or the initial value when auto_tau)
-    auto_tau: bool = False         # adapt tau toward dispersion target c (App. autotau)
-    dispersion_target: float = 2.0  # c
-
-    def check_preflow_knobs(self) -> None:
-        if self.refinement not in REFINEMENTS:
-            raise ConfigError(f"refinement must be one of {REFINEMENTS}, got {self.refinement!r}")
-        if self.tau <= 0:
-            raise ConfigError(f"tau must be > 0, got {self.tau}")
-        if self.delta < 0:
-            raise ConfigError(f"delta must be >= 0, got {self.delta}")
 
 
 class PReFlowAgent(ActorCritic):

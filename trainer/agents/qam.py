@@ -4,12 +4,11 @@ and data pipeline as PReFlow (`base.py`); the editor's decision rule is shared w
 QAM fine-tunes a separate fast flow f_theta against the EMA behavior flow as reference: memoryless
 SDE rollout (eq. memoryless-sde), the lean adjoint solved backward with vector-Jacobian products
 through the reference drift (eq. lean-adjoint), and the AM regression (eq. adjoint matching).
-Discretisation exactly as QAM's code (docs/qam-reference.md §7).
+Discretisation exactly as QAM's code (docs/qam-reference.md §7). Its knob (`QAMKnobs`) is in `knobs.py`.
 """
 from __future__ import annotations
 
 import copy
-from dataclasses import dataclass
 
 import torch
 
@@ -52,14 +51,6 @@ def qam_adjoint_targets(fast, base, x0: torch.Tensor, steps: int, terminal_grad_
         adjs[i] = adj
     ts = torch.arange(steps, dtype=x0.dtype, device=x0.device) * h
     return torch.stack(xs), ts, torch.stack(adjs)
-
-
-@dataclass
-class QAMKnobs:
-    """The knob only QAM reads (docs/qam-reference.md §8); part of `AgentConfig`. QAM-E adds the editor's
-    `edit_scale` (`editor.EditorKnobs`)."""
-
-    qam_inv_temp: float = 1.0      # QAM's inverse temperature (docs/qam-reference.md §8: 1 on cube-double and scene)
 
 
 class QAMAgent(ActorCritic):

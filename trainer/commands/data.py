@@ -7,29 +7,28 @@ from __future__ import annotations
 
 import json
 
+from trainer.data.generate import content_digest, generate_play_dataset
 from trainer.envs import GENERATABLE
 
-HELP = "datasets"
+# What `preflow data` does, by name. A word, not a nested subparser, so the arguments every command gets
+# (`--json`, trainer/command_runner.py) sit on this parser and may follow `generate`.
+ACTIONS = ("generate",)
 
 
 def add_arguments(p) -> None:
-    data = p.add_subparsers(dest="data_command", required=True)
-    g = data.add_parser("generate", help="generate an OGBench play dataset with the scripted oracles")
-    g.add_argument("--domain", default="cube-single", choices=GENERATABLE)
-    g.add_argument("--episodes", type=int, default=100, help="training episodes (val gets episodes//10 more)")
-    g.add_argument("--out", default="data", help="output directory")
-    g.add_argument("--seed", type=int, default=0)
-    g.add_argument("--episode-steps", type=int, default=1001)
-    g.add_argument("--json", help="write the result paths here")
+    p.add_argument("action", choices=ACTIONS, help="generate: an OGBench play dataset with the scripted oracles")
+    p.add_argument("--domain", default="cube-single", choices=GENERATABLE)
+    p.add_argument("--episodes", type=int, default=100, help="training episodes (val gets episodes//10 more)")
+    p.add_argument("--out", default="data", help="output directory")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--episode-steps", type=int, default=1001)
 
 
 def run(args) -> dict:
-    return {"generate": generate}[args.data_command](args)
+    return {"generate": generate}[args.action](args)
 
 
 def generate(args) -> dict:
-    from trainer.data.generate import content_digest, generate_play_dataset
-
     train_path, val_path = generate_play_dataset(args.domain, args.episodes, args.out, seed=args.seed,
                                                  episode_steps=args.episode_steps)
     result = {"train": str(train_path), "val": str(val_path), "episodes": args.episodes, "seed": args.seed,

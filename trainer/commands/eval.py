@@ -7,12 +7,9 @@
 """
 from __future__ import annotations
 
-from trainer.config import SELECTIONS
+from trainer.config import PRECISIONS, SELECTIONS
 from trainer.device import add_device_argument
 from trainer.execution import STRATEGIES
-from trainer.precision import PRECISIONS
-
-HELP = "evaluate a checkpoint (default: the embedded policy)"
 
 
 def add_arguments(p) -> None:
@@ -42,7 +39,6 @@ def add_arguments(p) -> None:
                         "inpainting of them); default hold")
     add_device_argument(p, batch=True)
     p.add_argument("--no-progress", action="store_true")
-    p.add_argument("--json", help="write the result here")
 
 
 def run(args) -> dict:

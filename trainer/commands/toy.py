@@ -6,8 +6,6 @@ from __future__ import annotations
 
 from trainer.device import add_device_argument
 
-HELP = "the three-peak bandit of App. toy-edit-family (flow / Gaussian / QAM)"
-
 
 def add_arguments(p) -> None:
     p.add_argument("--method", default="flow", choices=["flow", "gaussian", "qam"])
@@ -19,7 +17,6 @@ def add_arguments(p) -> None:
     p.add_argument("--paper", action="store_true", help="the paper's budget: 100K steps, its batch sizes, "
                                                         "100K KL samples (1-4 days per method on one CPU core)")
     add_device_argument(p, default="cpu")  # the toy's networks are small: a GPU only pays at --paper's batches
-    p.add_argument("--json", help="write the summary here")
 
 
 def run(args) -> dict:

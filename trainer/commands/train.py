@@ -4,44 +4,19 @@
     preflow train ... --agent.delta 0.2 --agent.num_proposals 8 --steps 50000   # any config field
     preflow train --config trainer/configs/embedded/cube-single-task1.yaml --online-steps 100000
 
-`train_config` builds a run's config from the same arguments as a function call (`preflow improve` and
-`preflow finetune` use it); `add_train_arguments` are the arguments every training command shares.
+The config comes from `trainer.run_config` (`train_config`, which `preflow improve` and `preflow finetune` call
+too, and `add_train_arguments`, the arguments every training command shares).
 """
 from __future__ import annotations
 
 import json
-from typing import TYPE_CHECKING
 
 from trainer.agents import METHODS
-from trainer.device import add_device_argument
-from trainer.errors import ConfigError
-from trainer.precision import PRECISIONS, resolve_precision
+from trainer.run_config import add_train_arguments, config_from_args
+from trainer.train import train
 
-if TYPE_CHECKING:
-    from trainer.config import TrainConfig
-
-HELP = "offline training with periodic evaluation (then online with --online-steps)"
 ACCEPTS_OVERRIDES = True  # `--agent.delta 0.2`, `--eval_interval 5000`: any config field
 EPILOG = "Any config field can be overridden: --agent.delta 0.2 --eval_interval 5000."
-
-
-def add_train_arguments(t) -> None:
-    """The arguments `train` shares with the commands that train (preflow_ros's `finetune`)."""
-    t.add_argument("--env", default=None, help="OGBench single-task env (default cube-single task1)")
-    t.add_argument("--config", default=None, help="YAML config file (domain YAML is applied first)")
-    t.add_argument("--dataset-path", default=None, help="train .npz (its -val.npz must sit beside it)")
-    t.add_argument("--dataset-dir", default=None, help="directory with <dataset>.npz files")
-    t.add_argument("--out", default=None, help="run directory (default runs/preflow)")
-    t.add_argument("--steps", type=int, default=None, help="offline gradient steps")
-    t.add_argument("--seed", type=int, default=None)
-    t.add_argument("--precision", default=None, choices=PRECISIONS,
-                   help="compute precision of hidden layers (default: the config's, else fp32). Given here it is a "
-                        "requirement: bf16 needs AMX/AVX512-BF16 or a GPU, auto picks bf16 where supported. A "
-                        "config file's or checkpoint's bf16 runs in fp32 where bf16 cannot (one warning)")
-    add_device_argument(t, default=None)  # None: the config's `device`, auto unless set
-    t.add_argument("--resume", action="store_true", help="continue from <out>/checkpoint (on any device)")
-    t.add_argument("--no-progress", action="store_true")
-    t.add_argument("--json", help="write the run summary here")
 
 
 def add_arguments(p) -> None:
@@ -54,60 +29,7 @@ def add_arguments(p) -> None:
                         "recorded episodes: preflow finetune)")
 
 
-def _parse_overrides(extra: list[str]) -> dict[str, str]:
-    """`--agent.delta 0.2`, `--agent.delta=0.2`, `--steps=10` -> {'agent.delta': '0.2', ...}."""
-    out, i = {}, 0
-    while i < len(extra):
-        arg = extra[i]
-        if not arg.startswith("--"):
-            raise ConfigError(f"unexpected argument {arg!r}")
-        key, eq, value = arg[2:].partition("=")
-        if not eq:
-            if i + 1 >= len(extra):
-                raise ConfigError(f"{arg} needs a value")
-            value, i = extra[i + 1], i + 1
-        out[key.replace("-", "_")] = value
-        i += 1
-    return out
-
-
-def train_config(env: str | None = None, config: str | None = None, method: str | None = None,
-                 checkpoint: str | None = None, precision: str | None = None,
-                 overrides: dict[str, str] | None = None, **fields) -> "TrainConfig":
-    """A run's config, by precedence: the domain YAML < `config` < the `checkpoint`'s agent config (a
-    fine-tune starts from it, on its task) < `method` < `overrides` (`{'agent.delta': '0.2'}`) < `fields`
-    given (dataset_path, out, steps, seed, ...; None = not given). A `precision` asked for here (or in
-    the overrides) is a requirement: refused where this machine cannot run it."""
-    from trainer.config import build_config
-
-    asked = precision or (overrides or {}).get("agent.precision")
-    overrides = {**(METHODS[method] if method else {}), **(overrides or {})}
-    if checkpoint:  # fine-tune: the checkpoint's own agent config and task, under the user's overrides
-        from trainer.checkpoint import read_config
-
-        ckpt = read_config(checkpoint)
-        overrides = {**{f"agent.{k}": v for k, v in ckpt["agent"].items()}, "init_checkpoint": checkpoint,
-                     **overrides}
-        env = env or ckpt["env"]
-    overrides.update({k: str(v) for k, v in fields.items() if v is not None})
-    if precision is not None:
-        overrides["agent.precision"] = precision
-    if asked:  # asked for by the user: a requirement (a config file or checkpoint only prefers it)
-        resolve_precision(asked)
-    return build_config(env, config, overrides)
-
-
-def config_from_args(args, extra: list[str]) -> "TrainConfig":
-    """`train_config` from the `train` arguments (`add_train_arguments`) and `--agent.x V` overrides."""
-    return train_config(args.env, args.config, getattr(args, "method", None), args.checkpoint, args.precision,
-                        _parse_overrides(extra), dataset_path=args.dataset_path, dataset_dir=args.dataset_dir,
-                        out=args.out, steps=args.steps, seed=args.seed, device=args.device,
-                        online_steps=getattr(args, "online_steps", None))
-
-
 def run(args) -> dict:
-    from trainer.train import train
-
     summary = train(config_from_args(args, args.overrides), resume=args.resume, progress=not args.no_progress)
     print(json.dumps(summary, indent=2))
     return summary

@@ -27,7 +27,6 @@ from trainer.policy import Policy
 
 EMBEDDED_POLICY_NAME = next(iter(SHIPPED_POLICIES))
 
-HELP = "ablation of selection and refinement on one checkpoint: K=1/delta=0, K=1/delta, K/delta=0, K/delta"
 
 
 def settings(k: int, delta: float, refinement: str = "refinement") -> list[tuple[str, int, float]]:
@@ -142,7 +141,6 @@ def add_arguments(p) -> None:
     p.add_argument("--out", default=None, help="with --all-snapshots: where the CSV and plot go (default RUN/ablation)")
     add_device_argument(p, batch=True)
     p.add_argument("--no-progress", action="store_true")
-    p.add_argument("--json", help="write the result here")
 
 
 def run_over_training(args) -> dict:

@@ -24,13 +24,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from trainer.cli import standalone
+from trainer.command_runner import standalone
 from trainer.device import device_name, resolve_device
 from trainer.errors import ConfigError
 from trainer.machine import describe, describe_gpu, gpu_info, machine_info
 from trainer.precision import compute_precision, fastest_kernels, gradient_cosines
 
-HELP = "time training updates (PReFlow, QAM, editor) and action generation"
 SIZES = {"paper": {"hidden": (512, 512, 512, 512), "critics": 10, "batch": 256, "obs_dim": 37},
          # the embedded policy's networks (trainer/configs/embedded/), cube-single observations
          "embedded": {"hidden": (256, 256, 256), "critics": 4, "batch": 256, "obs_dim": 28},
@@ -477,7 +476,6 @@ def add_arguments(p) -> None:
     p.add_argument("--device", default="cpu", metavar="cpu|cuda|cuda:N|auto",
                    help="where to time (default cpu). On a GPU each update row adds the captured CUDA graph's time "
                         "per call and back to back (updates/s), and decisions move obs and noise to it")
-    p.add_argument("--json", help="write the results here")
 
 
 def run(args) -> dict:

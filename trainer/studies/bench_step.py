@@ -15,7 +15,7 @@ import time
 import torch
 
 from trainer.agents import make_agent
-from trainer.cli import standalone
+from trainer.command_runner import standalone
 from trainer.config import AgentConfig
 from trainer.machine import machine_info
 from trainer.update import make_optimizer, update_step

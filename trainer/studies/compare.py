@@ -40,8 +40,6 @@ from trainer.studies.compare_runs import read_csv
 from trainer.studies.eval_cache import cached_evaluation
 from trainer.studies.report import mean_ci95, method_label
 
-HELP = "PReFlow against the baselines: offline and online ends on the same test episodes, paired"
-
 REFERENCE = "PReFlow"  # the method every other one is compared with, by the start of its label
 THRESHOLD = 0.9
 
@@ -288,7 +286,6 @@ def add_arguments(p) -> None:
     p.add_argument("--out", required=True, help="where comparison.md, online_curves.png and curves.csv go")
     add_device_argument(p, batch=True)
     p.add_argument("--no-progress", action="store_true")
-    p.add_argument("--json", help="write the numbers here")
 
 
 def run(args) -> dict:

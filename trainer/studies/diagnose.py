@@ -66,7 +66,6 @@ from trainer.policy import EMBEDDED_POLICY, Policy
 from trainer.precision import compute_precision, fastest_kernels
 from trainer.rollout import chunk_steps
 
-HELP = "does the critic rank the behavior flow's K proposals like the returns that follow them?"
 TIE_TOL = 1e-9  # returns this close are the same outcome (the same reward sequence)
 
 
@@ -288,7 +287,6 @@ def add_arguments(p) -> None:
     p.add_argument("--delta", type=float, default=None, help="the playing policy's refinement scale")
     add_device_argument(p)
     p.add_argument("--no-progress", action="store_true")
-    p.add_argument("--json", help="write the result here")
 
 
 def _summary(r: dict) -> str:

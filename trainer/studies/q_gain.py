@@ -40,8 +40,6 @@ from trainer.errors import ConfigError
 from trainer.policy import Policy
 from trainer.studies.compare import Trial, find_trials, offline_end, online_end
 
-HELP = "how far each policy's chunk beats its behavior flow under its own critic (no simulator)"
-
 BLOCK = 128  # states per batched forward: M behavior chunks each, so BLOCK * M rows
 METRICS = ("q_policy", "gain", "spread", "rank", "grad", "target_rank")  # per state; target_rank for QAM only
 
@@ -165,7 +163,6 @@ def add_arguments(p) -> None:
                                           "(default: each run's own dataset_path)")
     p.add_argument("--out", help="write q_gain.md here")
     add_device_argument(p)
-    p.add_argument("--json", help="write the numbers here")
 
 
 def run(args) -> dict:

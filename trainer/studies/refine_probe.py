@@ -40,8 +40,6 @@ from trainer.policy import Policy
 from trainer.studies.ablate import paired_difference
 from trainer.studies.q_gain import states_from
 
-HELP = "probe PReFlow's refinement: its training trace, its learned mean against the tilt's, acting variants"
-
 BLOCK = 256  # states per batched forward in the mean-field probe
 
 
@@ -257,7 +255,6 @@ def add_arguments(p) -> None:
     add_device_argument(p, batch=True)
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--out", help="write refine_probe.md here")
-    p.add_argument("--json", help="write the numbers here")
 
 
 def run(args) -> dict:

@@ -22,8 +22,6 @@ import yaml
 from trainer.envs import parse_env_name
 from trainer.errors import ConfigError
 
-HELP = "aggregate runs into success tables with 95% CIs and learning curves"
-
 # two-sided 97.5% Student-t quantiles for n - 1 degrees of freedom (n seeds); normal beyond 30
 _T975 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306, 9: 2.262, 10: 2.228,
          11: 2.201, 12: 2.179, 15: 2.131, 20: 2.086, 25: 2.060, 30: 2.042}
@@ -213,7 +211,6 @@ def learning_curves(runs: list[RunResult], out: Path) -> list[Path]:
 def add_arguments(p) -> None:
     p.add_argument("paths", nargs="+", help="run directories or folders containing them (e.g. a sweep)")
     p.add_argument("--out", default="report", help="where report.md and the curve PNGs go")
-    p.add_argument("--json", help="write the aggregated numbers here")
 
 
 def run(args) -> dict:

@@ -22,8 +22,6 @@ from trainer.errors import ConfigError
 from trainer.studies.compare_runs import read_csv
 from trainer.studies.report import method_label
 
-HELP = "choose each method's configuration from offline screening runs' validation curves"
-
 IGNORED_KNOBS = {"out", "seed", "dataset_path", "dataset_dir", "device", "threads", "agent.method", "agent.precision"}
 
 
@@ -116,7 +114,6 @@ def add_arguments(p) -> None:
     p.add_argument("paths", nargs="+", help="a sweep directory (one run directory per trial) or run directories")
     p.add_argument("--last", type=int, default=2, help="validation evaluations averaged into a trial's score")
     p.add_argument("--out", help="write screen.md here")
-    p.add_argument("--json", help="write the numbers here")
 
 
 def run(args) -> dict:

@@ -28,8 +28,6 @@ from trainer.policy import Policy
 from trainer.studies.ablate import print_table, settings
 from trainer.studies.eval_cache import cached_evaluation
 
-HELP = "choose the checkpoint, then K and delta, on validation seeds"
-
 
 def _row(path, episodes: int, seed: int, progress: bool, load, k: int | None = None,
          delta: float | None = None, batch: int = 1, **extra) -> dict:
@@ -130,7 +128,6 @@ def add_arguments(p) -> None:
                                                   "own, to this directory")
     add_device_argument(p, batch=True)
     p.add_argument("--no-progress", action="store_true")
-    p.add_argument("--json", help="write the result here")
 
 
 def run(args) -> dict:

@@ -35,8 +35,6 @@ import yaml
 
 from trainer.errors import ConfigError
 
-HELP = "run a grid of training runs as Ray tasks (local Ray or a cluster)"
-
 
 def parse_assignments(items: list[str] | None) -> dict[str, list[str]]:
     out = {}
@@ -168,7 +166,6 @@ def add_arguments(p) -> None:
     p.add_argument("--gpus-per-trial", type=float, default=0.0, metavar="G",
                    help="GPUs each trial asks Ray for (fractions share a GPU); trials then train with device=cuda. "
                         "Default 0: CPU trials, one CPU each")
-    p.add_argument("--json", help="write the trial results here")
 
 
 def run(args) -> dict:

@@ -48,8 +48,6 @@ from trainer.studies.toy import (
     target_mode_fractions,
 )
 
-HELP = "the toy's mode-collapse investigation: variants of the refinement-flow update, several seeds"
-
 ENDPOINTS = ("flow", "flow-weighted", "reference-weighted", "target")
 
 
@@ -357,7 +355,6 @@ def add_arguments(p) -> None:
     p.add_argument("--combine", default=None, help="comma list of earlier --out folders: summarise and plot their "
                                                    "runs together into --out instead of training")
     p.add_argument("--markdown", default=None, help="write the results table here")
-    p.add_argument("--json", help="write the summary here too")
 
 
 def run(args) -> dict:

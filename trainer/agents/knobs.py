@@ -1,0 +1,58 @@
+"""Each method's own knobs, under its name: the fields only that method reads, and their checks.
+
+`trainer.config.AgentConfig` inherits them beside the knobs every method shares, so a config, a checkpoint and
+`--agent.x` stay one flat namespace. They live here, not in the agent files, because a config is read where torch
+is not loaded (`preflow --help`, `preflow eval --help`, the YAML defaults); the agent files import torch.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from trainer.errors import ConfigError
+
+REFINEMENTS = ("flow", "gaussian", "none")
+EDITOR_SELECTIONS = ("edited", "proposals")
+
+
+# ---- preflow (agents/preflow.py) ----
+@dataclass
+class PReFlowKnobs:
+    """The knobs only PReFlow reads (paper App. hparams, Table tab:app-domain)."""
+
+    refinement: str = "flow"       # flow | gaussian (App. abl-edit-family) | none (delta = 0)
+    delta: float = 0.1             # refinement scale: a~ = a + delta * y
+    tau: float = 3.0               # inverse temperature (fixed, or the initial value when auto_tau)
+    auto_tau: bool = False         # adapt tau toward dispersion target c (App. autotau)
+    dispersion_target: float = 2.0  # c
+
+    def check_preflow_knobs(self) -> None:
+        if self.refinement not in REFINEMENTS:
+            raise ConfigError(f"refinement must be one of {REFINEMENTS}, got {self.refinement!r}")
+        if self.tau <= 0:
+            raise ConfigError(f"tau must be > 0, got {self.tau}")
+        if self.delta < 0:
+            raise ConfigError(f"delta must be >= 0, got {self.delta}")
+
+
+# ---- qam (agents/qam.py) ----
+@dataclass
+class QAMKnobs:
+    """The knob only QAM reads (docs/qam-reference.md §8). QAM-E adds the editor's `edit_scale` (`EditorKnobs`)."""
+
+    qam_inv_temp: float = 1.0      # QAM's inverse temperature (docs/qam-reference.md §8: 1 on cube-double and scene)
+
+
+# ---- editor (agents/editor.py; also QAM-E's editor) ----
+@dataclass
+class EditorKnobs:
+    """The Gaussian editor's knobs (FEdit, and QAM-E on top of QAM)."""
+
+    edit_scale: float = 0.0        # Gaussian editor scale (QAM-E, FEdit); 0 = no editor
+    editor_selection: str = "edited"  # K > 1: edited (edit all K, best edited chunk by Q: QAM's best_of_n) |
+                                      # proposals (best base sample by Q, then edit it)
+
+    def check_editor_knobs(self) -> None:
+        if getattr(self, "method", None) == "editor" and self.edit_scale <= 0:
+            raise ConfigError(f"the editor method needs edit_scale > 0, got {self.edit_scale}")
+        if self.editor_selection not in EDITOR_SELECTIONS:
+            raise ConfigError(f"editor_selection must be one of {EDITOR_SELECTIONS}, got {self.editor_selection!r}")
