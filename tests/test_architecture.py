@@ -141,3 +141,20 @@ def test_nothing_imports_a_command_table_and_every_named_command_has_the_one_sha
     for m in named:
         functions = {n.name for n in ast.parse(mods[m].read_text()).body if isinstance(n, ast.FunctionDef)}
         assert {"add_arguments", "run"} <= functions, f"{m} is named as a command but lacks add_arguments/run"
+
+
+@pytest.mark.unit
+def test_configs_knobs_and_the_method_registry_load_no_torch():
+    """A config is read, validated and given to argparse without torch: the agent classes load through the
+    registry (`trainer.agents.agent_class`) when an agent is built, and only then."""
+    code = ("import sys\n"
+            "from trainer.config import build_config\n"
+            "import trainer.agents, trainer.agents.knobs, trainer.device, trainer.command_runner\n"
+            "build_config('cube-double-play-singletask-task1-v0', overrides={'agent.method': 'editor', "
+            "'agent.edit_scale': '0.2'})\n"
+            "before = 'torch' in sys.modules\n"
+            "from trainer.agents import AGENT_CLASSES, agent_class\n"
+            "print(before, 'torch' in sys.modules, all(agent_class(m).method == m for m in AGENT_CLASSES))")
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.split() == ["False", "True", "True"], out.stdout

@@ -8,8 +8,9 @@
 from __future__ import annotations
 
 from trainer.config import PRECISIONS, SELECTIONS
-from trainer.device import add_device_argument
-from trainer.execution import STRATEGIES
+from trainer.device import Compute, add_device_argument
+from trainer.errors import ConfigError
+from trainer.execution import STRATEGIES, evaluate_delayed
 
 
 def add_arguments(p) -> None:
@@ -42,9 +43,8 @@ def add_arguments(p) -> None:
 
 
 def run(args) -> dict:
+    # Imported here, not above: `preflow eval --help` builds this parser and stays torch-free (tests/test_cli.py).
     from trainer.checkpoint import SHIPPED_POLICIES
-    from trainer.device import Compute
-    from trainer.errors import ConfigError
     from trainer.evaluation import evaluate
     from trainer.policy import Policy
 
@@ -68,8 +68,6 @@ def run(args) -> dict:
 
 
 def _eval_delayed(policy, args) -> dict:
-    from trainer.execution import evaluate_delayed
-
     r = evaluate_delayed(policy, args.env or policy.env, args.episodes, args.seed, args.inference_delay or 0,
                          args.execution or "hold", progress=not args.no_progress)
     lo, hi = r.success_ci95

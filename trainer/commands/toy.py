@@ -5,6 +5,7 @@
 from __future__ import annotations
 
 from trainer.device import add_device_argument
+from trainer.studies.toy import run_toy, toy_config
 
 
 def add_arguments(p) -> None:
@@ -20,8 +21,6 @@ def add_arguments(p) -> None:
 
 
 def run(args) -> dict:
-    from trainer.studies.toy import run_toy, toy_config
-
     cfg = toy_config(args.method, paper=args.paper, seed=args.seed, steps=args.steps, batch_size=args.batch_size,
                      eval_samples=args.eval_samples, device=args.device)
     result = run_toy(cfg, args.out or f"runs/toy/{args.method}")
