@@ -154,7 +154,8 @@ def test_configs_knobs_and_the_method_registry_load_no_torch():
             "'agent.edit_scale': '0.2'})\n"
             "before = 'torch' in sys.modules\n"
             "from trainer.agents import AGENT_CLASSES, agent_class\n"
-            "print(before, 'torch' in sys.modules, all(agent_class(m).method == m for m in AGENT_CLASSES))")
+            "named = all(agent_class(m).method == m for m in AGENT_CLASSES)\n"
+            "print(before, 'torch' in sys.modules, named)")
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr[-2000:]
     assert out.stdout.split() == ["False", "True", "True"], out.stdout
