@@ -16,11 +16,11 @@ import numpy as np
 
 from preflow_ros.interface import conversions as cv
 from preflow_ros.interface import topics as tp
+from preflow_ros.interface.conversions import DEFAULT_DT_NS  # until a start event gives the env's own
 from preflow_ros.interface.labels import action_labels, observation_labels
 from preflow_ros.safety import LimitCounts, MotionLimits, action_before, hold_chunk, scheduled_actions
 from trainer.execution import RTC_GUIDANCE, TimedChunk
 
-DEFAULT_DT_NS = 50_000_000  # OGBench manipulation control period; episode start events carry the env's own
 # Observations are positions, angles and velocities of order 1 (OGBench); any entry beyond this is not a
 # physical state, and values near the float32 limit overflow inside the networks. Rejected as out_of_range.
 OBS_ABS_LIMIT = 1e6

@@ -14,8 +14,7 @@ from pathlib import Path
 
 from rclpy.node import Node
 
-from preflow_ros.interface import conversions as cv
-from preflow_ros.interface import topics as tp
+from preflow_ros.interface import conversions, topics
 from preflow_ros.interface.params import Param, declare
 
 PARAMS = (
@@ -33,11 +32,11 @@ def message_types() -> dict:
     from std_msgs.msg import Float32, Float32MultiArray, String
     from trajectory_msgs.msg import JointTrajectory
 
-    return {tp.EPISODE_EVENT: String, tp.OBSERVATION: JointState, tp.ACTION_CHUNK: JointTrajectory,
-            tp.JOINT_STATES: JointState, tp.EXECUTED_ACTION: JointState, tp.REWARD: Float32,
-            tp.PROPOSALS: Float32MultiArray,
-            tp.Q_VALUES: Float32MultiArray, tp.REFINEMENT: Float32MultiArray, tp.LATENCY: Float32,
-            tp.DIAGNOSTICS: DiagnosticArray}
+    return {topics.EPISODE_EVENT: String, topics.OBSERVATION: JointState, topics.ACTION_CHUNK: JointTrajectory,
+            topics.JOINT_STATES: JointState, topics.EXECUTED_ACTION: JointState, topics.REWARD: Float32,
+            topics.PROPOSALS: Float32MultiArray,
+            topics.Q_VALUES: Float32MultiArray, topics.REFINEMENT: Float32MultiArray, topics.LATENCY: Float32,
+            topics.DIAGNOSTICS: DiagnosticArray}
 
 
 def recorder_qos() -> dict:
@@ -45,9 +44,9 @@ def recorder_qos() -> dict:
     `observation`, depth 1 for the policy); events keep the interface's TRANSIENT_LOCAL profile."""
     from rclpy.qos import QoSProfile, ReliabilityPolicy
 
-    depth = getattr(tp, "RECORD_DEPTH", 1000)
+    depth = getattr(topics, "RECORD_DEPTH", 1000)
     qos = {t: QoSProfile(depth=depth, reliability=ReliabilityPolicy.RELIABLE) for t in message_types()}
-    qos[tp.EPISODE_EVENT] = tp.qos_profiles()[tp.EPISODE_EVENT]
+    qos[topics.EPISODE_EVENT] = topics.qos_profiles()[topics.EPISODE_EVENT]
     return qos
 
 
@@ -81,11 +80,11 @@ class RecorderNode(Node):
 
     def on_message(self, topic: str, msg) -> None:
         try:
-            if topic == tp.EPISODE_EVENT:
-                self.recording.on_event(cv.event_from_msg(msg), msg, self.now_ns())
+            if topic == topics.EPISODE_EVENT:
+                self.recording.on_event(conversions.event_from_msg(msg), msg, self.now_ns())
             else:
                 self.recording.write(topic, msg, self.now_ns())
-        except cv.MessageRejected as e:
+        except conversions.MessageRejected as e:
             self.get_logger().warn(f"ignored episode event: {e}", throttle_duration_sec=1.0)
         except Exception as e:  # noqa: BLE001 - disk full etc.: log and keep recording what we can
             self.get_logger().error(f"recording {topic} failed: {e}", throttle_duration_sec=5.0)

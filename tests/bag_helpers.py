@@ -24,21 +24,22 @@ CONTROL_DT = 0.05  # OGBench manipulation control step (s)
 
 # Small builders for the synthetic unit tests; the in-process episodes use the nodes' own code.
 def observation_msg(ob: np.ndarray, sim_ns: int):
-    from preflow_ros.interface import conversions as cv
+    from preflow_ros.interface import conversions
 
-    return cv.observation_msg(ob, [f"obs/{i:02d}" for i in range(len(ob))], sim_ns)
+    return conversions.observation_msg(ob, [f"obs/{i:02d}" for i in range(len(ob))], sim_ns)
 
 
 def chunk_msg(chunk: np.ndarray, obs_ns: int):
-    from preflow_ros.interface import conversions as cv
+    from preflow_ros.interface import conversions
 
-    return cv.chunk_msg(chunk, obs_ns, int(CONTROL_DT * 1e9), [f"action/{i:02d}" for i in range(chunk.shape[1])])
+    labels = [f"action/{i:02d}" for i in range(chunk.shape[1])]
+    return conversions.chunk_msg(chunk, obs_ns, int(CONTROL_DT * 1e9), labels)
 
 
 def multiarray_msg(values: np.ndarray, labels: list[str]):
-    from preflow_ros.interface import conversions as cv
+    from preflow_ros.interface import conversions
 
-    return cv.multiarray_msg(np.asarray(values, dtype=np.float32), labels)
+    return conversions.multiarray_msg(np.asarray(values, dtype=np.float32), labels)
 
 
 def scalar_msg(x: float):
@@ -53,31 +54,31 @@ def record_inprocess(rec, runtime, runner, max_steps: int | None = None) -> Path
     decisions), every message recorded like the node does: log time = this process's clock, header
     stamps = sim time. `max_steps` ends the episode at the first chunk boundary at or past it, as a
     reset (the bridge's reset service), so a chunk is never cut."""
-    from preflow_ros.interface import conversions as cv
+    from preflow_ros.interface import conversions
 
     start = runner.start()
-    event = cv.event_msg(start)
+    event = conversions.event_msg(start)
     runtime.on_event(event)
     rec.start_episode({k: start.get(k) for k in ("episode", "seed", "task", "stamp_ns")})
     rec.write("episode/event", event, time.time_ns())
-    rec.write("joint_states", cv.joint_state_msg(runner.joint_names, *runner.joint_state(), runner.stamp_ns),
+    rec.write("joint_states", conversions.joint_state_msg(runner.joint_names, *runner.joint_state(), runner.stamp_ns),
               time.time_ns())  # the bridge publishes the initial state too
     while runner.active and (max_steps is None or runner.length < max_steps):
-        obs = cv.observation_msg(runner.obs, runner.labels, runner.stamp_ns)
+        obs = conversions.observation_msg(runner.obs, runner.labels, runner.stamp_ns)
         rec.write("observation", obs, time.time_ns())
         answer = runtime.answer(obs)
         now = time.time_ns()
         rec.write("action_chunk", answer.chunk, now)
         for topic, msg in answer.trace.items():
             rec.write(topic, msg, now)
-        for step in runner.execute(cv.chunk_from_msg(answer.chunk, runner.action_dim, 64)[1]):
-            rec.write("executed_action", cv.joint_state_msg(runner.action_labels, step.action, [],
+        for step in runner.execute(conversions.chunk_from_msg(answer.chunk, runner.action_dim, 64)[1]):
+            rec.write("executed_action", conversions.joint_state_msg(runner.action_labels, step.action, [],
                                                             step.start_stamp_ns), time.time_ns())
             rec.write("reward", scalar_msg(step.reward), time.time_ns())
-            rec.write("joint_states", cv.joint_state_msg(runner.joint_names, step.qpos, step.qvel, step.stamp_ns),
-                      time.time_ns())
+            joints = conversions.joint_state_msg(runner.joint_names, step.qpos, step.qvel, step.stamp_ns)
+            rec.write("joint_states", joints, time.time_ns())
     outcome = runner.outcome() if not runner.active else runner.abort()
-    end = cv.event_msg(outcome.as_event(runner.task, runner.stamp_ns))
+    end = conversions.event_msg(outcome.as_event(runner.task, runner.stamp_ns))
     rec.write("episode/event", end, time.time_ns())
     return rec.end_episode({"success": outcome.success, "return": outcome.ret, "length": outcome.length,
                             "reason": outcome.reason})

@@ -197,7 +197,7 @@ def test_selected_index_round_trips_through_the_q_values_label(tmp_path):
     from types import SimpleNamespace
 
     from preflow_ros.bags.reader import read_episode
-    from preflow_ros.interface import topics as tp
+    from preflow_ros.interface import topics
     from preflow_ros.policy_runtime import trace_messages
 
     rng = np.random.default_rng(1)
@@ -211,12 +211,12 @@ def test_selected_index_round_trips_through_the_q_values_label(tmp_path):
             refinement = (0.1 * rng.normal(size=(H, A))).astype(np.float32)
             decision = SimpleNamespace(proposals=proposals, q_values=rng.normal(size=K).astype(np.float32),
                                        selected=k, refinement=refinement)
-            rec.write(tp.ACTION_CHUNK, bh.chunk_msg(np.clip(proposals[k] + refinement, -1, 1), i), i)
+            rec.write(topics.ACTION_CHUNK, bh.chunk_msg(np.clip(proposals[k] + refinement, -1, 1), i), i)
             for topic, msg in trace_messages(decision).items():
-                if topic == tp.Q_VALUES and not labelled:  # as from a recorder that keeps no label
+                if topic == topics.Q_VALUES and not labelled:  # as from a recorder that keeps no label
                     msg = bh.multiarray_msg(decision.q_values, ["proposal"])
                 rec.write(topic, msg, i)
         rec.end_episode({"success": False})
         ep = read_episode(path)
         assert ep.selected.dtype == np.int64 and ep.selected.tolist() == chosen
-    assert tp.selected_from_label(tp.selected_label(7)) == 7 and tp.selected_from_label("proposal") is None
+    assert topics.selected_from_label(topics.selected_label(7)) == 7 and topics.selected_from_label("proposal") is None

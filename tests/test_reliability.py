@@ -20,7 +20,7 @@ import pytest
 import torch
 from std_msgs.msg import String
 
-from preflow_ros.interface import conversions as cv
+from preflow_ros.interface import conversions
 from preflow_ros.interface.labels import observation_labels
 from preflow_ros.policy_runtime import NonFiniteDecision, PolicyRuntime
 from trainer.policy import Policy
@@ -39,7 +39,7 @@ def event(**fields) -> String:
 
 
 def obs_msg(values, stamp_ns):
-    return cv.observation_msg(np.asarray(values, dtype=np.float64), LABELS, stamp_ns)
+    return conversions.observation_msg(np.asarray(values, dtype=np.float64), LABELS, stamp_ns)
 
 
 BAD_START_EVENTS = {  # each of these raised ValueError/OverflowError/RuntimeError out of on_event before
@@ -62,7 +62,7 @@ BAD_START_EVENTS = {  # each of these raised ValueError/OverflowError/RuntimeErr
 
 @pytest.mark.parametrize("name", sorted(BAD_START_EVENTS))
 def test_every_bad_event_field_is_rejected_and_the_runtime_keeps_serving(runtime, name):
-    with pytest.raises(cv.MessageRejected) as e:
+    with pytest.raises(conversions.MessageRejected) as e:
         runtime.on_event(String(data=BAD_START_EVENTS[name]))
     assert e.value.reason == "bad_event"
     runtime.on_event(event(event="start", seed=3, stamp_ns=0, dt_ns=50_000_000))
@@ -96,7 +96,7 @@ def test_fuzzed_events_never_raise_anything_but_a_rejection(runtime):
         ev.update({f: _random_value(rng) for f in rng.sample(fields, rng.randint(0, len(fields)))})
         try:
             runtime.on_event(String(data=json.dumps(ev, allow_nan=True)))
-        except cv.MessageRejected:
+        except conversions.MessageRejected:
             continue
         accepted += 1
         runtime.answer(obs_msg(np.zeros(28), rng.randint(0, 2 ** 62)))
@@ -107,7 +107,7 @@ def test_fuzzed_events_never_raise_anything_but_a_rejection(runtime):
 
 def test_observations_near_the_float32_limit_are_rejected_not_answered_with_nan(runtime):
     assert not np.isfinite(Policy.load(None).decide(np.full(28, 1e38, np.float32)).chunk).all()  # the fault
-    with pytest.raises(cv.MessageRejected) as e:
+    with pytest.raises(conversions.MessageRejected) as e:
         runtime.answer(obs_msg(np.full(28, 1e38), 5))
     assert e.value.reason == "out_of_range"
 
@@ -120,7 +120,7 @@ def test_fuzzed_observations_never_give_a_non_finite_chunk(runtime):
         values = rng.standard_normal(28) * 10.0 ** rng.uniform(-3, top, 28)
         try:
             answer = runtime.answer(obs_msg(values, 10 ** 9 + i))
-        except cv.MessageRejected as e:
+        except conversions.MessageRejected as e:
             assert e.reason in ("out_of_range", "non_finite_decision", "non_finite")
             continue
         answered += 1

@@ -21,7 +21,7 @@ from std_msgs.msg import String
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
 from preflow_ros.bags.reader import episode_files, read_episode
-from preflow_ros.interface import conversions as cv
+from preflow_ros.interface import conversions
 from preflow_ros.interface.labels import observation_labels
 
 LABELS = observation_labels(ENV, 28)
@@ -49,7 +49,7 @@ def fuzz_observations(rng: np.random.Generator, n: int) -> list[JointState]:
         if size and rng.random() < 0.2:
             values[rng.integers(size)] = rng.choice([np.nan, np.inf, -np.inf])
         msg = JointState(name=(LABELS if size == 28 else ["x"] * size), position=values.tolist())
-        msg.header.stamp = cv.ns_to_stamp(10 ** 12 + i)
+        msg.header.stamp = conversions.ns_to_stamp(10 ** 12 + i)
         out.append(msg)
     return out
 
@@ -62,7 +62,7 @@ def fuzz_chunks(rng: np.random.Generator, n: int) -> list[JointTrajectory]:
         if points and rng.random() < 0.3:
             values[0, 0] = np.nan
         msg = JointTrajectory(points=[JointTrajectoryPoint(positions=row.tolist()) for row in values])
-        msg.header.stamp = cv.ns_to_stamp(int(rng.integers(0, 10 ** 12)))
+        msg.header.stamp = conversions.ns_to_stamp(int(rng.integers(0, 10 ** 12)))
         out.append(msg)
     return out
 

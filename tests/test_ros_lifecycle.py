@@ -19,9 +19,9 @@ from std_srvs.srv import SetBool, Trigger
 from trajectory_msgs.msg import JointTrajectory
 from visualization_msgs.msg import MarkerArray
 
-from preflow_ros.bench.watchdog import DT_NS, episode_start, stall_trials, summary
-from preflow_ros.interface import conversions as cv
-from preflow_ros.interface import topics as tp
+from preflow_ros.bench.watchdog import episode_start, stall_trials, summary
+from preflow_ros.interface import conversions, topics
+from preflow_ros.interface.conversions import DEFAULT_DT_NS
 from preflow_ros.interface.labels import observation_labels
 from preflow_ros.lifecycle_client import transition_id
 from preflow_ros.node_health import ERROR, WARN
@@ -61,13 +61,13 @@ def pool() -> list:
 
 def observation(i: int, stamp_ns: int) -> JointState:
     msg = JointState(name=LABELS, position=pool()[i % 16].tolist())
-    msg.header.stamp = cv.ns_to_stamp(stamp_ns)
+    msg.header.stamp = conversions.ns_to_stamp(stamp_ns)
     return msg
 
 
 def answer(g, chunks: list, msg, timeout: float = 30.0):
     seen = len(chunks)
-    g.observer.publish(tp.OBSERVATION, msg)
+    g.observer.publish(topics.OBSERVATION, msg)
     assert g.observer.spin_until(lambda: len(chunks) > seen, timeout), g.log("policy_node")[-2000:]
     return chunks[-1]
 
@@ -78,7 +78,7 @@ def is_hold(msg) -> bool:
 
 def test_every_lifecycle_transition_over_dds(tmp_path, checkpoint):
     with RosGraph(tmp_path) as g:
-        chunks = g.observer.collect(tp.ACTION_CHUNK, JointTrajectory)
+        chunks = g.observer.collect(topics.ACTION_CHUNK, JointTrajectory)
         g.start("policy_node", checkpoint="/nonexistent/ckpt", autostart=False, record_dir=str(tmp_path / "bags"))
         assert state(g) == "unconfigured"
         # a transition the state does not have is refused, not fatal (rclpy would raise out of the executor)
@@ -93,12 +93,12 @@ def test_every_lifecycle_transition_over_dds(tmp_path, checkpoint):
         refused = set_string(g, "checkpoint", "elsewhere").results[0]
         assert not refused.successful and "configure" in refused.reason
         # inactive: observations are not answered
-        assert g.observer.wait_for_subscriber(tp.OBSERVATION, JointState)
-        g.observer.publish(tp.OBSERVATION, observation(0, 0))
+        assert g.observer.wait_for_subscriber(topics.OBSERVATION, JointState)
+        g.observer.publish(topics.OBSERVATION, observation(0, 0))
         g.observer.spin_for(1.0)
         assert chunks == []
         assert change(g, "activate") and state(g) == "active"
-        assert not is_hold(answer(g, chunks, observation(1, 5 * DT_NS)))
+        assert not is_hold(answer(g, chunks, observation(1, 5 * DEFAULT_DT_NS)))
         # deactivate: one hold chunk, then silence
         assert change(g, "deactivate") and state(g) == "inactive"
         assert g.observer.spin_until(lambda: len(chunks) == 2, 10) and is_hold(chunks[-1])
@@ -135,21 +135,21 @@ def test_watchdog_holds_within_the_timeout_plus_one_control_period(tmp_path, che
 def test_enable_reset_limits_and_markers(tmp_path, checkpoint):
     limit = 0.05
     with RosGraph(tmp_path) as g:
-        chunks = g.observer.collect(tp.ACTION_CHUNK, JointTrajectory)
-        markers = g.observer.collect(tp.PROPOSAL_MARKERS, MarkerArray)
-        holds = g.observer.collect(tp.HOLD, String)
-        limited = g.observer.collect(tp.LIMITS, Float32MultiArray)
+        chunks = g.observer.collect(topics.ACTION_CHUNK, JointTrajectory)
+        markers = g.observer.collect(topics.PROPOSAL_MARKERS, MarkerArray)
+        holds = g.observer.collect(topics.HOLD, String)
+        limited = g.observer.collect(topics.LIMITS, Float32MultiArray)
         g.start("policy_node", checkpoint=str(checkpoint), max_action_change=limit, action_upper=[0.5],
                 record_dir=str(tmp_path / "bags"), observation_timeout=5.0)  # no watchdog hold between steps here
         pool()
-        assert g.observer.wait_for_subscriber(tp.OBSERVATION, JointState)
+        assert g.observer.wait_for_subscriber(topics.OBSERVATION, JointState)
         # the start must reach the node before the first observation, or that observation opens a seedless bag
-        assert g.observer.wait_for_subscriber(tp.EPISODE_EVENT, String)
-        g.observer.publish(tp.EPISODE_EVENT, episode_start(0, 3, 0))
+        assert g.observer.wait_for_subscriber(topics.EPISODE_EVENT, String)
+        g.observer.publish(topics.EPISODE_EVENT, episode_start(0, 3, 0))
         g.observer.spin_for(0.3)
         previous, sent = np.zeros(5), []
         for i in range(6):
-            chunk = chunk_array(answer(g, chunks, observation(i, i * 5 * DT_NS)))
+            chunk = chunk_array(answer(g, chunks, observation(i, i * 5 * DEFAULT_DT_NS)))
             steps = np.diff(np.vstack([previous, chunk]), axis=0)
             assert np.all(np.abs(steps) <= limit + 1e-6) and np.all(chunk <= 0.5 + 1e-7), chunk
             previous = chunk[-1]
@@ -165,10 +165,10 @@ def test_enable_reset_limits_and_markers(tmp_path, checkpoint):
         # disable: a hold at once, then every observation answered with a hold and no decision
         assert g.observer.call(SetBool, f"{NODE}/enable", SetBool.Request(data=False)).success
         assert g.observer.spin_until(lambda: len(chunks) == 7, 10) and is_hold(chunks[-1])
-        held = answer(g, chunks, observation(6, 6 * 5 * DT_NS))
-        assert is_hold(held) and cv.stamp_to_ns(held.header.stamp) == 6 * 5 * DT_NS
+        held = answer(g, chunks, observation(6, 6 * 5 * DEFAULT_DT_NS))
+        assert is_hold(held) and conversions.stamp_to_ns(held.header.stamp) == 6 * 5 * DEFAULT_DT_NS
         assert g.observer.call(SetBool, f"{NODE}/enable", SetBool.Request(data=True)).success
-        assert not is_hold(answer(g, chunks, observation(7, 7 * 5 * DT_NS)))
+        assert not is_hold(answer(g, chunks, observation(7, 7 * 5 * DEFAULT_DT_NS)))
         assert g.observer.spin_until(lambda: len(holds) == 2, 10)
         assert [json.loads(h.data)["reason"] for h in holds] == ["disabled", "disabled"]
         reset = g.observer.call(Trigger, f"{NODE}/reset")
@@ -185,11 +185,11 @@ def test_enable_reset_limits_and_markers(tmp_path, checkpoint):
 
     from preflow_ros.bags.reader import episode_files
 
-    topics = set()
+    recorded = set()
     for path in episode_files(tmp_path / "bags"):
         with open(path, "rb") as f:
-            topics |= {c.topic for c in make_reader(f).get_summary().channels.values()}
-    assert {tp.LIMITS, tp.HOLD} <= {t.lstrip("/") for t in topics}, topics
+            recorded |= {c.topic for c in make_reader(f).get_summary().channels.values()}
+    assert {topics.LIMITS, topics.HOLD} <= {t.lstrip("/") for t in recorded}, recorded
     # replay applies the recorded limits: the six limited chunks before the disable are reproduced exactly
     from preflow_ros.bags.reader import read_episode
     from preflow_ros.replay import reproduce
@@ -217,9 +217,9 @@ def test_a_frozen_simulator_mid_episode_gets_a_hold_and_the_episode_goes_on(tmp_
     timeout = 0.5
     with RosGraph(tmp_path) as g:
         arrivals = []
-        g.observer.subscribe(tp.OBSERVATION, JointState, lambda m: arrivals.append(time.perf_counter_ns()))
+        g.observer.subscribe(topics.OBSERVATION, JointState, lambda m: arrivals.append(time.perf_counter_ns()))
         chunks = []
-        g.observer.subscribe(tp.ACTION_CHUNK, JointTrajectory, lambda m: chunks.append((time.perf_counter_ns(), m)))
+        g.observer.subscribe(topics.ACTION_CHUNK, JointTrajectory, lambda m: chunks.append((time.perf_counter_ns(), m)))
         g.start("policy_node", checkpoint=str(checkpoint), observation_timeout=timeout)
         g.start("sim_bridge", episodes=1, mode="realtime")
         # the node's answers must be reaching the observer too (its reader may match the node's writer late)

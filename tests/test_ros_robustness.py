@@ -15,7 +15,7 @@ from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
 from preflow_ros.bags.reader import read_episode
 from preflow_ros.bags.writer import recover_partial
-from preflow_ros.interface import conversions as cv
+from preflow_ros.interface import conversions
 from preflow_ros.interface.labels import observation_labels
 
 LABELS = observation_labels(ENV, 28)
@@ -27,12 +27,13 @@ def checkpoint(tmp_path_factory):
 
 
 def observation(values, stamp_ns=10**9, labels=None):
-    return cv.observation_msg(np.asarray(values, dtype=np.float64), LABELS if labels is None else labels, stamp_ns)
+    values = np.asarray(values, dtype=np.float64)
+    return conversions.observation_msg(values, LABELS if labels is None else labels, stamp_ns)
 
 
 def chunk(points, stamp_ns=1):
     msg = JointTrajectory(points=[JointTrajectoryPoint(positions=list(map(float, p))) for p in points])
-    msg.header.stamp = cv.ns_to_stamp(stamp_ns)
+    msg.header.stamp = conversions.ns_to_stamp(stamp_ns)
     return msg
 
 

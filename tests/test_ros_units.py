@@ -11,7 +11,7 @@ import yaml
 from ros_helpers import ENV, tiny_checkpoint
 from std_msgs.msg import Float32, String
 
-from preflow_ros.interface import conversions as cv
+from preflow_ros.interface import conversions
 from preflow_ros.interface.labels import action_labels, observation_labels
 from preflow_ros.interface.params import ParameterError, check, defaults
 from sim_bridge.schedule import ChunkGate, RealtimeSchedule, TimedChunk
@@ -23,57 +23,58 @@ DT = 50_000_000
 # ---- conversions ----
 def test_observation_and_chunk_round_trip_exactly():
     obs = np.random.default_rng(0).normal(size=28)
-    stamp, back = cv.observation_from_msg(cv.observation_msg(obs, observation_labels(ENV, 28), 123), 28)
+    msg = conversions.observation_msg(obs, observation_labels(ENV, 28), 123)
+    stamp, back = conversions.observation_from_msg(msg, 28)
     assert stamp == 123 and np.array_equal(back, obs)
     chunk = np.random.default_rng(1).uniform(-1, 1, (5, 5)).astype(np.float32)
-    msg = cv.chunk_msg(chunk, 456, DT, action_labels(ENV, 5))
-    stamp, actions = cv.chunk_from_msg(msg, 5, 64)
+    msg = conversions.chunk_msg(chunk, 456, DT, action_labels(ENV, 5))
+    stamp, actions = conversions.chunk_from_msg(msg, 5, 64)
     assert stamp == 456 and np.array_equal(actions.astype(np.float32), chunk)
-    assert [cv.stamp_to_ns(p.time_from_start) for p in msg.points] == [k * DT for k in range(5)]
+    assert [conversions.stamp_to_ns(p.time_from_start) for p in msg.points] == [k * DT for k in range(5)]
 
 
 @pytest.mark.parametrize("values,reason", [([], "empty"), (np.zeros(27), "wrong_size"),
                                            (np.r_[np.zeros(27), np.nan], "non_finite")])
 def test_bad_observations_are_rejected_with_a_reason(values, reason):
-    with pytest.raises(cv.MessageRejected) as e:
-        cv.observation_from_msg(cv.observation_msg(np.asarray(values, dtype=float), [], 0), 28)
+    with pytest.raises(conversions.MessageRejected) as e:
+        conversions.observation_from_msg(conversions.observation_msg(np.asarray(values, dtype=float), [], 0), 28)
     assert e.value.reason == reason
 
 
 @pytest.mark.parametrize("chunk,reason", [(np.zeros((0, 5)), "empty"), (np.zeros((65, 5)), "too_long"),
                                           (np.zeros((5, 4)), "wrong_size"), (np.full((5, 5), np.inf), "non_finite")])
 def test_bad_chunks_are_rejected_with_a_reason(chunk, reason):
-    with pytest.raises(cv.MessageRejected) as e:
-        cv.chunk_from_msg(cv.chunk_msg(chunk, 0, DT, []), 5, 64)
+    with pytest.raises(conversions.MessageRejected) as e:
+        conversions.chunk_from_msg(conversions.chunk_msg(chunk, 0, DT, []), 5, 64)
     assert e.value.reason == reason
 
 
 def test_multiarray_layout_is_labelled_row_major():
     a = np.arange(24, dtype=np.float32).reshape(2, 3, 4)
-    msg = cv.multiarray_msg(a, ["proposal", "step", "action"])
+    msg = conversions.multiarray_msg(a, ["proposal", "step", "action"])
     assert [(d.label, d.size, d.stride) for d in msg.layout.dim] == [("proposal", 2, 24), ("step", 3, 12),
                                                                      ("action", 4, 4)]
-    back, labels = cv.array_from_multiarray(msg)
+    back, labels = conversions.array_from_multiarray(msg)
     assert np.array_equal(back, a) and labels == ["proposal", "step", "action"]
 
 
 @pytest.mark.parametrize("text,reason", [("{", "bad_json"), ("[]", "bad_event"), ('{"seed": 1}', "bad_event")])
 def test_bad_events_are_rejected(text, reason):
-    with pytest.raises(cv.MessageRejected) as e:
-        cv.event_from_msg(String(data=text))
+    with pytest.raises(conversions.MessageRejected) as e:
+        conversions.event_from_msg(String(data=text))
     assert e.value.reason == reason
 
 
 # ---- chunk acceptance and the real-time rule ----
 def test_gate_accepts_only_the_answer_to_the_outstanding_observation():
     gate = ChunkGate()
-    with pytest.raises(cv.MessageRejected, match="stale"):
+    with pytest.raises(conversions.MessageRejected, match="stale"):
         gate.accept(5)  # nothing outstanding
     gate.published(10)
-    with pytest.raises(cv.MessageRejected, match="stale"):
+    with pytest.raises(conversions.MessageRejected, match="stale"):
         gate.accept(5)
     gate.accept(10)
-    with pytest.raises(cv.MessageRejected) as e:
+    with pytest.raises(conversions.MessageRejected) as e:
         gate.accept(10)
     assert e.value.reason == "duplicate"
 
@@ -145,7 +146,7 @@ def test_episode_runner_seeds_and_clock_match_evaluation():
 
 # ---- the recorder's episode routing ----
 def _js(stamp):
-    return cv.joint_state_msg(["j"], [0.0], [0.0], stamp)
+    return conversions.joint_state_msg(["j"], [0.0], [0.0], stamp)
 
 
 def test_recording_files_late_step_messages_in_their_own_episode(tmp_path):
@@ -154,7 +155,7 @@ def test_recording_files_late_step_messages_in_their_own_episode(tmp_path):
     from preflow_ros.bags.writer import EpisodeRecorder
 
     rec = EpisodeRecording(EpisodeRecorder(tmp_path, {"run": 1}), ENV)
-    ev = lambda e: (e, cv.event_msg(e))  # noqa: E731
+    ev = lambda e: (e, conversions.event_msg(e))  # noqa: E731
     rec.on_event(*ev({"event": "start", "episode": 0, "seed": 0, "stamp_ns": 0}), 1)
     rec.write("joint_states", _js(0), 2)
     rec.write("reward", Float32(data=-1.0), 3)
@@ -185,21 +186,21 @@ def test_runtime_reseeds_per_episode_and_answers_a_resent_observation_without_ne
     warnings = []
     rt = PolicyRuntime(runtime_policy, warn=warnings.append)
     def obs(stamp, labels=None):
-        return cv.observation_msg(np.full(28, 0.1), labels or rt.expected_labels, stamp)
-    rt.on_event(cv.event_msg({"event": "start", "seed": 5, "stamp_ns": 10}))
+        return conversions.observation_msg(np.full(28, 0.1), labels or rt.expected_labels, stamp)
+    rt.on_event(conversions.event_msg({"event": "start", "seed": 5, "stamp_ns": 10}))
     a = rt.answer(obs(10))
     again = rt.answer(obs(10))
     b = rt.answer(obs(20))
-    rt.on_event(cv.event_msg({"event": "start", "seed": 5, "stamp_ns": 30}))
+    rt.on_event(conversions.event_msg({"event": "start", "seed": 5, "stamp_ns": 30}))
     c = rt.answer(obs(30, labels=["x"] * 28))
     assert again.repeated and again.chunk is a.chunk
     assert np.array_equal(c.decision.chunk, a.decision.chunk) and not np.array_equal(b.decision.chunk, a.decision.chunk)
     runtime_policy.reset(5)
     assert np.array_equal(runtime_policy.decide(np.full(28, 0.1)).chunk, a.decision.chunk)  # == in-process
     assert len(warnings) == 1 and "labels differ" in warnings[0]
-    rt.on_event(cv.event_msg({"event": "end", "stamp_ns": 35}))
+    rt.on_event(conversions.event_msg({"event": "end", "stamp_ns": 35}))
     rt.answer(obs(40))  # the next episode's first observation, answered before its start event arrived
-    rt.on_event(cv.event_msg({"event": "start", "seed": 6, "stamp_ns": 40}))
+    rt.on_event(conversions.event_msg({"event": "start", "seed": 6, "stamp_ns": 40}))
     assert rt.counts["late_episode_start"] == 1
     label = a.trace["policy/q_values"].layout.dim[0].label
     assert label == f"proposal;selected={a.decision.selected}"
@@ -221,8 +222,8 @@ def test_runtime_commits_the_previous_chunk_for_the_next_d_ticks(runtime_policy)
     rt.inference_delay = 2
 
     def obs(stamp):
-        return cv.observation_msg(np.full(28, 0.1), rt.expected_labels, stamp)
-    rt.on_event(cv.event_msg({"event": "start", "seed": 1, "stamp_ns": 0}))
+        return conversions.observation_msg(np.full(28, 0.1), rt.expected_labels, stamp)
+    rt.on_event(conversions.event_msg({"event": "start", "seed": 1, "stamp_ns": 0}))
     first = rt.answer(obs(0))
     assert np.array_equal(first.decision.chunk[:2], np.zeros((2, 5)))  # nothing ran yet: the bridge holds
     second = rt.answer(obs(3 * dt))

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import json
 
-from preflow_ros.interface import topics as tp
+from preflow_ros.interface import topics
 from trainer.errors import UserError
 
 PROFILE = "ros2"  # MCAP header profile of rosbag2's MCAP plugin
@@ -38,16 +38,16 @@ META_TOPIC = "episode/meta"
 # Which topic fills which field of the read-back episode (`bags.reader.Episode`); each topic is found
 # by its relative name under whatever namespace the bag was recorded in.
 EPISODE_FIELDS: dict[str, tuple[str, ...]] = {
-    tp.OBSERVATION: ("obs", "obs_names", "obs_stamp_ns", "obs_log_ns"),
-    tp.ACTION_CHUNK: ("chunks", "action_names", "chunk_stamp_ns", "chunk_log_ns", "chunk_dt"),
-    tp.PROPOSALS: ("proposals",),
-    tp.Q_VALUES: ("q_values", "selected"),  # selected: the dim label, `topics.selected_label`
-    tp.REFINEMENT: ("refinement",),
-    tp.LATENCY: ("latency", "latency_log_ns"),
-    tp.REWARD: ("rewards", "reward_log_ns"),
-    tp.JOINT_STATES: ("joint_names", "joint_positions", "joint_log_ns"),
-    tp.EXECUTED_ACTION: ("executed", "executed_stamp_ns"),
-    tp.EPISODE_EVENT: ("events",),
+    topics.OBSERVATION: ("obs", "obs_names", "obs_stamp_ns", "obs_log_ns"),
+    topics.ACTION_CHUNK: ("chunks", "action_names", "chunk_stamp_ns", "chunk_log_ns", "chunk_dt"),
+    topics.PROPOSALS: ("proposals",),
+    topics.Q_VALUES: ("q_values", "selected"),  # selected: the dim label, `topics.selected_label`
+    topics.REFINEMENT: ("refinement",),
+    topics.LATENCY: ("latency", "latency_log_ns"),
+    topics.REWARD: ("rewards", "reward_log_ns"),
+    topics.JOINT_STATES: ("joint_names", "joint_positions", "joint_log_ns"),
+    topics.EXECUTED_ACTION: ("executed", "executed_stamp_ns"),
+    topics.EPISODE_EVENT: ("events",),
 }
 # The rest of the episode comes from the metadata records and the file itself.
 RECORD_FIELDS = ("complete", "run", "episode", "outcome", "rosbag2")

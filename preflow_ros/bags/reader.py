@@ -21,8 +21,7 @@ import numpy as np
 from preflow_ros.bags import layout as bf
 from preflow_ros.bags.layout import BagError
 from preflow_ros.bags.raw import RawBag, RawMessage, read_raw
-from preflow_ros.interface import conversions as cv
-from preflow_ros.interface import topics as tp
+from preflow_ros.interface import conversions, topics
 
 
 class Decoder:
@@ -120,15 +119,15 @@ class Episode:
 def _multiarray(msg, topic: str) -> np.ndarray:
     """`conversions.array_from_multiarray`, with a layout that does not fit its data as a BagError."""
     try:
-        return cv.array_from_multiarray(msg)[0]
+        return conversions.array_from_multiarray(msg)[0]
     except ValueError:  # numpy's reshape: the dims' sizes do not multiply to the number of values
         dims, n = [int(d.size) for d in msg.layout.dim], len(msg.data[int(msg.layout.data_offset):])
         raise BagError(f"{topic}: layout {dims} does not match {n} values") from None
 
 
-def _find(topics: dict[str, list[RawMessage]], rel: str) -> list[RawMessage]:
+def _find(by_topic: dict[str, list[RawMessage]], rel: str) -> list[RawMessage]:
     """Messages of the relative topic `rel` under whatever namespace the bag used."""
-    for name, msgs in topics.items():
+    for name, msgs in by_topic.items():
         if name == "/" + rel or name.endswith("/" + rel):
             return msgs
     return []
@@ -149,9 +148,9 @@ def _ns(values) -> np.ndarray:
 
 def _observation_fields(decode, msgs) -> dict:
     pairs = [(decode(m), m.log_time_ns) for m in msgs]
-    return {"obs": _stack([np.asarray(o.position, dtype=np.float64) for o, _ in pairs], (0,), tp.OBSERVATION),
+    return {"obs": _stack([np.asarray(o.position, dtype=np.float64) for o, _ in pairs], (0,), topics.OBSERVATION),
             "obs_names": list(pairs[0][0].name) if pairs else [],
-            "obs_stamp_ns": _ns(cv.stamp_to_ns(o.header.stamp) for o, _ in pairs),
+            "obs_stamp_ns": _ns(conversions.stamp_to_ns(o.header.stamp) for o, _ in pairs),
             "obs_log_ns": _ns(t for _, t in pairs)}
 
 
@@ -162,21 +161,21 @@ def _chunk_fields(decode, msgs) -> dict:
         t1 = pairs[0][0].points[1].time_from_start
         dt = t1.sec + t1.nanosec * 1e-9
     return {"chunks": _stack([np.asarray([p.positions for p in c.points], dtype=np.float64) for c, _ in pairs],
-                             (0, 0), tp.ACTION_CHUNK),
+                             (0, 0), topics.ACTION_CHUNK),
             "action_names": list(pairs[0][0].joint_names) if pairs else [], "chunk_dt": dt,
-            "chunk_stamp_ns": _ns(cv.stamp_to_ns(c.header.stamp) for c, _ in pairs),
+            "chunk_stamp_ns": _ns(conversions.stamp_to_ns(c.header.stamp) for c, _ in pairs),
             "chunk_log_ns": _ns(t for _, t in pairs)}
 
 
 def _proposal_fields(decode, msgs) -> dict:
-    return {"proposals": _stack([_multiarray(decode(m), m.topic) for m in msgs], (0, 0, 0), tp.PROPOSALS)}
+    return {"proposals": _stack([_multiarray(decode(m), m.topic) for m in msgs], (0, 0, 0), topics.PROPOSALS)}
 
 
 def _labelled_selected(q_msgs) -> np.ndarray | None:
     """Each q_values message's `topics.selected_label` index; None if there are none or one lacks it."""
     out = []
     for q in q_msgs:
-        k = tp.selected_from_label(q.layout.dim[0].label if q.layout.dim else "")
+        k = topics.selected_from_label(q.layout.dim[0].label if q.layout.dim else "")
         if k is None:
             return None
         out.append(k)
@@ -186,12 +185,12 @@ def _labelled_selected(q_msgs) -> np.ndarray | None:
 def _q_value_fields(decode, msgs) -> dict:
     """q_values and the proposal each chunk came from (None here when unlabelled: see `_legacy_selected`)."""
     q_msgs = [decode(m) for m in msgs]
-    return {"q_values": _stack([_multiarray(q, tp.Q_VALUES) for q in q_msgs], (0,), tp.Q_VALUES),
+    return {"q_values": _stack([_multiarray(q, topics.Q_VALUES) for q in q_msgs], (0,), topics.Q_VALUES),
             "selected": _labelled_selected(q_msgs)}
 
 
 def _refinement_fields(decode, msgs) -> dict:
-    return {"refinement": _stack([_multiarray(decode(m), m.topic) for m in msgs], (0, 0), tp.REFINEMENT)}
+    return {"refinement": _stack([_multiarray(decode(m), m.topic) for m in msgs], (0, 0), topics.REFINEMENT)}
 
 
 def _latency_fields(decode, msgs) -> dict:
@@ -208,15 +207,15 @@ def _joint_fields(decode, msgs) -> dict:
     joints = [(decode(m), m.log_time_ns) for m in msgs]
     return {"joint_names": list(joints[0][0].name) if joints else [],
             "joint_positions": _stack([np.asarray(j.position, dtype=np.float64) for j, _ in joints], (0,),
-                                      tp.JOINT_STATES),
+                                      topics.JOINT_STATES),
             "joint_log_ns": _ns(t for _, t in joints)}
 
 
 def _executed_fields(decode, msgs) -> dict:
     executed = [decode(m) for m in msgs]
     return {"executed": _stack([np.asarray(e.position, dtype=np.float64) for e in executed], (0,),
-                               tp.EXECUTED_ACTION),
-            "executed_stamp_ns": _ns(cv.stamp_to_ns(e.header.stamp) for e in executed)}
+                               topics.EXECUTED_ACTION),
+            "executed_stamp_ns": _ns(conversions.stamp_to_ns(e.header.stamp) for e in executed)}
 
 
 def _event_fields(decode, msgs) -> dict:
@@ -232,10 +231,11 @@ def _event_fields(decode, msgs) -> dict:
 
 
 # How each topic of `bags.layout.EPISODE_FIELDS` is decoded: (decode, its messages) -> exactly its fields.
-TOPIC_READERS = {tp.OBSERVATION: _observation_fields, tp.ACTION_CHUNK: _chunk_fields, tp.PROPOSALS: _proposal_fields,
-                 tp.Q_VALUES: _q_value_fields, tp.REFINEMENT: _refinement_fields, tp.LATENCY: _latency_fields,
-                 tp.REWARD: _reward_fields, tp.JOINT_STATES: _joint_fields, tp.EXECUTED_ACTION: _executed_fields,
-                 tp.EPISODE_EVENT: _event_fields}
+TOPIC_READERS = {topics.OBSERVATION: _observation_fields, topics.ACTION_CHUNK: _chunk_fields,
+                 topics.PROPOSALS: _proposal_fields, topics.Q_VALUES: _q_value_fields,
+                 topics.REFINEMENT: _refinement_fields, topics.LATENCY: _latency_fields, topics.REWARD: _reward_fields,
+                 topics.JOINT_STATES: _joint_fields, topics.EXECUTED_ACTION: _executed_fields,
+                 topics.EPISODE_EVENT: _event_fields}
 
 
 def _legacy_selected(fields: dict, config: dict) -> np.ndarray:
@@ -274,8 +274,8 @@ def read_episode(path: str | Path) -> Episode:
         fields.update(read(decode, _find(by_topic, topic)))
     if fields["selected"] is None:
         fields["selected"] = _legacy_selected(fields, meta["run"].get("checkpoint", {}).get("config", {}))
-    topics = {t: TopicInfo(ms[0].type_name, len(ms), ms[0].qos) for t, ms in by_topic.items()}
-    return Episode(path=raw.path, topics=topics, **meta, **fields)
+    infos = {t: TopicInfo(ms[0].type_name, len(ms), ms[0].qos) for t, ms in by_topic.items()}
+    return Episode(path=raw.path, topics=infos, **meta, **fields)
 
 
 def episode_files(path: str | Path) -> list[Path]:

@@ -22,7 +22,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-from preflow_ros.interface import topics as tp
+from preflow_ros.interface import topics
 from preflow_ros.interface.conversions import stamp_to_ns
 
 
@@ -59,14 +59,14 @@ class EpisodeRecording:
     def on_event(self, event: dict, msg, now_ns: int) -> None:
         self.events_seen = True
         if self.ending is not None and (event["event"] == "start" or self._holding):
-            self.held.append((tp.EPISODE_EVENT, msg, now_ns, event))
+            self.held.append((topics.EPISODE_EVENT, msg, now_ns, event))
             self._finish_if_complete(now_ns)
             return
         if event["event"] == "start":
             if self.open:  # its end event never came: keep what there is, marked incomplete
                 self.paths.append(self.recorder.close())
             self._start(_meta(event))
-        self._put(tp.EPISODE_EVENT, msg, now_ns)
+        self._put(topics.EPISODE_EVENT, msg, now_ns)
         if event["event"] == "end" and self.open:
             outcome = {k: event.get(k) for k in ("success", "return", "length", "reason")}
             self.ending = _Ending(int(event.get("stamp_ns", 0)), int(event.get("length", 0)), outcome,
@@ -74,7 +74,7 @@ class EpisodeRecording:
             self._finish_if_complete(now_ns)
 
     def write(self, topic: str, msg, now_ns: int) -> None:
-        if not self.open and not self.events_seen and topic == tp.OBSERVATION:
+        if not self.open and not self.events_seen and topic == topics.OBSERVATION:
             self._start({"episode": None, "seed": None, "task": self.task,
                          "source": "observations without episode events"})
         if self.ending is not None and not self._belongs_to_ending(topic, msg):
@@ -100,11 +100,11 @@ class EpisodeRecording:
         return any(event is not None and event["event"] == "start" for *_, event in self.held)
 
     def _belongs_to_ending(self, topic: str, msg) -> bool:
-        if topic == tp.JOINT_STATES:
+        if topic == topics.JOINT_STATES:
             return stamp_to_ns(msg.header.stamp) <= self.ending.end_stamp_ns
-        if topic == tp.EXECUTED_ACTION:  # stamped with the state before the step
+        if topic == topics.EXECUTED_ACTION:  # stamped with the state before the step
             return stamp_to_ns(msg.header.stamp) < self.ending.end_stamp_ns
-        if topic == tp.REWARD:
+        if topic == topics.REWARD:
             return self.rewards < self.ending.length
         return not self._holding  # e.g. the `finished` event after the last episode
 
@@ -113,11 +113,11 @@ class EpisodeRecording:
             self.dropped += 1
             return
         self.recorder.write(topic, msg, now_ns)
-        if topic == tp.REWARD:
+        if topic == topics.REWARD:
             self.rewards += 1
-        elif topic == tp.EXECUTED_ACTION:
+        elif topic == topics.EXECUTED_ACTION:
             self.executed, self.executed_seen = self.executed + 1, True
-        elif topic == tp.JOINT_STATES:
+        elif topic == topics.JOINT_STATES:
             self.last_joint_ns = max(self.last_joint_ns, stamp_to_ns(msg.header.stamp))
 
     # ---- lifecycle ----

@@ -19,7 +19,8 @@ import numpy as np
 from preflow_ros.bags.layout import INCOMPLETE_SUFFIX, PARTIAL_SUFFIX, BagError
 from preflow_ros.bags.reader import episode_files, read_episode
 from preflow_ros.bags.writer import sha256_file
-from preflow_ros.interface import topics as tp
+from preflow_ros.interface import topics
+from preflow_ros.interface.conversions import DEFAULT_DT_NS
 from trainer.data.episodes import CHUNK_KEYS, RecordedEpisode, decision_transitions
 
 FAMILY_KEYS = ("method", "obs_dim", "action_dim", "horizon")  # what makes two checkpoints' data comparable
@@ -57,11 +58,11 @@ def check_episode(ep, expect: Expectation) -> None:
         raise BagError(f"{ep.path.name}: recorded on task {ep.env}, the checkpoint is for {expect.env}")
     if ep.obs.ndim != 2 or ep.obs.shape[1] != expect.obs_dim:
         raise BagError(f"{ep.path.name}: observations of size {ep.obs.shape[1:]} (expected {expect.obs_dim})")
-    for name, arr in ((tp.ACTION_CHUNK, ep.chunks), (tp.EXECUTED_ACTION, ep.executed)):
+    for name, arr in ((topics.ACTION_CHUNK, ep.chunks), (topics.EXECUTED_ACTION, ep.executed)):
         if arr.size and arr.shape[-1] != expect.action_dim:
             raise BagError(f"{ep.path.name}: {name} of size {arr.shape[-1]} (expected {expect.action_dim})")
-    for name, arr in ((tp.OBSERVATION, ep.obs), (tp.ACTION_CHUNK, ep.chunks), (tp.EXECUTED_ACTION, ep.executed),
-                      (tp.REWARD, ep.rewards)):
+    for name, arr in ((topics.OBSERVATION, ep.obs), (topics.ACTION_CHUNK, ep.chunks),
+                      (topics.EXECUTED_ACTION, ep.executed), (topics.REWARD, ep.rewards)):
         if arr.size and not np.isfinite(arr).all():
             raise BagError(f"{ep.path.name}: {name} holds NaN/inf")
     config = ep.run.get("checkpoint", {}).get("config", {})
@@ -74,7 +75,7 @@ def check_episode(ep, expect: Expectation) -> None:
 
 
 def recorded_episode(ep) -> RecordedEpisode:
-    dt_ns = int(round(ep.chunk_dt * 1e9)) or int(ep.episode.get("dt_ns") or 50_000_000)
+    dt_ns = int(round(ep.chunk_dt * 1e9)) or int(ep.episode.get("dt_ns") or DEFAULT_DT_NS)
     outcome = ep.outcome or {}
     ended = bool(outcome.get("complete")) and outcome.get("length") is not None
     length = int(outcome["length"]) if ended else None

@@ -46,10 +46,10 @@ ROS_DISTRO = "jazzy"
 # Offered QoS per relative topic: what the publishers of preflow_ros.interface.topics offer (all RELIABLE; the
 # event stream TRANSIENT_LOCAL), so `ros2 bag play` and `preflow replay --publish` offer the same.
 def _topic_qos() -> dict[str, dict]:
-    from preflow_ros.interface import topics as tp
+    from preflow_ros.interface import topics
 
-    qos = {name: ros2msg.qos_dict(depth=depth) for name, depth in tp.DEPTH.items()}
-    qos[tp.EPISODE_EVENT] = ros2msg.qos_dict(depth=tp.EVENT_PUBLISHER_DEPTH, durability="transient_local")
+    qos = {name: ros2msg.qos_dict(depth=depth) for name, depth in topics.DEPTH.items()}
+    qos[topics.EPISODE_EVENT] = ros2msg.qos_dict(depth=topics.EVENT_PUBLISHER_DEPTH, durability="transient_local")
     qos[bf.META_TOPIC] = ros2msg.qos_dict(depth=1, durability="transient_local")
     return qos
 

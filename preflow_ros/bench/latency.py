@@ -26,7 +26,8 @@ from pathlib import Path
 import numpy as np
 
 from preflow_ros.graph.private_graph import PrivateGraph
-from preflow_ros.interface import conversions as cv
+from preflow_ros.interface import conversions
+from preflow_ros.interface.conversions import DEFAULT_DT_NS
 from trainer.command_runner import standalone
 from trainer.machine import describe, machine_info
 
@@ -71,26 +72,26 @@ def measure_latency(ckpt: Path, k: int, chunks: int, warmup: int, threads: int, 
     from std_msgs.msg import Float32
     from trajectory_msgs.msg import JointTrajectory
 
-    from preflow_ros.interface import topics as tp
+    from preflow_ros.interface import topics
     from preflow_ros.interface.labels import observation_labels
 
     with PrivateGraph(workdir, node_name=DRIVER) as g:
         d = g.observer
         g.start("policy_node", {"checkpoint": str(ckpt), "num_proposals": k, "torch_threads": threads,
                                 "stats_period": 600.0}, threads)
-        pub = d.publisher(tp.OBSERVATION, JointState)
+        pub = d.publisher(topics.OBSERVATION, JointState)
         got, node_ms = {}, []
-        d.subscribe(tp.ACTION_CHUNK, JointTrajectory,
-                    lambda m: got.setdefault(cv.stamp_to_ns(m.header.stamp), time.perf_counter()), 100)
-        d.subscribe(tp.LATENCY, Float32, lambda m: node_ms.append(m.data), 10_000)
-        assert d.spin_until(lambda: pub.get_subscription_count() > 0 and d.node.count_publishers(tp.ACTION_CHUNK),
+        d.subscribe(topics.ACTION_CHUNK, JointTrajectory,
+                    lambda m: got.setdefault(conversions.stamp_to_ns(m.header.stamp), time.perf_counter()), 100)
+        d.subscribe(topics.LATENCY, Float32, lambda m: node_ms.append(m.data), 10_000)
+        assert d.spin_until(lambda: pub.get_subscription_count() > 0 and d.node.count_publishers(topics.ACTION_CHUNK),
                             120), "policy_node did not come up"
         d.spin_for(1.0)  # let both directions of discovery settle
         pool, labels, rtt = observation_pool(), observation_labels(ENV, 28), []
         for i in range(warmup + chunks):
-            stamp = (i + 1) * 50_000_000
+            stamp = (i + 1) * DEFAULT_DT_NS
             sent = time.perf_counter()
-            pub.publish(cv.observation_msg(pool[i % len(pool)], labels, stamp))
+            pub.publish(conversions.observation_msg(pool[i % len(pool)], labels, stamp))
             if not d.spin_until(lambda: stamp in got, 10.0):
                 raise RuntimeError(f"no chunk for observation {i} (see {workdir}/policy_node.log)")
             if i >= warmup:

@@ -22,7 +22,8 @@ from pathlib import Path
 
 from preflow_ros.bench.latency import DRIVER, ENV, _percentiles, finish, observation_pool
 from preflow_ros.graph.private_graph import PrivateGraph
-from preflow_ros.interface import conversions as cv
+from preflow_ros.interface import conversions
+from preflow_ros.interface.conversions import DEFAULT_DT_NS
 from trainer.command_runner import standalone
 from trainer.machine import describe, machine_info
 from trainer.studies.bench import busy_process
@@ -32,7 +33,7 @@ def measure_threads(threads: int, contention: bool, seconds: float, rate: float,
     from sensor_msgs.msg import JointState
     from trajectory_msgs.msg import JointTrajectory
 
-    from preflow_ros.interface import topics as tp
+    from preflow_ros.interface import topics
     from preflow_ros.interface.labels import observation_labels
 
     busy = None
@@ -40,20 +41,20 @@ def measure_threads(threads: int, contention: bool, seconds: float, rate: float,
         d = g.observer
         try:
             g.start("policy_node", {"num_proposals": 8, "torch_threads": threads, "stats_period": 600.0}, threads)
-            pub = d.publisher(tp.OBSERVATION, JointState)
+            pub = d.publisher(topics.OBSERVATION, JointState)
             got: dict[int, float] = {}
-            d.subscribe(tp.ACTION_CHUNK, JointTrajectory,
-                        lambda m: got.setdefault(cv.stamp_to_ns(m.header.stamp), time.perf_counter()), 100)
-            assert d.spin_until(lambda: pub.get_subscription_count() > 0 and d.node.count_publishers(tp.ACTION_CHUNK),
-                                120), "policy_node did not come up"
+            d.subscribe(topics.ACTION_CHUNK, JointTrajectory,
+                        lambda m: got.setdefault(conversions.stamp_to_ns(m.header.stamp), time.perf_counter()), 100)
+            assert d.spin_until(lambda: pub.get_subscription_count() > 0
+                                and d.node.count_publishers(topics.ACTION_CHUNK), 120), "policy_node did not come up"
             d.spin_for(1.0)
             busy = busy_process() if contention else None
             pool, labels, sent = observation_pool(), observation_labels(ENV, 28), {}
             period, start = 1.0 / rate, time.perf_counter()
             for i in range(int(seconds * rate)):
-                stamp = (i + 1) * 50_000_000
+                stamp = (i + 1) * DEFAULT_DT_NS
                 sent[stamp] = time.perf_counter()
-                pub.publish(cv.observation_msg(pool[i % len(pool)], labels, stamp))
+                pub.publish(conversions.observation_msg(pool[i % len(pool)], labels, stamp))
                 d.spin_until(lambda: time.perf_counter() >= start + (i + 1) * period, period + 1.0)
             d.spin_for(1.0)
         finally:
@@ -69,19 +70,19 @@ def measure_threads(threads: int, contention: bool, seconds: float, rate: float,
 def measure_flood(flood_rate: float, episodes: int, workdir: Path, flood_resend_timeout: float = 0.1) -> dict:
     from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
-    from preflow_ros.interface import topics as tp
+    from preflow_ros.interface import topics
 
     events = []  # (receipt time, event)
     with PrivateGraph(workdir, node_name=DRIVER) as g:
         d = g.observer
         d.follow_events(lambda e: events.append((time.perf_counter(), e)))
         diag = d.follow_diagnostics()
-        flood_pub = d.publisher(tp.ACTION_CHUNK, JointTrajectory)
+        flood_pub = d.publisher(topics.ACTION_CHUNK, JointTrajectory)
         g.start("policy_node", {"torch_threads": 1}, 1)
         g.start("sim_bridge", {"episodes": episodes, "diagnostics_period": 0.5,
                                "flood_resend_timeout": flood_resend_timeout}, 1)
         stale = JointTrajectory(points=[JointTrajectoryPoint(positions=[0.0] * 5) for _ in range(5)])
-        stale.header.stamp = cv.ns_to_stamp(1)
+        stale.header.stamp = conversions.ns_to_stamp(1)
         sent, t_flood = 0, None
         deadline = time.monotonic() + 900
         while not d.finished():

@@ -20,18 +20,17 @@ import numpy as np
 
 from preflow_ros.bench.latency import DRIVER, ENV, _percentiles, finish, observation_pool
 from preflow_ros.graph.private_graph import PrivateGraph
-from preflow_ros.interface import conversions as cv
+from preflow_ros.interface import conversions
+from preflow_ros.interface.conversions import DEFAULT_DT_NS
 from trainer.command_runner import standalone
 from trainer.machine import describe, machine_info
-
-DT_NS = 50_000_000
 
 
 def episode_start(episode: int, seed: int, stamp_ns: int):
     from std_msgs.msg import String
 
     return String(data=json.dumps({"event": "start", "episode": episode, "seed": seed, "task": ENV,
-                                   "stamp_ns": stamp_ns, "dt_ns": DT_NS}))
+                                   "stamp_ns": stamp_ns, "dt_ns": DEFAULT_DT_NS}))
 
 
 def stall_trials(observer, trials: int, observations: int = 3, horizon: int = 5, timeout_s: float = 0.5,
@@ -41,25 +40,25 @@ def stall_trials(observer, trials: int, observations: int = 3, horizon: int = 5,
     from std_msgs.msg import String
     from trajectory_msgs.msg import JointTrajectory
 
-    from preflow_ros.interface import topics as tp
+    from preflow_ros.interface import topics
 
     chunks: list = []
-    observer.subscribe(tp.ACTION_CHUNK, JointTrajectory, lambda m: chunks.append((time.perf_counter_ns(), m)))
-    observer.wait_for_subscriber(tp.OBSERVATION, JointState)
-    observer.wait_for_subscriber(tp.EPISODE_EVENT, String)  # a start the node misses would leave it unarmed
+    observer.subscribe(topics.ACTION_CHUNK, JointTrajectory, lambda m: chunks.append((time.perf_counter_ns(), m)))
+    observer.wait_for_subscriber(topics.OBSERVATION, JointState)
+    observer.wait_for_subscriber(topics.EPISODE_EVENT, String)  # a start the node misses would leave it unarmed
     pool, results, stamp = observation_pool(observations * trials), [], 0
     for trial in range(trials):
-        observer.publish(tp.EPISODE_EVENT, episode_start(trial, trial, stamp))
+        observer.publish(topics.EPISODE_EVENT, episode_start(trial, trial, stamp))
         observer.spin_for(0.05)
         sent_ns = None
         for i in range(observations):
             msg = JointState(name=labels or [], position=pool[trial * observations + i].tolist())
-            msg.header.stamp = cv.ns_to_stamp(stamp)
+            msg.header.stamp = conversions.ns_to_stamp(stamp)
             seen = len(chunks)
             sent_ns = time.perf_counter_ns()
-            observer.publish(tp.OBSERVATION, msg)
+            observer.publish(topics.OBSERVATION, msg)
             assert observer.spin_until(lambda: len(chunks) > seen, 30), f"trial {trial}: no chunk for {i}"
-            stamp += horizon * DT_NS
+            stamp += horizon * DEFAULT_DT_NS
         seen = len(chunks)
         got = observer.spin_until(lambda: len(chunks) > seen, timeout_s + 5.0)
         hold_ns, hold = chunks[-1] if got else (None, None)
@@ -67,7 +66,7 @@ def stall_trials(observer, trials: int, observations: int = 3, horizon: int = 5,
         wait_ms = (hold_ns - sent_ns) / 1e6 if got else None
         results.append({"trial": trial, "hold": bool(got and zero), "last_observation_to_hold_ms": wait_ms,
                         "beyond_timeout_ms": None if wait_ms is None else wait_ms - timeout_s * 1e3})
-        stamp += horizon * DT_NS
+        stamp += horizon * DEFAULT_DT_NS
     return results
 
 
@@ -77,7 +76,7 @@ def summary(results: list[dict], timeout_s: float) -> dict:
     return {"trials": len(results), "holds": len(waits), "timeout_ms": timeout_s * 1e3,
             "last_observation_to_hold": _percentiles(waits) if waits else None,
             "beyond_timeout": {**_percentiles(beyond), "max_ms": round(max(beyond), 2)} if beyond else None,
-            "within_timeout_plus_one_period": sum(b <= DT_NS / 1e6 for b in beyond)}
+            "within_timeout_plus_one_period": sum(b <= DEFAULT_DT_NS / 1e6 for b in beyond)}
 
 
 def measure(trials: int, timeout_s: float, workdir: Path, checkpoint: str = "") -> dict:

@@ -20,8 +20,7 @@ import time
 from pathlib import Path
 
 from preflow_ros.graph.processes import DomainLease, localhost_env, start_node, stop_node
-from preflow_ros.interface import conversions as cv
-from preflow_ros.interface import topics as tp
+from preflow_ros.interface import conversions, topics
 from preflow_ros.interface.spin import DISCOVERY_SETTLE_S
 
 # What this process's own participant reads from the environment when rclpy creates it.
@@ -42,7 +41,7 @@ class Observer:
         self.node = rclpy.create_node(name, context=context)
         self.executor = SingleThreadedExecutor(context=context)
         self.executor.add_node(self.node)
-        self.qos, self.spin_period = tp.qos_profiles(), spin_period
+        self.qos, self.spin_period = topics.qos_profiles(), spin_period
         self.events: list[dict] = []
         self.diagnostics: dict[str, dict] = {}  # status name -> its latest {key: value}
         self.diagnostics_stamp_ns: dict[str, int] = {}  # status name -> its latest header stamp
@@ -68,14 +67,14 @@ class Observer:
 
         def received(msg) -> None:
             try:
-                event = cv.event_from_msg(msg)
-            except cv.MessageRejected:
+                event = conversions.event_from_msg(msg)
+            except conversions.MessageRejected:
                 return
             self.events.append(event)
             if on_event is not None:
                 on_event(event)
 
-        self.subscribe(tp.EPISODE_EVENT, String, received)
+        self.subscribe(topics.EPISODE_EVENT, String, received)
         return self.events
 
     def follow_diagnostics(self) -> dict[str, dict]:
@@ -83,12 +82,12 @@ class Observer:
         from diagnostic_msgs.msg import DiagnosticArray
 
         def received(msg) -> None:
-            values = cv.diagnostics_values(msg)
+            values = conversions.diagnostics_values(msg)
             self.diagnostics.update(values)
             self.diagnostics_level.update({st.name: (st.level[0], st.message) for st in msg.status})
-            self.diagnostics_stamp_ns.update(dict.fromkeys(values, cv.stamp_to_ns(msg.header.stamp)))
+            self.diagnostics_stamp_ns.update(dict.fromkeys(values, conversions.stamp_to_ns(msg.header.stamp)))
 
-        self.subscribe(tp.DIAGNOSTICS, DiagnosticArray, received)
+        self.subscribe(topics.DIAGNOSTICS, DiagnosticArray, received)
         return self.diagnostics
 
     def finished(self) -> bool:

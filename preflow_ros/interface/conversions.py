@@ -138,6 +138,9 @@ MAX_INT = 2 ** 63 - 1
 EVENT_INT_FIELDS = ("episode", "seed", "stamp_ns", "length", "episodes", "hold_ticks")
 EVENT_STR_FIELDS = ("event", "task", "reason")
 DT_NS_RANGE = (1_000_000, 10 * NS)  # a control period between 1 ms and 10 s
+# The control period assumed until an episode's start event (or a bag's chunks) gives the env's own: OGBench
+# manipulation runs at 20 Hz.
+DEFAULT_DT_NS = 50_000_000
 
 
 def _is_int(value) -> bool:

@@ -23,6 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
+from preflow_ros.interface.conversions import DEFAULT_DT_NS
 from preflow_ros.viz import rerun_view as rv
 from preflow_ros.viz.decision_paths import decision_paths, planned_path
 from preflow_ros.viz.mujoco_scene import TaskScene, scene_for_task
@@ -319,7 +320,7 @@ class LiveView:
             self.rec.log(rv.EVENTS, rr.TextLog(self.scene_error, level="WARN"))
         self.episodes: list[_Episode] = []   # the current one last; earlier ones while rewards are due
         self.last_step, self.last_sim_ns = -1, None
-        self.dt_ns = 50_000_000
+        self.dt_ns = DEFAULT_DT_NS
         self.trail: list[np.ndarray] = []
 
     @property
@@ -445,7 +446,7 @@ def export_episode(ep, out: str | Path, env=None) -> dict:
     env = env or make_env(ep.env)
     ts = scene_for_task(ep.env, env)
     seed = ep.episode.get("seed", ep.policy_seed)
-    dt_ns = int(round((ep.chunk_dt or 0.05) * 1e9))
+    dt_ns = int(round(ep.chunk_dt * 1e9)) if ep.chunk_dt else DEFAULT_DT_NS
     start_sim = int(ep.episode.get("stamp_ns") or (ep.obs_stamp_ns[0] if len(ep.obs_stamp_ns) else 0))
     report = {"states": 0, "decisions": 0, "resim_obs_max_abs_diff": None, "notes": []}
     if seed is None:

@@ -216,5 +216,5 @@ class ActorCritic(nn.Module):
     @torch.no_grad()
     def update_target(self) -> None:
         for online, target in self.target_pairs():
-            for p, tp in zip(online.parameters(), target.parameters()):
-                tp.lerp_(p, self.cfg.target_ema)
+            for online_param, target_param in zip(online.parameters(), target.parameters()):
+                target_param.lerp_(online_param, self.cfg.target_ema)

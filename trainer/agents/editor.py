@@ -1,5 +1,5 @@
 """FEdit / EXPO: a Gaussian editor on top of the behavior flow's proposal, trained to raise Q within a
-bounded edit (`trainer/editor.py`). Same critic, behavior flow and data pipeline as PReFlow (`base.py`).
+bounded edit (`trainer/gaussian_editor.py`). Same critic, behavior flow and data pipeline as PReFlow (`base.py`).
 `editor_decision` (choose among K base samples by Q, then edit) is also QAM-E's (`qam.py`).
 
 Knobs (`EditorKnobs`, in `knobs.py`): `edit_scale` (the edit's bound, > 0; preset 0.2), with K = `num_proposals`
@@ -14,8 +14,8 @@ from __future__ import annotations
 import torch
 
 from trainer.agents.base import ActorCritic, ChunkDecision, standard_normal
-from trainer.editor import GaussianEditor
 from trainer.errors import ConfigError
+from trainer.gaussian_editor import GaussianEditor
 
 
 class EditorAgent(ActorCritic):

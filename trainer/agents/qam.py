@@ -14,7 +14,7 @@ import torch
 
 from trainer.agents.base import ActorCritic, ChunkDecision
 from trainer.agents.editor import editor_decision
-from trainer.editor import GaussianEditor
+from trainer.gaussian_editor import GaussianEditor
 from trainer.networks import VelocityField
 
 

@@ -1,4 +1,5 @@
-"""The Gaussian action editor of QAM-E and FEdit/EXPO (docs/qam-reference.md §7).
+"""The Gaussian action editor, a network with its loss: the edit QAM-E and FEdit/EXPO put on a base sample (the
+FEdit agent is trainer/agents/editor.py; docs/qam-reference.md §7).
 
 edit ~ TanhNormal(MLP(concat(s, a_base))), a = clip(a_base + edit_scale * edit), trained SAC-style:
 maximise the online critic's mean with an entropy bonus whose weight alpha is tuned toward
