@@ -29,13 +29,16 @@ setup(
         "ros-jazzy-rclpy[fastrtps]",
         "ros-jazzy-common-interfaces",
         "mcap",
-        "mcap-ros2-support",
+        # Pinned: bags are encoded with its private `_dynamic.serialize_dynamic` (no public encoder outside its
+        # Writer; preflow_ros/bags/ros2msg.py). tests/test_bag_writer.py checks the function and its bytes.
+        "mcap-ros2-support==0.6.0",
         "rerun-sdk",
         "safetensors",
         "pyyaml",
         "tqdm",
         "tensorboard",
         "matplotlib",
+        "scipy",  # confidence intervals (trainer/intervals.py), critic diagnosis (trainer/studies/diagnose.py)
     ],
     extras_require={"test": ["pytest", "pytest-rerunfailures", "ruff>=0.8,<0.9", "rosbags", "catkin_pkg",
                              "colcon-core", "colcon-ros", "colcon-python-setup-py", "colcon-package-information",

@@ -5,8 +5,9 @@ import numpy as np
 import pytest
 
 from trainer.cli import main
+from trainer.intervals import paired_difference
 from trainer.policy import Policy
-from trainer.studies.ablate import paired_difference, settings
+from trainer.studies.ablate import settings
 
 
 @pytest.mark.unit

@@ -118,6 +118,28 @@ def test_serialized_bytes_are_exact_and_deterministic():
     assert deserialize_message(data, JointState) == msg
 
 
+def test_the_pinned_mcap_ros2_still_encodes_as_the_bags_were_written():
+    """ros2msg.serialize calls mcap_ros2's private `_dynamic.serialize_dynamic` (mcap_ros2 has no public encoder
+    outside its own Writer), so setup.py pins mcap-ros2-support; an upgrade that moves or changes it fails here,
+    by name, before any bag is written differently."""
+    import re
+    from importlib.metadata import version
+
+    import mcap_ros2._dynamic as dynamic
+    from std_msgs.msg import String
+
+    from preflow_ros.bags.ros2msg import serialize
+
+    setup = (Path(__file__).resolve().parents[1] / "setup.py").read_text()
+    pinned = re.search(r'"mcap-ros2-support==([^"]+)"', setup)
+    assert pinned, "setup.py must pin mcap-ros2-support to an exact version (its private encoder is used)"
+    assert version("mcap-ros2-support") == pinned.group(1), "installed mcap-ros2-support is not the pinned one"
+    assert callable(getattr(dynamic, "serialize_dynamic", None)), \
+        "mcap_ros2._dynamic.serialize_dynamic is gone: preflow_ros/bags/ros2msg.py needs another CDR encoder"
+    # CDR little-endian header, uint32 length 3, "hi\0", one zero byte of padding to 4
+    assert serialize(String(data="hi")) == b"\x00\x01\x00\x00\x03\x00\x00\x00hi\x00\x00"
+
+
 def test_misuse_and_numbering(tmp_path):
     rec = EpisodeRecorder(tmp_path, RUN_META)
     with pytest.raises(BagError, match="outside an episode"):

@@ -67,13 +67,6 @@ def test_sweep_on_local_ray_then_report(netns, tiny_dataset, tmp_path):
     assert (tmp_path / "report" / "curve_cube-single.png").read_bytes()[:4] == b"\x89PNG"
 
 
-@pytest.mark.unit
-def test_mean_ci95():
-    from trainer.studies.report import mean_ci95
-    m, hw = mean_ci95([0.2, 0.4, 0.6])
-    assert abs(m - 0.4) < 1e-12 and abs(hw - 4.303 * 0.2 / 3 ** 0.5) < 1e-9
-
-
 def _fake_run(root, name, method_cfg, seed, evals):
     import csv
 

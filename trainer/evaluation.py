@@ -8,7 +8,6 @@ ends at terminated/truncated and its success is the final step's `info['success'
 """
 from __future__ import annotations
 
-import math
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -16,6 +15,7 @@ import torch
 from tqdm import tqdm
 
 from trainer.envs import make_env
+from trainer.intervals import wilson_interval
 from trainer.rollout import chunk_steps
 
 
@@ -32,17 +32,6 @@ class EvalResult:
 
     def as_dict(self) -> dict:
         return asdict(self)
-
-
-def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
-    """95% Wilson score interval for a binomial proportion (well-behaved at 0% and 100%)."""
-    if n == 0:
-        return (0.0, 0.0)
-    p = successes / n
-    denom = 1 + z * z / n
-    centre = (p + z * z / (2 * n)) / denom
-    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
-    return (max(0.0, centre - half), min(1.0, centre + half))
 
 
 def run_episode(env, policy, seed: int, policy_seed: int | None = None,

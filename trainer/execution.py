@@ -44,6 +44,7 @@ from tqdm import tqdm
 
 from trainer.envs import make_env
 from trainer.errors import ConfigError
+from trainer.intervals import wilson_interval
 from trainer.rollout import chunk_steps
 
 STRATEGIES = ("hold", "naive", "replace", "rtc")
@@ -193,8 +194,6 @@ def _mean(values: list[float]) -> float:
 
 def evaluate_delayed(policy, env_name: str | None = None, episodes: int = 100, seed: int = 0,
                      delay: int = 0, strategy: str = "hold", progress: bool = True) -> DelayedEvalResult:
-    from trainer.evaluation import wilson_interval
-
     env_name = env_name or policy.env
     env = make_env(env_name)
     runs = [run_delayed_episode(env, policy, seed + i, delay, strategy)

@@ -17,6 +17,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+import yaml
+from mcap.records import Schema
+from mcap.well_known import MessageEncoding, SchemaEncoding
+from mcap_ros2.decoder import DecoderFactory
 
 from preflow_ros.bags import layout as bf
 from preflow_ros.bags.layout import BagError
@@ -25,19 +29,21 @@ from preflow_ros.interface import conversions, topics
 
 
 class Decoder:
-    """CDR -> Python objects through mcap_ros2, built from the bag's schema texts."""
+    """CDR -> Python objects through mcap_ros2's public decoder factory, built from the bag's schema texts."""
 
     def __init__(self, schemas: dict[str, str]):
-        self.schemas, self._fns = schemas, {}
+        self.schemas, self._factory, self._fns = schemas, DecoderFactory(), {}
+
+    def _decoder(self, type_name: str):
+        if type_name not in self._fns:
+            schema = Schema(id=len(self._fns) + 1, name=type_name, encoding=SchemaEncoding.ROS2,
+                            data=self.schemas[type_name].encode())
+            self._fns[type_name] = self._factory.decoder_for(MessageEncoding.CDR, schema)
+        return self._fns[type_name]
 
     def __call__(self, msg: RawMessage):
-        fn = self._fns.get(msg.type_name)
-        if fn is None:
-            from mcap_ros2._dynamic import generate_dynamic
-
-            fn = self._fns[msg.type_name] = generate_dynamic(msg.type_name, self.schemas[msg.type_name])[msg.type_name]
         try:
-            return fn(msg.data)
+            return self._decoder(msg.type_name)(msg.data)
         except Exception as e:  # a CDR payload that does not fit its schema is a corrupt bag
             raise BagError(f"cannot decode a {msg.type_name} message on {msg.topic}: {e}") from None
 
@@ -252,8 +258,6 @@ def _legacy_selected(fields: dict, config: dict) -> np.ndarray:
 def _metadata_fields(raw: RawBag) -> dict:
     rosbag2 = {}
     if bf.ROSBAG2_KEY in raw.metadata.get(bf.ROSBAG2_RECORD, {}):
-        import yaml
-
         rosbag2 = yaml.safe_load(raw.metadata[bf.ROSBAG2_RECORD][bf.ROSBAG2_KEY]) or {}
     outcome = raw.metadata.get(bf.OUTCOME_RECORD, {"complete": False, "reason": raw.problem or "no outcome record"})
     return {"complete": raw.complete and bool(outcome.get("complete", False)), "outcome": outcome,

@@ -4,6 +4,11 @@ rosbag2's MCAP plugin stores each type's `.msg` file followed by every dependenc
 `====...==\\nMSG: pkg/Type` delimiter (rosbag2_storage_mcap `message_definition_cache.cpp`). We
 build the same text from the `.msg` files the message packages install under `share/<pkg>/msg/`,
 so readers without ROS (mcap_ros2, rosbags, Foxglove) can decode the bag. Pure Python: no rclpy.
+
+Encoding uses `mcap_ros2._dynamic.serialize_dynamic`, a private function: mcap_ros2 encodes publicly only inside
+its own `Writer`, which would own the file and its records. So setup.py pins mcap-ros2-support to the version
+tested, and tests/test_bag_writer.py fails by name (and on the exact bytes) if an upgrade moves it. Decoding
+(`reader.py`) uses the public `mcap_ros2.decoder.DecoderFactory`.
 """
 from __future__ import annotations
 
@@ -14,6 +19,9 @@ import os
 import re
 import sys
 from pathlib import Path
+
+import yaml
+from mcap_ros2._dynamic import serialize_dynamic
 
 DELIMITER = "=" * 80 + "\n"
 PRIMITIVES = {"bool", "byte", "char", "float32", "float64", "int8", "uint8", "int16", "uint16",
@@ -129,15 +137,11 @@ def qos_dict(depth: int = 10, reliability: str = "reliable", durability: str = "
 
 
 def qos_yaml(profiles: list[dict]) -> str:
-    import yaml
-
     return yaml.safe_dump(profiles, default_flow_style=False, sort_keys=False)
 
 
 def parse_qos(text: str) -> list[dict]:
     """The channel's `offered_qos_profiles` YAML back into dicts ([] when absent or unreadable)."""
-    import yaml
-
     try:
         profiles = yaml.safe_load(text) if text else []
     except yaml.YAMLError:
@@ -158,8 +162,6 @@ def _plain(value):
 
 @functools.lru_cache(maxsize=None)
 def _encoder(name: str):
-    from mcap_ros2._dynamic import serialize_dynamic
-
     return serialize_dynamic(name, message_definition(name))[name]
 
 

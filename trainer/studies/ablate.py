@@ -16,13 +16,13 @@ from __future__ import annotations
 
 import csv
 import json
-import math
 from pathlib import Path
 
 from trainer.checkpoint import SHIPPED_POLICIES, read_config, resolve_checkpoint, run_checkpoints
 from trainer.device import CPU, Compute, add_device_argument
 from trainer.errors import ConfigError
 from trainer.evaluation import evaluate
+from trainer.intervals import paired_difference
 from trainer.policy import Policy
 
 EMBEDDED_POLICY_NAME = next(iter(SHIPPED_POLICIES))
@@ -34,15 +34,6 @@ def settings(k: int, delta: float, refinement: str = "refinement") -> list[tuple
     bounds: PReFlow's refinement, or FEdit's edit (trainer/agents/editor.py)."""
     return [("behavior flow alone", 1, 0.0), (f"{refinement} alone", 1, delta), ("selection alone", k, 0.0),
             (f"selection + {refinement} (shipped)", k, delta)]
-
-
-def paired_difference(a: list[int], b: list[int], z: float = 1.96) -> tuple[float, float, float]:
-    """Mean of a_i - b_i over paired episodes and its 95% interval (normal approximation)."""
-    d = [x - y for x, y in zip(a, b, strict=True)]
-    mean = sum(d) / len(d)
-    sd = math.sqrt(sum((x - mean) ** 2 for x in d) / max(len(d) - 1, 1))
-    half = z * sd / math.sqrt(len(d))
-    return mean, max(mean - half, -1.0), min(mean + half, 1.0)
 
 
 def run_ablation(checkpoint, episodes: int, seed: int, k: int | None, delta: float | None, progress: bool,

@@ -34,11 +34,11 @@ import yaml
 from trainer.checkpoint import read_config
 from trainer.device import CPU, Compute, add_device_argument
 from trainer.errors import ConfigError
+from trainer.intervals import mean_ci95, paired_difference
 from trainer.policy import Policy
-from trainer.studies.ablate import paired_difference
 from trainer.studies.compare_runs import read_csv
 from trainer.studies.eval_cache import cached_evaluation
-from trainer.studies.report import mean_ci95, method_label
+from trainer.studies.report import method_label
 
 REFERENCE = "PReFlow"  # the method every other one is compared with, by the start of its label
 THRESHOLD = 0.9

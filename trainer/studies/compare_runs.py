@@ -16,7 +16,7 @@ from pathlib import Path
 import yaml
 
 from trainer.command_runner import standalone
-from trainer.evaluation import wilson_interval
+from trainer.intervals import wilson_interval
 
 CURVES = ("critic/loss", "val/critic_loss", "behavior/loss", "refine/loss", "critic/q_mean", "refine/tau")
 

@@ -55,6 +55,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from scipy.stats import rankdata
 from tqdm import tqdm
 
 from trainer.agents.base import pessimistic_value
@@ -119,8 +120,6 @@ def rollout_return(env, chunk: np.ndarray, policy: Policy, noise_seed: int, extr
 
 # ---- metrics ----
 def _ranks(x: np.ndarray) -> np.ndarray:
-    from scipy.stats import rankdata
-
     return rankdata(x)  # average ranks for ties: Spearman's rho is Pearson's r of these
 
 

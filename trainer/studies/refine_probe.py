@@ -36,8 +36,8 @@ from trainer.device import CPU, Compute, add_device_argument
 from trainer.envs import parse_env_name
 from trainer.errors import ConfigError
 from trainer.evaluation import evaluate
+from trainer.intervals import paired_difference
 from trainer.policy import Policy
-from trainer.studies.ablate import paired_difference
 from trainer.studies.q_gain import states_from
 
 BLOCK = 256  # states per batched forward in the mean-field probe

@@ -21,22 +21,7 @@ import yaml
 
 from trainer.envs import parse_env_name
 from trainer.errors import ConfigError
-
-# two-sided 97.5% Student-t quantiles for n - 1 degrees of freedom (n seeds); normal beyond 30
-_T975 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306, 9: 2.262, 10: 2.228,
-         11: 2.201, 12: 2.179, 15: 2.131, 20: 2.086, 25: 2.060, 30: 2.042}
-
-
-def mean_ci95(values: list[float]) -> tuple[float, float]:
-    """(mean, half-width of the 95% t-interval); half-width is NaN for a single value."""
-    n = len(values)
-    mean = sum(values) / n
-    if n < 2:
-        return mean, float("nan")
-    sd = math.sqrt(sum((v - mean) ** 2 for v in values) / (n - 1))
-    dof = n - 1
-    t = _T975.get(dof) or (1.96 if dof > 30 else _T975[max(k for k in _T975 if k <= dof)])
-    return mean, t * sd / math.sqrt(n)
+from trainer.intervals import mean_ci95
 
 
 @dataclass
