@@ -93,3 +93,15 @@ def test_a_benchmark_run_alone_gets_the_same_parser(capsys):
     with pytest.raises(SystemExit):
         standalone("trainer.studies.compare_runs")(["--help"])
     assert "python -m trainer.studies.compare_runs" in capsys.readouterr().out
+
+
+@pytest.mark.unit
+def test_the_design_doc_lists_every_command():
+    import re
+
+    text = (ROOT / "docs" / "design.md").read_text()
+    section = text[text.index("## Command line"):]
+    section = section[:section.index("\n## ", 1)]
+    listed = set(re.findall(r"[`|]\s*([a-z][a-z-]*)(?: generate)?\s*(?=[|`])", section))
+    missing = sorted((set(TRAINER_COMMANDS) | set(ROS_COMMANDS)) - listed)
+    assert not missing, f"docs/design.md's command line lacks {missing}"
