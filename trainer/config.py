@@ -14,6 +14,7 @@ import yaml
 
 from trainer.agents import METHOD_NAMES
 from trainer.agents.knobs import EditorKnobs, PReFlowKnobs, QAMKnobs
+from trainer.envs import parse_env_name
 from trainer.errors import ConfigError
 
 CONFIG_DIR = Path(__file__).parent / "configs"
@@ -154,8 +155,6 @@ def domain_defaults(domain: str) -> dict[str, Any]:
 
 def build_config(env: str | None = None, config_file: str | None = None,
                  overrides: dict[str, Any] | None = None) -> TrainConfig:
-    from trainer.envs import parse_env_name
-
     overrides = dict(overrides or {})
     if config_file and not Path(config_file).is_file():
         raise ConfigError(f"config file not found: {config_file}")

@@ -24,24 +24,29 @@ import time
 from pathlib import Path
 
 import numpy as np
+import torch
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float32
+from trajectory_msgs.msg import JointTrajectory
 
 from preflow_ros.graph.private_graph import PrivateGraph
-from preflow_ros.interface import conversions
+from preflow_ros.interface import conversions, topics
 from preflow_ros.interface.conversions import DEFAULT_DT_NS
+from preflow_ros.interface.labels import observation_labels
+from trainer.agents.preflow import PReFlowAgent
+from trainer.checkpoint import save_checkpoint
 from trainer.command_runner import standalone
+from trainer.config import AgentConfig
+from trainer.envs import make_env
+from trainer.evaluation import evaluate
 from trainer.machine import describe, machine_info
+from trainer.policy import Policy
 
 ENV = "cube-single-play-singletask-task1-v0"
 DRIVER = "bench_driver"  # the benchmark's own node: it drives the graph and times what comes back
 
 
 def paper_checkpoint(path: Path, seed: int = 0) -> Path:
-    import torch
-
-    from trainer.agents.preflow import PReFlowAgent
-    from trainer.checkpoint import save_checkpoint
-    from trainer.config import AgentConfig
-
     torch.manual_seed(seed)
     cfg = AgentConfig(hidden=(512, 512, 512, 512), num_critics=10, flow_steps=10, horizon=5, num_proposals=8)
     return save_checkpoint(path, PReFlowAgent(28, 5, cfg), env=ENV, step=0)
@@ -49,8 +54,6 @@ def paper_checkpoint(path: Path, seed: int = 0) -> Path:
 
 def observation_pool(n: int = 64, seed: int = 0) -> list[np.ndarray]:
     """Real cube-single observations along random-action trajectories."""
-    from trainer.envs import make_env
-
     env, rng = make_env(ENV), np.random.default_rng(seed)
     obs, pool = env.reset(seed=seed)[0], []
     while len(pool) < n:
@@ -68,13 +71,6 @@ def _percentiles(ms) -> dict:
 
 
 def measure_latency(ckpt: Path, k: int, chunks: int, warmup: int, threads: int, workdir: Path) -> dict:
-    from sensor_msgs.msg import JointState
-    from std_msgs.msg import Float32
-    from trajectory_msgs.msg import JointTrajectory
-
-    from preflow_ros.interface import topics
-    from preflow_ros.interface.labels import observation_labels
-
     with PrivateGraph(workdir, node_name=DRIVER) as g:
         d = g.observer
         g.start("policy_node", {"checkpoint": str(ckpt), "num_proposals": k, "torch_threads": threads,
@@ -101,12 +97,6 @@ def measure_latency(ckpt: Path, k: int, chunks: int, warmup: int, threads: int, 
 
 
 def measure_throughput(ckpt: Path, k: int, episodes: int, threads: int, workdir: Path) -> dict:
-    import torch
-
-    from trainer.envs import make_env
-    from trainer.evaluation import evaluate
-    from trainer.policy import Policy
-
     events = []  # (receipt time, event)
     with PrivateGraph(workdir, node_name=DRIVER) as g:
         g.observer.follow_events(lambda e: events.append((time.perf_counter(), e)))

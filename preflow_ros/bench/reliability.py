@@ -20,22 +20,20 @@ import tempfile
 import time
 from pathlib import Path
 
+from sensor_msgs.msg import JointState
+from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
+
 from preflow_ros.bench.latency import DRIVER, ENV, _percentiles, finish, observation_pool
 from preflow_ros.graph.private_graph import PrivateGraph
-from preflow_ros.interface import conversions
+from preflow_ros.interface import conversions, topics
 from preflow_ros.interface.conversions import DEFAULT_DT_NS
+from preflow_ros.interface.labels import observation_labels
 from trainer.command_runner import standalone
 from trainer.machine import describe, machine_info
 from trainer.studies.bench import busy_process
 
 
 def measure_threads(threads: int, contention: bool, seconds: float, rate: float, workdir: Path) -> dict:
-    from sensor_msgs.msg import JointState
-    from trajectory_msgs.msg import JointTrajectory
-
-    from preflow_ros.interface import topics
-    from preflow_ros.interface.labels import observation_labels
-
     busy = None
     with PrivateGraph(workdir, node_name=DRIVER) as g:
         d = g.observer
@@ -68,10 +66,6 @@ def measure_threads(threads: int, contention: bool, seconds: float, rate: float,
 
 
 def measure_flood(flood_rate: float, episodes: int, workdir: Path, flood_resend_timeout: float = 0.1) -> dict:
-    from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
-
-    from preflow_ros.interface import topics
-
     events = []  # (receipt time, event)
     with PrivateGraph(workdir, node_name=DRIVER) as g:
         d = g.observer

@@ -17,18 +17,20 @@ import time
 from pathlib import Path
 
 import numpy as np
+from sensor_msgs.msg import JointState
+from std_msgs.msg import String
+from trajectory_msgs.msg import JointTrajectory
 
 from preflow_ros.bench.latency import DRIVER, ENV, _percentiles, finish, observation_pool
 from preflow_ros.graph.private_graph import PrivateGraph
-from preflow_ros.interface import conversions
+from preflow_ros.interface import conversions, topics
 from preflow_ros.interface.conversions import DEFAULT_DT_NS
+from preflow_ros.interface.labels import observation_labels
 from trainer.command_runner import standalone
 from trainer.machine import describe, machine_info
 
 
 def episode_start(episode: int, seed: int, stamp_ns: int):
-    from std_msgs.msg import String
-
     return String(data=json.dumps({"event": "start", "episode": episode, "seed": seed, "task": ENV,
                                    "stamp_ns": stamp_ns, "dt_ns": DEFAULT_DT_NS}))
 
@@ -36,11 +38,6 @@ def episode_start(episode: int, seed: int, stamp_ns: int):
 def stall_trials(observer, trials: int, observations: int = 3, horizon: int = 5, timeout_s: float = 0.5,
                  labels: list[str] | None = None) -> list[dict]:
     """Per trial: an episode start, `observations` answered in lockstep, then silence until the hold."""
-    from sensor_msgs.msg import JointState
-    from std_msgs.msg import String
-    from trajectory_msgs.msg import JointTrajectory
-
-    from preflow_ros.interface import topics
 
     chunks: list = []
     observer.subscribe(topics.ACTION_CHUNK, JointTrajectory, lambda m: chunks.append((time.perf_counter_ns(), m)))
@@ -80,8 +77,6 @@ def summary(results: list[dict], timeout_s: float) -> dict:
 
 
 def measure(trials: int, timeout_s: float, workdir: Path, checkpoint: str = "") -> dict:
-    from preflow_ros.interface.labels import observation_labels
-
     with PrivateGraph(workdir, node_name=DRIVER) as g:
         g.start("policy_node", {"checkpoint": checkpoint, "observation_timeout": timeout_s, "torch_threads": 1,
                                 "diagnostics_period": 1.0}, torch_threads=1)

@@ -20,7 +20,16 @@ import csv
 import json
 from pathlib import Path
 
+import torch
+
+from preflow_ros.bags.finetune import BagOptions, finetune
+from preflow_ros.bags.reader import read_episode
+from preflow_ros.graph import demo
 from trainer.errors import ConfigError
+from trainer.evaluation import evaluate
+from trainer.policy import EMBEDDED_POLICY, Policy
+from trainer.run_config import train_config
+from trainer.train import train
 
 EVAL_SEED = 700_000  # held-out seeds: far from demo/eval defaults and from the served seeds
 
@@ -46,8 +55,6 @@ def add_arguments(p) -> None:
 
 
 def _serve(checkpoint: str | None, out: Path, episodes: int, seed: int) -> list[Path]:
-    from preflow_ros.graph import demo
-
     bags = out / "bags"
     done = sorted(bags.glob("episode_*.mcap")) if bags.exists() else []
     if len([b for b in done if not b.name.endswith(".incomplete.mcap")]) < episodes:
@@ -59,11 +66,6 @@ def _serve(checkpoint: str | None, out: Path, episodes: int, seed: int) -> list[
 
 
 def _finetune(start: str | None, bag_dirs: list[Path], args, out: Path) -> Path:
-    from preflow_ros.bags.finetune import BagOptions, finetune
-    from trainer.policy import EMBEDDED_POLICY
-    from trainer.run_config import train_config
-    from trainer.train import train
-
     ckpt = out / "checkpoint"
     if (out / "summary.json").exists():
         return ckpt
@@ -81,11 +83,6 @@ def _finetune(start: str | None, bag_dirs: list[Path], args, out: Path) -> Path:
 def _evaluate(checkpoint: str | None, args, path: Path) -> dict:
     if path.exists():
         return json.loads(path.read_text())
-    import torch
-
-    from trainer.evaluation import evaluate
-    from trainer.policy import Policy
-
     torch.set_num_threads(args.threads)
     result = evaluate(Policy.load(checkpoint, args.device), episodes=args.eval_episodes, seed=args.eval_seed,
                       progress=False)
@@ -128,8 +125,6 @@ def _count(bag_dir: Path) -> int:
 
 
 def _served_success(bags: list[Path]) -> float:
-    from preflow_ros.bags.reader import read_episode
-
     outcomes = [bool(read_episode(b).outcome.get("success")) for b in bags]
     return sum(outcomes) / max(1, len(outcomes))
 

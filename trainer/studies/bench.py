@@ -24,11 +24,21 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from trainer import networks
+from trainer.agents import make_agent
+from trainer.checkpoint import load_checkpoint
 from trainer.command_runner import standalone
+from trainer.config import CONFIG_DIR, AgentConfig
+from trainer.data.dataset import ChunkSampler, load_task_datasets
 from trainer.device import device_name, resolve_device
 from trainer.errors import ConfigError
+from trainer.execution import RTC_GUIDANCE
 from trainer.machine import describe, describe_gpu, gpu_info, machine_info
-from trainer.precision import compute_precision, fastest_kernels, gradient_cosines
+from trainer.networks import MLP, EnsembleMLP
+from trainer.policy import EMBEDDED_POLICY, Policy
+from trainer.precision import compute_precision, fastest_kernels, gradient_cosines, resolve_precision
+from trainer.studies.bench_step import synthetic_batch
+from trainer.update import CapturedUpdate, make_optimizer, update_step
 
 SIZES = {"paper": {"hidden": (512, 512, 512, 512), "critics": 10, "batch": 256, "obs_dim": 37},
          # the embedded policy's networks (trainer/configs/embedded/), cube-single observations
@@ -146,10 +156,6 @@ def matmul_peak_gflops(device: str = "cpu", n: int = 2048, calls: int = 10, prec
 
 def _agent_and_batch(method: str, size: str, flow_steps: int, obs_dim=None, action_dim=5, horizon=5,
                      device: str = "cpu", precision: str = "fp32", activation: str = "gelu_tanh"):
-    from trainer.agents import make_agent
-    from trainer.config import AgentConfig
-    from trainer.studies.bench_step import synthetic_batch
-
     s = SIZES[size]
     obs_dim = obs_dim or s["obs_dim"]
     cfg = AgentConfig(hidden=s["hidden"], num_critics=s["critics"], flow_steps=flow_steps, horizon=horizon,
@@ -161,8 +167,6 @@ def _agent_and_batch(method: str, size: str, flow_steps: int, obs_dim=None, acti
 
 def compile_networks(agent) -> None:
     """torch.compile every MLP's and ensemble's forward (Inductor); sampling rollouts stay eager."""
-    from trainer.networks import MLP, EnsembleMLP
-
     for module in agent.modules():
         if isinstance(module, (MLP, EnsembleMLP)):
             module.forward = torch.compile(module.forward, dynamic=False)
@@ -173,9 +177,6 @@ def measure_update(method: str, flow_steps: int, size: str = "paper", calls: int
                    activation: str = "gelu_tanh", reference: bool = False) -> dict:
     """The numbers for one configuration; runs inside its own subprocess (so `reference` may switch the
     process's fused kernels off)."""
-    from trainer import networks
-    from trainer.update import make_optimizer, update_step
-
     torch.manual_seed(0)
     agent, batch = _agent_and_batch(method, size, flow_steps, device=device, precision=precision,
                                     activation=activation)
@@ -219,8 +220,6 @@ def measure_captured(method: str, size: str, flow_steps: int, device: str, preci
                      calls: int, gflop: float) -> dict:
     """The update as training runs it on a GPU: one CUDA graph replay (trainer/update.py), timed per call and
     back to back (the throughput), on a fresh agent."""
-    from trainer.update import CapturedUpdate, make_optimizer
-
     torch.manual_seed(0)
     agent, batch = _agent_and_batch(method, size, flow_steps, device=device, precision=precision,
                                     activation=activation)
@@ -239,9 +238,6 @@ EXECUTION_DELAY = 2
 
 def measure_latency(size: str, ks=(1, 4, 8), calls: int = 1000, device: str = "cpu", precision: str = "fp32",
                     activation: str = "gelu_tanh", executions=("plain",)) -> list[dict]:
-    from trainer.execution import RTC_GUIDANCE
-    from trainer.policy import Policy
-
     prefix = {"plain": (None, 0.0), "replace": (np.zeros((EXECUTION_DELAY, 5), np.float32), 0.0),
               "rtc": (np.zeros((EXECUTION_DELAY, 5), np.float32), RTC_GUIDANCE)}
     rows = []
@@ -333,8 +329,6 @@ def measure_train_loop(args) -> list[dict]:
     embedded policy's config, offline phase, no evaluation, one fresh process per precision."""
     import tempfile
 
-    from trainer.config import CONFIG_DIR
-
     rows = []
     for precision in args.precision.split(","):
         for activation in args.activation.split(","):
@@ -358,10 +352,6 @@ def measure_equivalence(checkpoint: str | None, dataset_path: str, states: int =
     """fp32 vs bf16 on a trained checkpoint and real data: per-module gradient cosine similarity of one
     full update on a fixed batch (same noise at both precisions), and how well the critic's ranking of
     K proposals per state survives bf16 (Spearman per state, and how often the argmax agrees)."""
-    from trainer.checkpoint import load_checkpoint
-    from trainer.data.dataset import ChunkSampler, load_task_datasets
-    from trainer.policy import EMBEDDED_POLICY
-
     agent, config = load_checkpoint(checkpoint or EMBEDDED_POLICY)
     train, _ = load_task_datasets(config["env"], dataset_path)
     sampler = ChunkSampler.from_arrays(train, agent.cfg.horizon, agent.cfg.discount)
@@ -479,8 +469,6 @@ def add_arguments(p) -> None:
 
 
 def run(args) -> dict:
-    from trainer.precision import resolve_precision
-
     sizes = args.size.split(",")
     unknown = [s for s in sizes if s not in SIZES]
     if unknown:
