@@ -28,7 +28,8 @@ import sys
 from trainer.command_runner import Command, add_command_arguments, run_command
 
 TRAINER_COMMANDS = {
-    "data": Command("trainer.commands.data", "datasets: `data generate` an OGBench play dataset with the oracles"),
+    "data": Command("trainer.commands.data",
+                    "datasets: `data generate` makes an OGBench play dataset with the scripted oracles"),
     "train": Command("trainer.commands.train",
                      "offline training with periodic evaluation (then online with --online-steps)"),
     "eval": Command("trainer.commands.eval", "evaluate a checkpoint (default: the embedded policy)"),
