@@ -19,13 +19,13 @@ ROOT = Path(__file__).resolve().parents[1]
 HELP_PROBE = """
 import sys, time
 t = time.perf_counter()
-from preflow_ros.cli import main
+from preflow_ros.cli import ROS_COMMANDS, main
+from trainer.cli import TRAINER_COMMANDS
 try:
     main({argv!r})
 except SystemExit:
     pass
-commands = sorted(c.module for c in {{**__import__('trainer.cli').cli.TRAINER_COMMANDS,
-                                     **__import__('preflow_ros.cli').cli.ROS_COMMANDS}}.values())
+commands = sorted(c.module for c in [*TRAINER_COMMANDS.values(), *ROS_COMMANDS.values()])
 print(repr(('torch' in sys.modules, [m for m in commands if m in sys.modules], time.perf_counter() - t)))
 """
 
