@@ -24,23 +24,29 @@ import time
 from pathlib import Path
 
 import numpy as np
+import torch
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float32
+from trajectory_msgs.msg import JointTrajectory
 
 from preflow_ros.graph.private_graph import PrivateGraph
-from preflow_ros.interface import conversions as cv
-from trainer.cli import standalone
+from preflow_ros.interface import conversions, topics
+from preflow_ros.interface.conversions import DEFAULT_DT_NS
+from preflow_ros.interface.labels import observation_labels
+from trainer.agents.preflow import PReFlowAgent
+from trainer.checkpoint import save_checkpoint
+from trainer.command_runner import standalone
+from trainer.config import AgentConfig
+from trainer.envs import make_env
+from trainer.evaluation import evaluate
 from trainer.machine import describe, machine_info
+from trainer.policy import Policy
 
 ENV = "cube-single-play-singletask-task1-v0"
 DRIVER = "bench_driver"  # the benchmark's own node: it drives the graph and times what comes back
 
 
 def paper_checkpoint(path: Path, seed: int = 0) -> Path:
-    import torch
-
-    from trainer.agents.preflow import PReFlowAgent
-    from trainer.checkpoint import save_checkpoint
-    from trainer.config import AgentConfig
-
     torch.manual_seed(seed)
     cfg = AgentConfig(hidden=(512, 512, 512, 512), num_critics=10, flow_steps=10, horizon=5, num_proposals=8)
     return save_checkpoint(path, PReFlowAgent(28, 5, cfg), env=ENV, step=0)
@@ -48,8 +54,6 @@ def paper_checkpoint(path: Path, seed: int = 0) -> Path:
 
 def observation_pool(n: int = 64, seed: int = 0) -> list[np.ndarray]:
     """Real cube-single observations along random-action trajectories."""
-    from trainer.envs import make_env
-
     env, rng = make_env(ENV), np.random.default_rng(seed)
     obs, pool = env.reset(seed=seed)[0], []
     while len(pool) < n:
@@ -67,30 +71,23 @@ def _percentiles(ms) -> dict:
 
 
 def measure_latency(ckpt: Path, k: int, chunks: int, warmup: int, threads: int, workdir: Path) -> dict:
-    from sensor_msgs.msg import JointState
-    from std_msgs.msg import Float32
-    from trajectory_msgs.msg import JointTrajectory
-
-    from preflow_ros.interface import topics as tp
-    from preflow_ros.interface.labels import observation_labels
-
     with PrivateGraph(workdir, node_name=DRIVER) as g:
         d = g.observer
         g.start("policy_node", {"checkpoint": str(ckpt), "num_proposals": k, "torch_threads": threads,
                                 "stats_period": 600.0}, threads)
-        pub = d.publisher(tp.OBSERVATION, JointState)
+        pub = d.publisher(topics.OBSERVATION, JointState)
         got, node_ms = {}, []
-        d.subscribe(tp.ACTION_CHUNK, JointTrajectory,
-                    lambda m: got.setdefault(cv.stamp_to_ns(m.header.stamp), time.perf_counter()), 100)
-        d.subscribe(tp.LATENCY, Float32, lambda m: node_ms.append(m.data), 10_000)
-        assert d.spin_until(lambda: pub.get_subscription_count() > 0 and d.node.count_publishers(tp.ACTION_CHUNK),
+        d.subscribe(topics.ACTION_CHUNK, JointTrajectory,
+                    lambda m: got.setdefault(conversions.stamp_to_ns(m.header.stamp), time.perf_counter()), 100)
+        d.subscribe(topics.LATENCY, Float32, lambda m: node_ms.append(m.data), 10_000)
+        assert d.spin_until(lambda: pub.get_subscription_count() > 0 and d.node.count_publishers(topics.ACTION_CHUNK),
                             120), "policy_node did not come up"
         d.spin_for(1.0)  # let both directions of discovery settle
         pool, labels, rtt = observation_pool(), observation_labels(ENV, 28), []
         for i in range(warmup + chunks):
-            stamp = (i + 1) * 50_000_000
+            stamp = (i + 1) * DEFAULT_DT_NS
             sent = time.perf_counter()
-            pub.publish(cv.observation_msg(pool[i % len(pool)], labels, stamp))
+            pub.publish(conversions.observation_msg(pool[i % len(pool)], labels, stamp))
             if not d.spin_until(lambda: stamp in got, 10.0):
                 raise RuntimeError(f"no chunk for observation {i} (see {workdir}/policy_node.log)")
             if i >= warmup:
@@ -100,12 +97,6 @@ def measure_latency(ckpt: Path, k: int, chunks: int, warmup: int, threads: int, 
 
 
 def measure_throughput(ckpt: Path, k: int, episodes: int, threads: int, workdir: Path) -> dict:
-    import torch
-
-    from trainer.envs import make_env
-    from trainer.evaluation import evaluate
-    from trainer.policy import Policy
-
     events = []  # (receipt time, event)
     with PrivateGraph(workdir, node_name=DRIVER) as g:
         g.observer.follow_events(lambda e: events.append((time.perf_counter(), e)))
@@ -144,7 +135,6 @@ def add_arguments(p) -> None:
     p.add_argument("--ks", default="1,8")
     p.add_argument("--checkpoint", default=None, help="a cube-single checkpoint (shipped name or directory) to "
                                                       "serve instead of the random-init paper-size one")
-    p.add_argument("--json", default=None)
 
 
 def run(args) -> dict:
@@ -161,14 +151,12 @@ def run(args) -> dict:
         print(json.dumps(out["latency"][-1]), flush=True)
         out["throughput"].append(measure_throughput(ckpt, k, args.episodes, args.threads, work))
         print(json.dumps(out["throughput"][-1]), flush=True)
-    return finish(out, args.json)
+    return finish(out)
 
 
-def finish(out: dict, json_path: str | None) -> dict:
-    """Stamp the end-of-run load average and write the results (shared by the ROS benchmarks)."""
+def finish(out: dict) -> dict:
+    """Stamp the end-of-run load average (shared by the ROS benchmarks); `--json` writes what `run` returns."""
     out["machine"]["load_avg_end"] = os.getloadavg()
-    if json_path:
-        Path(json_path).write_text(json.dumps(out, indent=2))
     return out
 
 

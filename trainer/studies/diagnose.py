@@ -55,6 +55,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from scipy.stats import rankdata
 from tqdm import tqdm
 
 from trainer.agents.base import pessimistic_value
@@ -66,7 +67,6 @@ from trainer.policy import EMBEDDED_POLICY, Policy
 from trainer.precision import compute_precision, fastest_kernels
 from trainer.rollout import chunk_steps
 
-HELP = "does the critic rank the behavior flow's K proposals like the returns that follow them?"
 TIE_TOL = 1e-9  # returns this close are the same outcome (the same reward sequence)
 
 
@@ -120,8 +120,6 @@ def rollout_return(env, chunk: np.ndarray, policy: Policy, noise_seed: int, extr
 
 # ---- metrics ----
 def _ranks(x: np.ndarray) -> np.ndarray:
-    from scipy.stats import rankdata
-
     return rankdata(x)  # average ranks for ties: Spearman's rho is Pearson's r of these
 
 
@@ -288,7 +286,6 @@ def add_arguments(p) -> None:
     p.add_argument("--delta", type=float, default=None, help="the playing policy's refinement scale")
     add_device_argument(p)
     p.add_argument("--no-progress", action="store_true")
-    p.add_argument("--json", help="write the result here")
 
 
 def _summary(r: dict) -> str:
