@@ -71,7 +71,8 @@ class RecorderNode(Node):
         # Events first: the executor serves subscriptions in creation order, so a start opens its bag
         # before the first observation of that episode is filed.
         for topic, kind in message_types().items():
-            self.create_subscription(kind, topic, lambda m, t=topic: self.on_message(t, m), **tp.entity_qos(qos[topic]))
+            self.create_subscription(kind, topic, lambda m, t=topic: self.on_message(t, m),
+                                     **topics.entity_qos(qos[topic]))
         self.create_timer(0.1, lambda: self.recording.poll(self.now_ns()))
         self.get_logger().info(f"recording episodes to {self.p.out_dir}")
 
