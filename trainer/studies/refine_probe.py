@@ -19,6 +19,11 @@
    and a + eta * grad_a Q (online critic mean, clipped) for each `--eta`, plus the eta whose mean move equals the
    FEdit checkpoint's (`--match-move`). Is the critic good enough to act on, and is the noise what costs?
 
+A FEdit checkpoint is probed the same way from its side: its edit's move and its critic's gain at the states, and
+the acting rows with the edit in place of the refinement (delta = its edit scale; `--action-noise` scales the
+editor's noise; a + eta grad_a Q with its own critic), which tells a critic good enough to act on from an editor
+that finds more than the critic's local gradient.
+
 Every acting row plays the same seeded episodes (trainer/evaluation.py), so rows are paired.
 """
 from __future__ import annotations
@@ -64,8 +69,10 @@ def training_trace(metrics_csv: Path, every: int, delta: float) -> list[dict]:
 @torch.no_grad()
 def mean_field(policy: Policy, obs: np.ndarray, samples: int, seed: int) -> dict[str, np.ndarray]:
     agent = policy.agent
+    if agent.method == "editor":
+        return edit_field(policy, obs, seed)
     if agent.method != "preflow":
-        raise ConfigError(f"the mean-field probe needs a PReFlow checkpoint, got method {agent.method!r}")
+        raise ConfigError(f"refine-probe needs a PReFlow or FEdit checkpoint, got method {agent.method!r}")
     gen = torch.Generator().manual_seed(seed)  # on the CPU: the same draws on every device
     delta, tau, D = float(agent.delta), float(agent.tau), agent.chunk_dim
     rows = {k: [] for k in ("m_norm", "target_norm", "cosine", "ratio", "noise_std", "gain_directed",
@@ -91,6 +98,23 @@ def mean_field(policy: Policy, obs: np.ndarray, samples: int, seed: int) -> dict
         rows["gain_target"].append(q(o, agent.clip(a + delta * target)) - q_a)
         rows["gain_acting"].append(q(o, acting) - q_a)
         rows["move_acting"].append((acting - a).norm(dim=-1))
+        rows["grad_norm"].append(agent.q_gradient(agent.critic, o, a).norm(dim=-1))
+    return {k: torch.cat(v).cpu().numpy() for k, v in rows.items()}
+
+
+@torch.no_grad()
+def edit_field(policy: Policy, obs: np.ndarray, seed: int) -> dict[str, np.ndarray]:
+    """FEdit's side of the same probe: how far its edit moves a behavior proposal as it acts (K = 1), what its own
+    critic gains by it, and that critic's gradient norm at the proposal (which a + eta grad Q acts on)."""
+    agent = policy.agent
+    gen = torch.Generator().manual_seed(seed)
+    rows = {k: [] for k in ("gain_acting", "move_acting", "grad_norm")}
+    for start in range(0, len(obs), BLOCK):
+        o = torch.from_numpy(obs[start:start + BLOCK]).to(policy.device)
+        d = agent.act(o, num_proposals=1, generator=gen)
+        a = d.proposals[:, 0]
+        rows["gain_acting"].append(agent.q_mean(o, d.action) - agent.q_mean(o, a))
+        rows["move_acting"].append((d.action - a).norm(dim=-1))
         rows["grad_norm"].append(agent.q_gradient(agent.critic, o, a).norm(dim=-1))
     return {k: torch.cat(v).cpu().numpy() for k, v in rows.items()}
 
@@ -142,9 +166,9 @@ class GradientStepPolicy(Policy):
 
 def acting_rows(base: Policy, etas: list[float], noises: list[float], episodes: int, seed: int,
                 progress: bool, batch: int = 1) -> list[dict]:
-    delta, noise0 = base.delta, base.agent.action_noise
-    variants = [("behavior flow alone", dict(delta=0.0)), ("refinement as trained", dict(delta=delta))]
-    variants += [(f"refinement, noise x{s:g}", dict(delta=delta, action_noise=s)) for s in noises]
+    delta, noise0, what = base.delta, base.agent.action_noise, base.agent.delta_bounds  # refinement | edit
+    variants = [("behavior flow alone", dict(delta=0.0)), (f"{what} as trained", dict(delta=delta))]
+    variants += [(f"{what}, noise x{s:g}", dict(delta=delta, action_noise=s)) for s in noises]
     variants += [(f"a + {eta:.4g} grad Q", dict(eta=eta)) for eta in etas]
     rows = []
     for label, v in variants:
@@ -170,7 +194,8 @@ def _stat(x: np.ndarray) -> dict:
 
 
 def markdown(result: dict) -> str:
-    lines = [f"`preflow refine-probe` on {result['checkpoint']} (step {result['step']:,}; tau {result['tau']:.3g}, "
+    tau = f"tau {result['tau']:.3g}, " if result.get("tau") is not None else ""
+    lines = [f"`preflow refine-probe` on {result['checkpoint']} ({result['method']}, step {result['step']:,}; {tau}"
              f"delta {result['delta']:g})", ""]
     if result.get("trace"):
         lines += ["**Training trace** (metrics.csv): tilt shift = tau delta^2 |grad_a Q|, the mean move in action "
@@ -180,21 +205,21 @@ def markdown(result: dict) -> str:
                   f"| {r['tilt_shift']:.3f} |" for r in result["trace"]]
         lines.append("")
     mf = result["mean_field"]
-    lines += [f"**Learned mean against the tilt's** at {result['states']} validation states, {result['samples']} "
-              "refinement samples each (mean ± standard error over states):", "",
-              "| quantity | value |", "|---|---|"]
+    title = ("**Learned mean against the tilt's**" if result["method"] == "preflow" else "**The edit as it acts**")
+    lines += [f"{title} at {result['states']} validation states, {result['samples']} refinement samples each "
+              "(mean ± standard error over states):", "", "| quantity | value |", "|---|---|"]
     names = {"m_norm": "\\|E[y1 \\| s, a]\\| (learned)", "target_norm": "\\|tau delta grad Q\\| (the tilt's mean)",
              "cosine": "cosine(learned, tilt)", "ratio": "\\|learned\\| / \\|tilt\\|",
              "noise_std": "std of y1 per dimension", "grad_norm": "\\|grad_a Q\\| (online critic)",
              "gain_directed": "Q(a + delta E[y1]) - Q(a)", "gain_target": "Q(a + delta tau delta grad Q) - Q(a)",
-             "gain_acting": "Q(refined chunk as it acts) - Q(a)", "move_acting": "\\|refined chunk - a\\|"}
+             "gain_acting": "Q(chunk as it acts) - Q(a)", "move_acting": "\\|chunk as it acts - a\\|"}
     lines += [f"| {names[k]} | {v['mean']:.3f} ± {v['se']:.3f} |" for k, v in mf.items()]
     if result.get("edit_move") is not None:
         lines += [f"| \\|FEdit's edit\\| ({result['match_move']}) | {result['edit_move']:.3f} |",
                   f"| eta matching it, \\|edit\\| / \\|grad_a Q\\| | {result['matched_eta']:.4g} |"]
     if result.get("acting"):
         lines += ["", f"**Acting**, K = 1, {result['episodes']} episodes from seed {result['seed']} (paired):", "",
-                  "| variant | success | 95% CI | mean length | − refinement as trained (paired) |",
+                  f"| variant | success | 95% CI | mean length | − {result['acting'][1]['variant']} (paired) |",
                   "|---|---|---|---|---|"]
         lines += [f"| {r['variant']} | {r['success']:.2f} | {r['ci95'][0]:.2f}–{r['ci95'][1]:.2f} | "
                   f"{r['mean_length']:.0f} | {r['vs_trained']['mean']:+.2f} [{r['vs_trained']['low']:+.2f}, "
@@ -212,8 +237,10 @@ def refine_probe(checkpoint: str, dataset_path: str, metrics: str | None = None,
     base = Policy.load(checkpoint, compute.device)
     _, val = dataset_paths(parse_env_name(base.env), dataset_path, None)
     obs = states_from(val, states, seed)
-    result = {"checkpoint": str(checkpoint), "step": int(base.config.get("step", 0)), "tau": float(base.agent.tau),
-              "delta": base.delta, "states": len(obs), "samples": samples, "episodes": episodes, "seed": seed}
+    tau = float(base.agent.tau) if base.agent.method == "preflow" else None
+    result = {"checkpoint": str(checkpoint), "method": base.agent.method, "step": int(base.config.get("step", 0)),
+              "tau": tau, "delta": base.delta, "states": len(obs), "samples": samples, "episodes": episodes,
+              "seed": seed}
     if metrics:
         result["trace"] = training_trace(Path(metrics), every, base.delta)
     result["mean_field"] = {k: _stat(v) for k, v in mean_field(base, obs, samples, seed).items()}
