@@ -13,9 +13,11 @@ RECIPE=$ROOT/trainer/configs/embedded/cube-double-task1.yaml
 # name | method and overrides on top of the recipe (the recipe is PReFlow's c2 settings: tau 3, delta 0.1, K 8,
 # kappa 0.7; FEdit runs as in the grid: K 1, kappa 0.5, edit scale 0.2 unless changed here)
 TRIALS=(
+  "preflow-kappa0.5|--method preflow --agent.kappa 0.5"
   "preflow-tau10|--method preflow --agent.tau 10"
   "preflow-auto5|--method preflow --agent.auto_tau true --agent.tau 10 --agent.dispersion_target 5"
   "fedit-edit0.1|--method editor --agent.num_proposals 1 --agent.kappa 0.5 --agent.edit_scale 0.1"
+  "fedit-kappa0.7|--method editor --agent.num_proposals 1 --agent.kappa 0.7"
   "fedit-edit0.4|--method editor --agent.num_proposals 1 --agent.kappa 0.5 --agent.edit_scale 0.4"
 )
 
