@@ -25,4 +25,11 @@ preflow refine-probe --checkpoint "$GRID/seed=0__method=preflow/snapshots/step_0
     --dataset-path "$DATA/cube-double-play-v0.npz" --metrics "$GRID/seed=0__method=preflow/metrics.csv" \
     --match-move "$GRID/seed=0__method=editor/checkpoint" --match-multiples 1,2 --action-noise 0,0.5 \
     --episodes 100 --seed 10000 \
-    --out "$OUT" --json "$OUT/refine-probe.json" --no-progress
+    --out "$OUT/preflow" --json "$OUT/preflow-offline.json" --no-progress
+
+# 4. The same acting rows from FEdit's side, with its own critic: its edit as trained and noise-free, and
+# a + eta grad Q with FEdit's critic at the same move size. Is FEdit's critic one a gradient step can act on?
+preflow refine-probe --checkpoint "$GRID/seed=0__method=editor/checkpoint" \
+    --dataset-path "$DATA/cube-double-play-v0.npz" --match-move "$GRID/seed=0__method=editor/checkpoint" \
+    --match-multiples 1,2 --action-noise 0 --episodes 100 --seed 10000 \
+    --out "$OUT/fedit" --json "$OUT/fedit-offline.json" --no-progress

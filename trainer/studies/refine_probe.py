@@ -206,8 +206,9 @@ def markdown(result: dict) -> str:
         lines.append("")
     mf = result["mean_field"]
     title = ("**Learned mean against the tilt's**" if result["method"] == "preflow" else "**The edit as it acts**")
-    lines += [f"{title} at {result['states']} validation states, {result['samples']} refinement samples each "
-              "(mean ± standard error over states):", "", "| quantity | value |", "|---|---|"]
+    each = f", {result['samples']} refinement samples each" if result["method"] == "preflow" else ", one chunk each"
+    lines += [f"{title} at {result['states']} validation states{each} (mean ± standard error over states):", "",
+              "| quantity | value |", "|---|---|"]
     names = {"m_norm": "\\|E[y1 \\| s, a]\\| (learned)", "target_norm": "\\|tau delta grad Q\\| (the tilt's mean)",
              "cosine": "cosine(learned, tilt)", "ratio": "\\|learned\\| / \\|tilt\\|",
              "noise_std": "std of y1 per dimension", "grad_norm": "\\|grad_a Q\\| (online critic)",
