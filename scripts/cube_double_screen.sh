@@ -30,6 +30,18 @@ fi
 export OMP_NUM_THREADS=1
 SCREEN="${SCREEN:-$ROOT/runs/cube-double-screen}"
 DATA="${DATA:-$ROOT/data/cube-double-1000}"
+# The screen trains on the 1000-episode data as generated on a Zen 3 EPYC (AVX2): its arrays' sha256. Another CPU
+# can generate other episodes from the same seed (docs/results/cube-double/diagnosis/README.md#notes), and a trial
+# must not resume on other data than it started on.
+SCREEN_DATA_SHA256=cc7f63aa77ca4cc62e8dcba4263aa9d8dd830f58baa40ff886c90043ef97441a
+[ -f "$DATA/cube-double-play-v0-val.npz" ] ||
+    preflow data generate --domain cube-double --episodes 1000 --seed 0 --out "$DATA"
+got=$(python -c "from trainer.data.generate import content_digest as d; print(d('$DATA/cube-double-play-v0.npz'))")
+if [ "$got" != "$SCREEN_DATA_SHA256" ] && compgen -G "$SCREEN/*/checkpoint/train_state.json" >/dev/null; then
+  echo "error: $DATA holds other data (sha256 $got) than the screen's trials started on ($SCREEN_DATA_SHA256):" \
+       "restart the screen on this data (a new SCREEN folder) and record its digest here" >&2
+  exit 2
+fi
 for entry in "${TRIALS[@]}"; do
   name=${entry%%|*}
   [ "$name" = "$1" ] || continue
