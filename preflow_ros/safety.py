@@ -8,7 +8,10 @@ and decide when nothing fresh enough came in to decide on. Rules in docs/ros.md#
   chunk switch (point 0 against the action that runs just before it). Bounds are applied first, then the
   rate, point by point, so the sent chunk satisfies both (the rate bound can only pull a point towards
   the previous one, which lies inside the bounds). Every clipped entry is counted.
-- `Watchdog`: armed by a fresh observation, it trips once when none follows within the timeout.
+- `Watchdog`: armed by a fresh observation, it trips once when none follows within the timeout
+  (`watchdog_timeout_ns`: the `observation_timeout` parameter's rule).
+
+What runs when, and so what a chunk's point 0 is limited against, is the schedule's rule (trainer/execution.py).
 """
 from __future__ import annotations
 
@@ -18,7 +21,6 @@ from dataclasses import dataclass
 import numpy as np
 
 from trainer.errors import UserError
-from trainer.execution import RealtimeSchedule, TimedChunk, committed_actions
 
 
 class LimitsError(UserError, ValueError):
@@ -115,27 +117,21 @@ class Watchdog:
         return silence
 
 
+# How many chunk lengths of silence the watchdog waits by default: one chunk may run out while the next
+# observation is on its way; two cannot without a fault.
+DEFAULT_TIMEOUT_CHUNKS = 2
+
+
+def watchdog_timeout_ns(observation_timeout_s: float, horizon: int, dt_ns: int) -> int:
+    """The `observation_timeout` parameter in ns: seconds; 0 = off (as every duration parameter's 0 is), negative
+    = derived: DEFAULT_TIMEOUT_CHUNKS chunk lengths (2 h dt: 0.5 s at 20 Hz, h = 5)."""
+    if observation_timeout_s < 0:
+        return DEFAULT_TIMEOUT_CHUNKS * horizon * dt_ns
+    return round(observation_timeout_s * 1e9)
+
+
 def limits_for(policy, params: dict) -> MotionLimits:
     """The node's limits from its parameters (as recorded in a bag's run meta, or read at configure)."""
     low, high = policy.config["action_low"], policy.config["action_high"]
     return MotionLimits.build(policy.action_dim, low, high, params.get("action_lower") or (),
                               params.get("action_upper") or (), params.get("max_action_change") or ())
-
-
-def scheduled_actions(sent: TimedChunk | None, t_ns: int, ticks: int, dt_ns: int, action_dim: int) -> np.ndarray:
-    """(ticks, A): what the last sent chunk runs at t, t + dt, ... by trainer/execution.py's rule, the zero
-    action (hold) where it has no point: a decision's committed prefix, and the rate limit's reference."""
-    schedule = RealtimeSchedule()
-    if sent is not None:
-        schedule.add(sent)
-    return committed_actions(schedule, t_ns, ticks, np.zeros(action_dim, dtype=np.float32), dt_ns)
-
-
-def action_before(sent: TimedChunk | None, stamp_ns: int, dt_ns: int, action_dim: int) -> np.ndarray:
-    """The action that runs in the tick before `stamp_ns`: the rate limit's reference for a chunk's point 0."""
-    return scheduled_actions(sent, stamp_ns - dt_ns, 1, dt_ns, action_dim)[0]
-
-
-def hold_chunk(horizon: int, action_dim: int) -> np.ndarray:
-    """The safe chunk: the zero action throughout (OGBench's relative control: stay, keep the gripper)."""
-    return np.zeros((horizon, action_dim), dtype=np.float32)

@@ -13,7 +13,9 @@ by `preflow eval --inference-delay D` on a virtual clock (here, clock in control
   earliest: with `naive` and 2d + 1 > h the policy cannot keep up, and the robot holds between chunks.
 
 `d` (the inference delay) is the number of control steps between the observation a decision answers
-and the first tick at which its chunk is available. Execution strategies (`STRATEGIES`):
+and the first tick at which its chunk is available. Execution strategies (`STRATEGIES`, each a `Strategy`:
+when it asks for the next observation, whether it decides with the committed prefix, and with which guidance;
+the policy node, `preflow demo`, `preflow eval --inference-delay` and replay all take them from here):
 
 - `hold`: ask when the chunk is done; the robot holds still (zero action) for d steps while the policy
   thinks, then runs the new chunk's points from index d (the earlier ones are past).
@@ -32,6 +34,10 @@ and the first tick at which its chunk is available. Execution strategies (`STRAT
   leaves them as committed (shared with `replace`).
 
 With d = 0 both are exactly lockstep evaluation (trainer/evaluation.py; tested bit for bit).
+
+The schedule's helpers for one sent chunk (`scheduled_actions`, `action_before`, `hold_chunk`) live here too:
+the policy node takes a decision's committed prefix and its motion limits' reference from its last sent chunk
+by this rule (preflow_ros/policy_runtime.py), and replay rebuilds both the same way.
 """
 from __future__ import annotations
 
@@ -46,8 +52,52 @@ from trainer.envs import make_env
 from trainer.errors import ConfigError
 from trainer.rollout import chunk_steps
 
-STRATEGIES = ("hold", "naive", "replace", "rtc")
 RTC_GUIDANCE = 5.0  # RTC's maximum guidance weight beta (the paper's value)
+
+
+@dataclass(frozen=True)
+class Strategy:
+    """One execution strategy: the module docstring's rules as data."""
+
+    name: str
+    asks_early: bool      # the next observation goes out d points before the chunk ends (else when it ends)
+    commits: bool         # the decision is told the d actions that run meanwhile (the committed prefix)
+    guidance: float = 0.0  # > 0: RTC's guided inpainting of that prefix with this maximum weight; 0: replacement
+
+    def request_lead(self, delay: int) -> int:
+        """Points left when the next observation is taken."""
+        return delay if self.asks_early else 0
+
+    def decide(self, policy, obs: np.ndarray, committed: np.ndarray | None):
+        """`policy.decide` under this strategy: `committed` (d, A) is used only by a strategy that commits."""
+        if not self.commits:
+            return policy.decide(obs)
+        return policy.decide(obs, committed, self.guidance)
+
+    @property
+    def decides_as(self) -> str:
+        """The strategy a deciding node runs for this one: one that does not commit decides as `naive` does
+        (`hold` differs from `naive` only in when the robot asks for the next observation, its request lead)."""
+        return self.name if self.commits else "naive"
+
+    def describe(self) -> dict:
+        return asdict(self)
+
+
+EXECUTION = {s.name: s for s in (Strategy("hold", asks_early=False, commits=False),
+                                 Strategy("naive", asks_early=True, commits=False),
+                                 Strategy("replace", asks_early=True, commits=True),
+                                 Strategy("rtc", asks_early=True, commits=True, guidance=RTC_GUIDANCE))}
+STRATEGIES = tuple(EXECUTION)
+# What a deciding node can be asked to run (its `execution` parameter): every strategy's `decides_as`.
+NODE_STRATEGIES = tuple(dict.fromkeys(s.decides_as for s in EXECUTION.values()))
+
+
+def execution_strategy(name: str) -> Strategy:
+    """The strategy called `name` (ConfigError naming the choices for any other)."""
+    if name not in EXECUTION:
+        raise ConfigError(f"unknown execution strategy {name!r}; choose one of {', '.join(STRATEGIES)}")
+    return EXECUTION[name]
 
 
 @dataclass
@@ -97,12 +147,10 @@ class RealtimeSchedule:
         self.chunks.clear()
 
 
-def request_lead(strategy: str, delay: int) -> int:
+def request_lead(name: str, delay: int) -> int:
     """Points left when the next observation is taken: `hold` waits for the chunk to end, `naive` asks d
     steps early so the answer arrives as the old chunk runs out."""
-    if strategy not in STRATEGIES:
-        raise ConfigError(f"unknown execution strategy {strategy!r}; choose one of {', '.join(STRATEGIES)}")
-    return 0 if strategy == "hold" else delay
+    return execution_strategy(name).request_lead(delay)
 
 
 def committed_actions(schedule: RealtimeSchedule, t: int, delay: int, zero: np.ndarray, dt: int = 1) -> np.ndarray:
@@ -110,6 +158,26 @@ def committed_actions(schedule: RealtimeSchedule, t: int, delay: int, zero: np.n
     one): the committed prefix of a decision taken at t, for the virtual clock here and the policy node."""
     actions = [schedule.action_at(t + i * dt) for i in range(delay)]
     return np.stack([zero if a is None else a for a in actions]) if delay else np.zeros((0, *zero.shape), zero.dtype)
+
+
+def hold_chunk(horizon: int, action_dim: int) -> np.ndarray:
+    """The safe chunk: the zero action throughout (OGBench's relative control: stay, keep the gripper)."""
+    return np.zeros((horizon, action_dim), dtype=np.float32)
+
+
+def scheduled_actions(sent: TimedChunk | None, t_ns: int, ticks: int, dt_ns: int, action_dim: int) -> np.ndarray:
+    """(ticks, A): what the one chunk `sent` runs at t, t + dt, ... by this module's rule, the zero action (hold)
+    where it has no point: a node's committed prefix, from the last chunk it sent."""
+    schedule = RealtimeSchedule()
+    if sent is not None:
+        schedule.add(sent)
+    return committed_actions(schedule, t_ns, ticks, np.zeros(action_dim, dtype=np.float32), dt_ns)
+
+
+def action_before(sent: TimedChunk | None, stamp_ns: int, dt_ns: int, action_dim: int) -> np.ndarray:
+    """The action `sent` runs in the tick before `stamp_ns`: a chunk's point 0 changes from it (the motion
+    limits' reference at a chunk switch)."""
+    return scheduled_actions(sent, stamp_ns - dt_ns, 1, dt_ns, action_dim)[0]
 
 
 @dataclass
@@ -124,14 +192,17 @@ class DelayedEpisode:
     inner_deltas: list[float] = field(default_factory=list)  # ||a_t - a_{t-1}|| inside one chunk
 
 
-def run_delayed_episode(env, policy, seed: int, delay: int, strategy: str) -> DelayedEpisode:
+def run_delayed_episode(env, policy, seed: int, delay: int, strategy: str, policy_seed: int | None = None,
+                        max_steps: int | None = None) -> DelayedEpisode:
     """One episode on a virtual clock in control steps: the decision for the observation at step T becomes
-    available at step T + delay. Env and policy noise are seeded with `seed`, as `run_episode` does."""
+    available at step T + delay. Env and policy noise are seeded with `seed`, as `run_episode` does, unless
+    `policy_seed` says otherwise (a bag's recorded pair); `max_steps` ends it there (an episode reset early)."""
     if delay < 0:
         raise ConfigError(f"inference delay must be >= 0 control steps, got {delay}")
+    rule = execution_strategy(strategy)
     obs, _ = env.reset(seed=seed)
-    policy.reset(seed)
-    schedule = RealtimeSchedule(request_lead(strategy, delay))
+    policy.reset(seed if policy_seed is None else policy_seed)
+    schedule = RealtimeSchedule(rule.request_lead(delay))
     zero = np.zeros(env.action_space.shape, dtype=env.action_space.dtype)
     ep = DelayedEpisode(False, 0, 0.0, 0, 0)
     in_flight: tuple[int, TimedChunk] | None = None   # (step it becomes available, chunk)
@@ -140,9 +211,8 @@ def run_delayed_episode(env, policy, seed: int, delay: int, strategy: str) -> De
     t, ran_before = 0, False   # ran_before: some chunk's point has been applied this episode
     while True:
         if in_flight is None and schedule.needs_observation(t):
-            committed = committed_actions(schedule, t, delay, zero) if strategy in ("replace", "rtc") else None
-            guidance = RTC_GUIDANCE if strategy == "rtc" else 0.0
-            chunk = policy.decide(obs).chunk if committed is None else policy.decide(obs, committed, guidance).chunk
+            committed = committed_actions(schedule, t, delay, zero) if rule.commits else None
+            chunk = rule.decide(policy, obs, committed).chunk
             in_flight = (t + delay, TimedChunk(t, 1, chunk))
             numbers[id(in_flight[1])] = ep.decisions
             ep.decisions += 1
@@ -162,7 +232,7 @@ def run_delayed_episode(env, policy, seed: int, delay: int, strategy: str) -> De
         (step,) = chunk_steps(env, action[None])
         ep.length, ep.ret, obs, previous = ep.length + 1, ep.ret + step.reward, step.obs, (action, source)
         t += 1
-        if step.done:
+        if step.done or (max_steps is not None and t >= max_steps):
             ep.success = step.success
             return ep
 

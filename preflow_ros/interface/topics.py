@@ -26,6 +26,10 @@ REFINEMENT = "policy/refinement"
 LATENCY = "policy/latency"
 # std_msgs/Float32MultiArray [h, A], only for a chunk the motion limits changed: sent minus refined.
 LIMITS = "policy/limits"
+# std_msgs/Float32MultiArray [d, A], per decision of a strategy that commits (replace, rtc): the committed prefix
+# the decision was told, the d actions its node's last sent chunk runs while it is computed. Replay re-runs the
+# decision with it and checks it against the schedule it rebuilds.
+COMMITTED = "policy/committed"
 # std_msgs/String (JSON) per hold chunk sent without a decision: {"reason", "stamp_ns", "silence_ms"?}.
 HOLD = "policy/hold"
 # visualization_msgs/MarkerArray per decision: the K proposals' gripper paths, the pick, the chunk sent.
@@ -55,9 +59,9 @@ ENABLE_SERVICE = "~/enable"    # policy_node (std_srvs/SetBool): false = hold ch
 # depth per topic; all RELIABLE. Observation depth 1: only the newest state matters.
 # action_chunk 100: a flood of bad chunks must not push the one valid answer out of the queue.
 DEPTH = {OBSERVATION: 1, ACTION_CHUNK: 100, JOINT_STATES: 10, EXECUTED_ACTION: 10, REWARD: 50, EPISODE_EVENT: 10,
-         PROPOSALS: 10, Q_VALUES: 10, REFINEMENT: 10, LATENCY: 10, LIMITS: 10, HOLD: 10, PROPOSAL_MARKERS: 5,
-         DIAGNOSTICS: 10, CLOCK: 1, EFFECTOR_POSE: 10, GRIPPER_STATE: 10, TWIST_COMMAND: 10, POSE_COMMAND: 10,
-         GRIPPER_COMMAND: 10, JOINT_TRAJECTORY_COMMAND: 10}
+         PROPOSALS: 10, Q_VALUES: 10, REFINEMENT: 10, LATENCY: 10, LIMITS: 10, COMMITTED: 10, HOLD: 10,
+         PROPOSAL_MARKERS: 5, DIAGNOSTICS: 10, CLOCK: 1, EFFECTOR_POSE: 10, GRIPPER_STATE: 10, TWIST_COMMAND: 10,
+         POSE_COMMAND: 10, GRIPPER_COMMAND: 10, JOINT_TRAJECTORY_COMMAND: 10}
 # The event publisher keeps only the latest event for late joiners: a node that starts mid-run
 # must learn the current episode, not replay old starts (which would reseed it wrongly).
 EVENT_PUBLISHER_DEPTH = 1
