@@ -28,7 +28,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from preflow_ros.interface import conversions as cv
+from preflow_ros.interface import conversions
 from preflow_ros.interface.observation_spec import ObservationUnavailable
 from trainer.execution import TimedChunk
 
@@ -61,7 +61,7 @@ class Tick:
     answer: object = None                       # policy_runtime.Answer of a decision made at this tick
     observation: np.ndarray | None = None       # the observation it decided on
     unavailable: ObservationUnavailable | None = None   # why a needed decision was not made
-    rejected: cv.MessageRejected | None = None  # a decision the runtime refused (out of range, non-finite)
+    rejected: conversions.MessageRejected | None = None  # a decision the runtime refused (out of range, non-finite)
 
 
 class ControlLoop:
@@ -81,8 +81,7 @@ class ControlLoop:
         self.running = None
 
     def lead(self) -> int:
-        rt = self.runtime
-        return 0 if rt.execution == "naive" else rt.delay_steps()
+        return self.runtime.request_lead()
 
     def needs_decision(self, t_ns: int) -> bool:
         return self.running is None or self.running.points_left(t_ns) <= self.lead()
@@ -141,7 +140,7 @@ class ControlLoop:
             rt.counts[e.counter] += 1
             tick.unavailable = e
             return
-        except cv.MessageRejected as e:
+        except conversions.MessageRejected as e:
             tick.rejected = e
             return
         self.running = rt.sent

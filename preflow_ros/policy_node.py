@@ -10,11 +10,12 @@ Observations: `flat` (the default) answers each message on `observation` as it c
 when the running chunk needs a successor (`preflow_ros.control_loop`). Commands: `command_interface` picks the
 adapter (`preflow_ros.interface.commands`): the chunk itself, a twist or a pose per tick, or a joint trajectory.
 
-States (docs/ros.md): *configure* loads and warms up the policy, checks the motion limits and opens
-recording; *activate* starts answering observations; *deactivate* sends one hold chunk and stops;
-*cleanup* releases the policy and closes the open bag; *shutdown* from any state. A failed configure
-leaves the node unconfigured with the reason logged and in diagnostics. Parameters can be changed
-while unconfigured and take effect at the next configure.
+States (docs/ros.md; the transitions, parameter handling and hold rule are `preflow_ros.managed_node`'s):
+*configure* loads and warms up the policy, checks the motion limits and opens recording; *activate* starts
+answering observations; *deactivate* sends one hold chunk and stops; *cleanup* releases the policy and closes
+the open bag; *shutdown* from any state. A failed configure leaves the node unconfigured with the reason logged
+and in diagnostics. Parameters (`preflow_ros.policy_params.PARAMS`) can be changed while unconfigured and take
+effect at the next configure.
 
 Thin adapter: decisions come from `trainer.policy.Policy` through `preflow_ros.policy_runtime`; limits and
 the watchdog from `preflow_ros.safety`; the control clock from `preflow_ros.control_loop`; health from
@@ -31,94 +32,27 @@ from pathlib import Path
 
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray
-from rcl_interfaces.msg import SetParametersResult
 from rclpy.clock import Clock, ClockType
-from rclpy.lifecycle import LifecycleNode, TransitionCallbackReturn
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float32, Float32MultiArray, String
 from std_srvs.srv import SetBool, Trigger
 from visualization_msgs.msg import MarkerArray
 
-from preflow_ros.interface import conversions as cv
-from preflow_ros.interface import topics as tp
-from preflow_ros.interface.commands import INTERFACES
+from preflow_ros.interface import conversions, topics
 from preflow_ros.interface.guard import CallbackGuard
-from preflow_ros.interface.params import Param, declare, read
+from preflow_ros.managed_node import ManagedNode
 from preflow_ros.node_health import HealthReport, NodeState
+from preflow_ros.policy_params import PARAMS
 from preflow_ros.policy_runtime import NonFiniteDecision
-from preflow_ros.safety import Watchdog
+from preflow_ros.safety import Watchdog, watchdog_timeout_ns
 from preflow_ros.viz.decision_paths import ACTION_POSITION_SCALE_M, decision_paths, effector_from_observation
 from preflow_ros.viz.markers import proposal_markers
-from trainer.config import PRECISIONS, SELECTIONS
-
-PARAMS = (
-    Param("checkpoint", "", "a shipped policy's name (preflow eval --list-policies) or a checkpoint directory; "
-                            "'' = the embedded default policy"),
-    Param("num_proposals", 0, "K behavior proposals per decision; 0 = the checkpoint's", min=0),
-    Param("delta", -1.0, "refinement scale override (FEdit: the edit scale); negative = the checkpoint's"),
-    Param("selection", "", "proposal selection; '' = the checkpoint's", choices=("", *SELECTIONS)),
-    Param("seed", 0, "noise seed used until an episode start event reseeds the policy"),
-    Param("device", "cpu", "torch device (cpu, cuda, cuda:1, ...)"),
-    Param("torch_threads", 1, "torch intra-op threads; 1 holds up on a shared machine (docs/reliability.md); "
-                              "0 = torch's default (all cores)", min=0),
-    Param("precision", "fp32", "compute precision of decisions (bf16 needs AMX/AVX512-BF16 or a GPU)",
-          choices=PRECISIONS),
-    Param("record_dir", "", "directory for one MCAP bag per episode; '' = no recording"),
-    Param("record_flush_period", 1.0, "seconds between bag flushes: the most of an open episode a crash loses",
-          min=0.01),
-    Param("rerun_mode", "off", "Rerun view of proposals/refinements", choices=("off", "live", "file")),
-    Param("rerun_path", "", "rerun_mode file: the .rrd path ('' = <record_dir or .>/preflow.rrd)"),
-    Param("strict_labels", False, "reject observations whose labels differ from the policy's (else warn once)"),
-    Param("stats_period", 10.0, "seconds between latency log lines", min=0.1),
-    Param("execution", "naive", "chunk overlap under inference delay (docs/realtime.md): naive answers each "
-                                "observation as it is; replace / rtc start the chunk with the actions that run "
-                                "while it is computed and continue them (run the bridge with request_lead = d)",
-          choices=("naive", "replace", "rtc")),
-    Param("inference_delay", -1, "replace/rtc: control steps d from an observation to its chunk's first "
-                                 "executable point; -1 = this node's p99 decision latency in steps", min=-1),
-    Param("min_decision_ms", 0.0, "publish no sooner than this after an observation arrives: emulates a slower "
-                                  "computer for tests and demos (blocks this node's executor meanwhile)", min=0.0),
-    Param("observation_timeout", 0.0, "seconds without a fresh observation inside an episode before one hold "
-                                      "chunk is sent (watchdog); 0 = two chunk lengths (2 h dt: 0.5 s at 20 Hz, "
-                                      "h = 5); negative = off", min=-1.0),
-    Param("max_observation_age", 0.0, "seconds: an observation stamped further in the past than this (by the "
-                                      "node's clock; use_sim_time follows /clock) is answered with a hold; 0 = off",
-          min=0.0),
-    Param("action_lower", None, "per-dimension lower bounds of sent actions (one value or one per dimension); "
-                                "unset = the checkpoint's action bounds", numbers=True),
-    Param("action_upper", None, "per-dimension upper bounds of sent actions; unset = the checkpoint's", numbers=True),
-    Param("max_action_change", None, "bound on |a_k - a_(k-1)| between consecutive sent actions, inside a chunk "
-                                     "and across the switch (one value or one per dimension); unset = none",
-          numbers=True),
-    Param("observation_spec", "flat", "where the observation comes from: flat (the whole vector in one JointState on "
-                                      "observation, one decision per message), standard (the sim bridge's standard "
-                                      "topics) or a spec YAML file (docs/ros.md#on-your-robot): decisions on the "
-                                      "node's control clock"),
-    Param("command_interface", "chunk", "what a decision is sent as: chunk (JointTrajectory of actions, per "
-                                        "decision), twist / pose (TwistStamped / PoseStamped per control tick, "
-                                        "gripper on command/gripper), joint_trajectory (absolute joint positions "
-                                        "per decision); all but chunk need an observation_spec", choices=INTERFACES),
-    Param("command_frame", "world", "frame_id of twist commands (OGBench's actions move the effector in the world "
-                                    "frame: the robot base at the origin)"),
-    Param("observation_wait", 0.01, "with a spec: seconds a deciding tick waits for every stamped source to reach "
-                                    "the tick's time before it decides on the newest it has (lockstep: a simulator's "
-                                    "state and clock arrive in either order)", min=0.0),
-    Param("markers", True, "publish policy/proposal_markers (visualization_msgs/MarkerArray) per decision"),
-    Param("marker_frame", "world", "frame_id of the markers (OGBench's world frame: the robot base at the origin)"),
-    Param("autostart", True, "configure and activate on start (as a lifecycle manager would)", fixed=True),
-    Param("diagnostics_period", 1.0, "seconds between diagnostics messages (every state)", min=0.05, fixed=True),
-)
-FIXED = {spec.name for spec in PARAMS if spec.fixed}
 
 
-class PolicyNode(LifecycleNode):
+class PolicyNode(ManagedNode):
     def __init__(self, qos: dict):
-        super().__init__("policy_node")
-        self.guard_change_state()
-        self.qos = qos
-        self.p = declare(self, PARAMS, read_only=False, validate=False)  # validated at configure
-        self.add_on_set_parameters_callback(self.on_set_parameters)
-        self.state, self.configure_error, self.enabled = "unconfigured", "", True
+        super().__init__("policy_node", PARAMS)
+        self.qos, self.enabled = qos, True
         self.runtime = self.recording = self.viz = None
         self.spec = self.loop = self.commands = None  # with an observation spec: its control loop; the adapter
         self.watchdog, self.watchdog_tripped, self.last_obs_stamp = Watchdog(0), False, None
@@ -133,109 +67,45 @@ class PolicyNode(LifecycleNode):
         # watchdog, and diagnostics go on while the sim clock stands still.
         self.steady = Clock(clock_type=ClockType.STEADY_TIME)
         # Health, enable and reset exist in every state: a supervisor sees why a node is not active.
-        self.diag_pub = self.create_publisher(DiagnosticArray, tp.DIAGNOSTICS, **tp.entity_qos(qos[tp.DIAGNOSTICS]))
-        self.create_service(SetBool, tp.ENABLE_SERVICE, self.on_enable)
-        self.create_service(Trigger, tp.RESET_SERVICE, self.on_reset)
-        self.steady_timer(self.p.diagnostics_period, lambda: self.guard("diagnostics", self.publish_diagnostics))
-        if self.p.autostart and self.trigger_configure() == TransitionCallbackReturn.SUCCESS:
-            self.trigger_activate()
+        self.diag_pub = self.create_publisher(DiagnosticArray, topics.DIAGNOSTICS,
+                                              **topics.entity_qos(qos[topics.DIAGNOSTICS]))
+        self.create_service(SetBool, topics.ENABLE_SERVICE, self.on_enable)
+        self.create_service(Trigger, topics.RESET_SERVICE, self.on_reset)
+        self.steady_timer(self.params.diagnostics_period,
+                          lambda: self.guard("diagnostics", self.publish_diagnostics))
+        if self.params.autostart:
+            self.autostart()
 
-    # ---- lifecycle transitions ----
-    def on_configure(self, state) -> TransitionCallbackReturn:
-        try:
-            self.p = read(self, PARAMS)
-            self.runtime = self.load_runtime()
-            self.make_control()
-            self.recording = self.make_recording()
-            self.viz = self.make_viz()
-            self.create_interface()
-        except Exception as e:  # noqa: BLE001 - any failure leaves the node unconfigured, alive, with the reason
-            self.configure_error = f"{type(e).__name__}: {e}" if not isinstance(e, ValueError) else str(e)
-            self.get_logger().error(f"configure failed, staying unconfigured: {self.configure_error}")
-            self.release()
-            return TransitionCallbackReturn.FAILURE
-        self.configure_error, self.state = "", "inactive"
-        pol = self.runtime.policy
-        self.get_logger().info(f"configured {self.p.checkpoint or 'the embedded policy'} ({pol.env}): "
-                               f"K={pol.num_proposals} selection={pol.selection} {pol.agent.summary()}; "
-                               f"observation {self.p.observation_spec}, commands {self.p.command_interface}")
-        return super().on_configure(state)
+    # ---- lifecycle (preflow_ros/managed_node.py runs the transitions) ----
+    def configure_node(self) -> None:
+        self.runtime = self.load_runtime()
+        self.make_control()
+        self.recording = self.make_recording()
+        self.viz = self.make_viz()
+        self.create_interface()
+        policy = self.runtime.policy
+        self.get_logger().info(f"configured {self.params.checkpoint or 'the embedded policy'} ({policy.env}): "
+                               f"K={policy.num_proposals} selection={policy.selection} {policy.agent.summary()}; "
+                               f"observation {self.params.observation_spec}, commands {self.params.command_interface}")
 
-    def on_activate(self, state) -> TransitionCallbackReturn:
-        self.state, self.watchdog_tripped = "active", False
+    def activate_node(self) -> None:
+        self.watchdog_tripped = False
         self.watchdog.disarm()  # armed by the first fresh observation
         if self.loop is not None:
             self.loop.restart()
-        return super().on_activate(state)
 
-    def on_deactivate(self, state) -> TransitionCallbackReturn:
-        self.send_hold("deactivate_holds")  # while the publisher is still active
-        self.state = "inactive"
+    def deactivate_node(self) -> None:
         self.watchdog.disarm()
-        return super().on_deactivate(state)
-
-    def on_cleanup(self, state) -> TransitionCallbackReturn:
-        self.release()
-        return super().on_cleanup(state)
-
-    def on_shutdown(self, state) -> TransitionCallbackReturn:
-        if self.state == "active":
-            self.send_hold("shutdown_holds")
-        self.release()
-        self.state = "finalized"
-        return super().on_shutdown(state)
-
-    def on_error(self, state) -> TransitionCallbackReturn:
-        self.get_logger().error("a transition raised; releasing everything and returning to unconfigured")
-        self.release()
-        return TransitionCallbackReturn.SUCCESS
-
-    def on_set_parameters(self, params) -> SetParametersResult:
-        fixed = [p.name for p in params if p.name in FIXED]
-        if fixed:
-            return SetParametersResult(successful=False, reason=f"{fixed} are read at start-up only")
-        if self.state != "unconfigured":
-            return SetParametersResult(successful=False, reason=f"the node is {self.state}: parameters take "
-                                                                "effect at configure (deactivate, cleanup, set, "
-                                                                "configure)")
-        return SetParametersResult(successful=True)
-
-    def guard_change_state(self) -> None:
-        """rclpy's ~/change_state raises out of the executor for a transition the current state does not
-        have (activate while unconfigured: a supervisor's ordinary mistake), which would end the process.
-        Answered here as rclcpp does: success = false, the node as it was."""
-        from rclpy._rclpy_pybind11 import RCLError
-
-        service = self._service_change_state
-        original = service.callback
-
-        def change_state(request, response):
-            try:
-                return original(request, response)
-            except RCLError as e:
-                self.get_logger().warn(f"refused transition {request.transition.id} "
-                                       f"{request.transition.label!r} in state {self.state}: {e}")
-                response.success = False
-                return response
-
-        service.callback = change_state
 
     # ---- construction (configure) and release (cleanup) ----
     def load_runtime(self):
         import torch
 
-        from preflow_ros.policy_runtime import PolicyRuntime
-        from preflow_ros.safety import limits_for
-        from trainer.policy import Policy
+        from preflow_ros.policy_runtime import PolicyRuntime, load_policy
 
-        if self.p.torch_threads:
-            torch.set_num_threads(self.p.torch_threads)
-        policy = Policy.load(self.p.checkpoint or None, device=self.p.device,
-                             num_proposals=self.p.num_proposals or None, selection=self.p.selection or None,
-                             delta=self.p.delta if self.p.delta >= 0 else None, precision=self.p.precision)
-        limits = limits_for(policy, vars(self.p))
-        return PolicyRuntime(policy, self.p.seed, self.p.strict_labels, warn=self.get_logger().warn,
-                             execution=self.p.execution, inference_delay=self.p.inference_delay, limits=limits)
+        if self.params.torch_threads:
+            torch.set_num_threads(self.params.torch_threads)
+        return PolicyRuntime.from_params(load_policy(self.params), self.params, warn=self.get_logger().warn)
 
     def make_control(self) -> None:
         """The observation spec (validated against the checkpoint), its control loop, and the command adapter."""
@@ -243,15 +113,15 @@ class PolicyNode(LifecycleNode):
         from preflow_ros.interface.commands import make_commands
         from preflow_ros.interface.observation_spec import ObservationAssembler, load_spec
 
-        pol = self.runtime.policy
-        self.spec = load_spec(self.p.observation_spec, pol.env, pol.obs_dim)
+        policy = self.runtime.policy
+        self.spec = load_spec(self.params.observation_spec, policy.env, policy.obs_dim)
         assembler = ObservationAssembler(self.spec) if self.spec is not None else None
-        self.commands = make_commands(self.p.command_interface, self.spec, pol.action_dim, self.p.command_frame,
-                                      assembler.messages if assembler is not None else {})
+        self.commands = make_commands(self.params.command_interface, self.spec, policy.action_dim,
+                                      self.params.command_frame, assembler.messages if assembler is not None else {})
         self.loop = ControlLoop(self.runtime, assembler) if assembler is not None else None
 
     def make_recording(self):
-        if not self.p.record_dir:
+        if not self.params.record_dir:
             return None
         try:
             from preflow_ros.bags.writer import EpisodeRecorder, make_run_meta
@@ -260,22 +130,23 @@ class PolicyNode(LifecycleNode):
             return None
         from preflow_ros.bags.recording import EpisodeRecording
 
-        params = {spec.name: getattr(self.p, spec.name) for spec in PARAMS}
-        recorder = EpisodeRecorder(Path(self.p.record_dir), make_run_meta(self.p.checkpoint or None, params),
-                                   flush_interval_s=self.p.record_flush_period)
+        params = {spec.name: getattr(self.params, spec.name) for spec in PARAMS}
+        run_meta = make_run_meta(self.params.checkpoint or None, params, self.runtime.strategy.describe())
+        recorder = EpisodeRecorder(Path(self.params.record_dir), run_meta,
+                                   flush_interval_s=self.params.record_flush_period)
         return EpisodeRecording(recorder, self.runtime.policy.env)
 
     def make_viz(self):
         """The Rerun view (scene built now, before the first decision), or None when off or unavailable."""
-        if self.p.rerun_mode == "off":
+        if self.params.rerun_mode == "off":
             return None
         try:
             from preflow_ros.viz.rerun_viz import open_live_view
         except ImportError as e:
-            self.get_logger().error(f"rerun_mode={self.p.rerun_mode} but rerun_viz is unavailable ({e})")
+            self.get_logger().error(f"rerun_mode={self.params.rerun_mode} but rerun_viz is unavailable ({e})")
             return None
-        path = self.p.rerun_path or str(Path(self.p.record_dir or ".") / "preflow.rrd")
-        view = open_live_view(self.p.rerun_mode, path, task=self.runtime.policy.env)
+        path = self.params.rerun_path or str(Path(self.params.record_dir or ".") / "preflow.rrd")
+        view = open_live_view(self.params.rerun_mode, path, task=self.runtime.policy.env)
         if view.scene_error:
             self.get_logger().warn(view.scene_error)
         return view
@@ -284,46 +155,48 @@ class PolicyNode(LifecycleNode):
         qos, add = self.qos, self.entities.append
 
         def publisher(kind, topic):  # lifecycle: publishes only while active (a hold on deactivate goes out first)
-            pub = self.create_lifecycle_publisher(kind, topic, **tp.entity_qos(qos[topic]))
+            pub = self.create_lifecycle_publisher(kind, topic, **topics.entity_qos(qos[topic]))
             add(("publisher", pub))
             return pub
 
         def subscription(kind, topic, callback, profile, entity_id=None):
-            add(("subscription", self.create_subscription(kind, topic, callback, **tp.entity_qos(profile, entity_id))))
+            qos_kwargs = topics.entity_qos(profile, entity_id)
+            add(("subscription", self.create_subscription(kind, topic, callback, **qos_kwargs)))
 
-        self.command_pubs = {topic: publisher(cv.message_class(kind), topic)
+        self.command_pubs = {topic: publisher(conversions.message_class(kind), topic)
                              for topic, kind in self.commands.topics.items()}
-        self.trace_pubs = {t: publisher(Float32MultiArray, t) for t in (tp.PROPOSALS, tp.Q_VALUES, tp.REFINEMENT,
-                                                                        tp.LIMITS)}
-        self.latency_pub = publisher(Float32, tp.LATENCY)
-        self.hold_pub = publisher(String, tp.HOLD)
-        self.marker_pub = publisher(MarkerArray, tp.PROPOSAL_MARKERS)
+        self.trace_pubs = {t: publisher(Float32MultiArray, t) for t in (topics.PROPOSALS, topics.Q_VALUES,
+                                                                        topics.REFINEMENT, topics.LIMITS,
+                                                                        topics.COMMITTED)}
+        self.latency_pub = publisher(Float32, topics.LATENCY)
+        self.hold_pub = publisher(String, topics.HOLD)
+        self.marker_pub = publisher(MarkerArray, topics.PROPOSAL_MARKERS)
         # The executor serves ready subscriptions in creation order and the bridge delivers (acked)
         # a start event before the episode's first observation: the seed is applied before answering.
         # The bridge's step topics are for the bags; rewards also feed the Rerun view.
-        for topic, kind, callback in ((tp.JOINT_STATES, JointState, None), (tp.REWARD, Float32, self.on_reward),
-                                      (tp.EXECUTED_ACTION, JointState, None)):
+        for topic, kind, callback in ((topics.JOINT_STATES, JointState, None), (topics.REWARD, Float32, self.on_reward),
+                                      (topics.EXECUTED_ACTION, JointState, None)):
             if self.recording is not None or (callback is not None and self.viz is not None):
                 subscription(kind, topic, callback or (lambda m, t=topic: self.record(t, m)), qos[f"{topic}:record"],
                              "record")
         if self.recording is not None:
             add(("timer", self.steady_timer(0.1, lambda: self.guard("recording",
                                                                      lambda: self.recording.poll(self.system_ns())))))
-        subscription(String, tp.EPISODE_EVENT, self.on_event, qos[tp.EPISODE_EVENT])
+        subscription(String, topics.EPISODE_EVENT, self.on_event, qos[topics.EPISODE_EVENT])
         if self.loop is None:
-            subscription(JointState, tp.OBSERVATION, self.on_observation, qos[tp.OBSERVATION])
+            subscription(JointState, topics.OBSERVATION, self.on_observation, qos[topics.OBSERVATION])
         else:
             from preflow_ros.interface.observation_spec import MESSAGE_TYPES
 
             for topic, kind in self.spec.sources.items():
-                subscription(cv.message_class(MESSAGE_TYPES[kind]), topic, lambda m, t=topic: self.on_source(t, m),
-                             tp.sensor_qos())
+                subscription(conversions.message_class(MESSAGE_TYPES[kind]), topic,
+                             lambda m, t=topic: self.on_source(t, m), topics.sensor_qos())
             poll = self.steady_timer(self.control_poll_period(), lambda: self.guard("control", self.serve_tick))
             add(("timer", poll))
-        add(("timer", self.steady_timer(self.p.stats_period, self.log_latency)))
+        add(("timer", self.steady_timer(self.params.stats_period, self.log_latency)))
         add(("timer", self.steady_timer(self.watchdog_period(), lambda: self.guard("watchdog", self.check_watchdog))))
 
-    def release(self) -> None:
+    def release_node(self) -> None:
         """Close the bag and the Rerun view, destroy what configure created, drop the policy."""
         self.close_outputs()
         for kind, entity in reversed(self.entities):
@@ -336,7 +209,7 @@ class PolicyNode(LifecycleNode):
         self.entities.clear()
         self.runtime = self.recording = self.viz = None
         self.spec = self.loop = self.commands = None
-        self.state, self.watchdog_tripped, self.last_obs_stamp, self.in_episode = "unconfigured", False, None, None
+        self.watchdog_tripped, self.last_obs_stamp, self.in_episode = False, None, None
         self.watchdog.disarm()
 
     def close_outputs(self) -> None:
@@ -358,7 +231,7 @@ class PolicyNode(LifecycleNode):
         self.guard("observation_callback", lambda: self.loop.assembler.update(topic, msg, self.now_ns()))
 
     def on_reward(self, msg: Float32) -> None:
-        self.record(tp.REWARD, msg)
+        self.record(topics.REWARD, msg)
         if self.viz is not None:
             self.guard("rerun", lambda: self.viz.on_reward(msg.data))
 
@@ -374,7 +247,7 @@ class PolicyNode(LifecycleNode):
     def serve_event(self, msg: String) -> None:
         try:
             event = self.runtime.on_event(msg)
-        except cv.MessageRejected as e:
+        except conversions.MessageRejected as e:
             self.reject("episode event", e)
             return
         if event["event"] in ("end", "finished"):  # between episodes silence is expected
@@ -403,10 +276,10 @@ class PolicyNode(LifecycleNode):
             return
         try:
             answer = self.runtime.answer(msg)
-        except cv.MessageRejected as e:
+        except conversions.MessageRejected as e:
             self.reject("observation", e)
             if isinstance(e, NonFiniteDecision):  # the bag keeps the state that produced it
-                self.record(tp.OBSERVATION, msg)
+                self.record(topics.OBSERVATION, msg)
             return
         self.last_obs_stamp = answer.stamp_ns
         if answer.repeated:
@@ -418,8 +291,8 @@ class PolicyNode(LifecycleNode):
         """A due control tick (spec mode): a decision if the running chunk needs a successor, then its command."""
         started = time.perf_counter_ns()
         deciding = self.state == "active" and self.enabled and self.in_episode is not False
-        tick = self.loop.tick(self.now_ns(), time.monotonic_ns(), round(self.p.max_observation_age * 1e9),
-                              round(self.p.observation_wait * 1e9), deciding)
+        tick = self.loop.tick(self.now_ns(), time.monotonic_ns(), round(self.params.max_observation_age * 1e9),
+                              round(self.params.observation_wait * 1e9), deciding)
         if tick is None or self.state != "active":
             return
         if tick.rejected is not None:
@@ -429,12 +302,12 @@ class PolicyNode(LifecycleNode):
             self.publish_commands(commands)
             return
         self.last_obs_stamp = tick.stamp_ns
-        observed = cv.observation_msg(tick.observation, self.runtime.expected_labels, tick.stamp_ns)
+        observed = conversions.observation_msg(tick.observation, self.runtime.expected_labels, tick.stamp_ns)
         self.send_decision(tick.answer, observed, started, commands)
 
     def send_decision(self, answer, observed: JointState, received_ns: int, tick_commands=()) -> None:
         """A new decision's commands (and the tick's, with a spec), then the watchdog, the trace, the bag, the views."""
-        wait_s = self.p.min_decision_ms / 1e3 - (time.perf_counter_ns() - received_ns) / 1e9
+        wait_s = self.params.min_decision_ms / 1e3 - (time.perf_counter_ns() - received_ns) / 1e9
         if wait_s > 0:
             time.sleep(wait_s)
         self.publish_commands([*self.commands.decision(answer, self.runtime.dt_ns), *tick_commands])
@@ -450,12 +323,12 @@ class PolicyNode(LifecycleNode):
     def publish_decision(self, answer, msg: JointState, latency_ns: int) -> None:
         """After the chunk is out: latency, trace, markers, bag and Rerun (none of it delays the chunk)."""
         self.runtime.latency.add(latency_ns)
-        trace = {**answer.trace, tp.LATENCY: Float32(data=latency_ns / 1e6)}
+        trace = {**answer.trace, topics.LATENCY: Float32(data=latency_ns / 1e6)}
         for topic, m in trace.items():
-            (self.latency_pub if topic == tp.LATENCY else self.trace_pubs[topic]).publish(m)
-        for topic, m in ((tp.OBSERVATION, msg), (tp.ACTION_CHUNK, answer.chunk), *trace.items()):
+            (self.latency_pub if topic == topics.LATENCY else self.trace_pubs[topic]).publish(m)
+        for topic, m in ((topics.OBSERVATION, msg), (topics.ACTION_CHUNK, answer.chunk), *trace.items()):
             self.record(topic, m)
-        if self.p.markers:
+        if self.params.markers:
             self.guard("markers", lambda: self.marker_pub.publish(self.markers(answer)))
         if self.viz is not None:
             self.guard("rerun", lambda: self.viz.on_decision(answer.stamp_ns, answer.obs, answer.decision,
@@ -481,17 +354,13 @@ class PolicyNode(LifecycleNode):
 
     # ---- safety ----
     def too_old(self, msg: JointState) -> bool:
-        if self.p.max_observation_age <= 0:
+        if self.params.max_observation_age <= 0:
             return False
-        age_ns = self.now_ns() - cv.stamp_to_ns(msg.header.stamp)
-        return age_ns > self.p.max_observation_age * 1e9
+        age_ns = self.now_ns() - conversions.stamp_to_ns(msg.header.stamp)
+        return age_ns > self.params.max_observation_age * 1e9
 
     def observation_timeout_ns(self) -> int:
-        if self.p.observation_timeout < 0:
-            return 0
-        if self.p.observation_timeout > 0:
-            return int(self.p.observation_timeout * 1e9)
-        return 2 * self.runtime.policy.horizon * self.runtime.dt_ns
+        return watchdog_timeout_ns(self.params.observation_timeout, self.runtime.policy.horizon, self.runtime.dt_ns)
 
     def control_poll_period(self) -> float:
         """How often the steady clock looks whether a control tick is due: a tenth of the period (5 ms at 20 Hz)."""
@@ -526,7 +395,7 @@ class PolicyNode(LifecycleNode):
                 **({"silence_ms": round(silence_ms, 3)} if silence_ms is not None else {})}
         hold = String(data=json.dumps(info))
         self.hold_pub.publish(hold)
-        self.record(tp.HOLD, hold)
+        self.record(topics.HOLD, hold)
 
     # ---- helpers ----
     def markers(self, answer) -> MarkerArray:
@@ -534,7 +403,7 @@ class PolicyNode(LifecycleNode):
         start = effector_from_observation(self.runtime.expected_labels, answer.obs)
         paths = decision_paths(np.zeros(3) if start is None else start, d.proposals, d.q_values, d.selected,
                                answer.sent, np.full(3, ACTION_POSITION_SCALE_M))
-        return proposal_markers(paths, self.p.marker_frame, answer.chunk.header.stamp)
+        return proposal_markers(paths, self.params.marker_frame, answer.chunk.header.stamp)
 
     def now_ns(self) -> int:
         """The node's clock: the sim clock under use_sim_time (freshness and control ticks follow it)."""
@@ -564,20 +433,19 @@ class PolicyNode(LifecycleNode):
             return NodeState(self.state, self.enabled, {}, {"count": 0}, 0.0, self.configure_error)
         extra = {**rt.settings(), "observation_timeout_ms": self.observation_timeout_ns() / 1e6}
         if self.loop is not None:
-            extra.update(observation_spec=self.p.observation_spec, command_interface=self.p.command_interface)
+            extra.update(observation_spec=self.params.observation_spec, command_interface=self.params.command_interface)
         return NodeState(self.state, self.enabled, dict(rt.counts), rt.latency.summary(), rt.dt_ns / 1e6,
                          watchdog_tripped=self.watchdog_tripped, limits=rt.limits.describe(),
-                         recording=self.p.record_dir if self.recording is not None else "", extra=extra)
+                         recording=self.params.record_dir if self.recording is not None else "", extra=extra)
 
     def publish_diagnostics(self) -> None:
         hardware = self.runtime.policy.env if self.runtime is not None else "policy_node"
         statuses = self.health.statuses(self.node_state())
-        self.diag_pub.publish(cv.diagnostics_array(statuses, hardware, self.system_ns()))
+        self.diag_pub.publish(conversions.diagnostics_array(statuses, hardware, self.system_ns()))
 
     def close(self) -> None:
         """Process exit (SIGINT/SIGTERM): a hold if active, then the bag and the view closed cleanly."""
-        if self.state == "active":
-            self.guard("hold", lambda: self.send_hold("shutdown_holds"))
+        self.guard("hold", lambda: self.hold_if_active("shutdown_holds"))
         self.close_outputs()
 
 
@@ -589,7 +457,7 @@ def main(args=None) -> int:
 
     # Only a bad start-up parameter (autostart, diagnostics_period, a value of the wrong type) stops the
     # process; everything configure checks leaves it running, unconfigured, with the reason logged.
-    return run_node(lambda: PolicyNode(tp.qos_profiles()), "policy_node",
+    return run_node(lambda: PolicyNode(topics.qos_profiles()), "policy_node",
                     (ParameterError, InvalidParameterTypeException), args)
 
 

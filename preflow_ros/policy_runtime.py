@@ -197,14 +197,15 @@ class PolicyRuntime:
         self.check_labels(msg.name)
         return stamp, obs
 
-    def answer(self, msg) -> Answer:
-        """Observation message -> Answer; raises MessageRejected for input the node must not act on."""
+    def answer(self, msg, delay_steps: int | None = None) -> Answer:
+        """Observation message -> Answer; raises MessageRejected for input the node must not act on.
+        `delay_steps` as for `decide`."""
         stamp, obs = self.parse(msg)
         if self.last is not None and stamp == self.last.stamp_ns:
             # A re-sent observation: answering again would consume noise and diverge from evaluation.
             self.counts["repeated"] += 1
             return replace(self.last, repeated=True)
-        return self.decide(stamp, obs)
+        return self.decide(stamp, obs, delay_steps)
 
     def decide(self, stamp: int, obs: np.ndarray, delay_steps: int | None = None) -> Answer:
         """A decision on a checked observation taken at `stamp` (the flat message's stamp, or the control tick).

@@ -26,8 +26,6 @@ import numpy as np
 import torch
 
 from preflow_ros.bags.layout import PARTIAL_SUFFIX, SUFFIX, BagError
-from preflow_ros.safety import action_before, limits_for
-from trainer.execution import TimedChunk
 from trainer.machine import describe, machine_info, same_kernels
 
 HELP = "re-check, re-publish (like ros2 bag play) or export to Rerun a recorded episode bag"
@@ -58,9 +56,13 @@ def add_arguments(p) -> None:
 
 
 def _replay_policy(ep, checkpoint: str | None):
-    """Load the checkpoint to re-run with the node's recorded overrides (K, delta, selection)."""
+    """Load the checkpoint to re-run with the node's recorded overrides (K, delta, selection, precision), through
+    the node's own mapping of its parameters (`policy_runtime.load_policy`); decisions re-run on the CPU."""
     from preflow_ros.bags.writer import sha256_file
-    from trainer.policy import EMBEDDED_POLICY, Policy
+    from preflow_ros.policy_params import recorded_params
+    from preflow_ros.policy_runtime import load_policy
+    from trainer.policy import EMBEDDED_POLICY
+    from trainer.precision import preferred_precision
 
     recorded = ep.run.get("checkpoint", {})
     if checkpoint:
@@ -71,13 +73,11 @@ def _replay_policy(ep, checkpoint: str | None):
         path = Path(recorded["path"])
     else:
         raise BagError(f"the recorded checkpoint {recorded['path']} is not on this machine; pass --checkpoint DIR")
-    params = ep.run.get("params", {})
+    params = recorded_params(ep.run.get("params", {}))
+    params.precision = preferred_precision(params.precision, "cpu", "the bag")
     # The recorded proposals say which K the node ran with; the parameter is the fallback.
     recorded_k = int(ep.proposals.shape[1]) if ep.proposals.ndim == 4 and len(ep.proposals) else None
-    k = recorded_k or params.get("num_proposals") or None
-    delta = params.get("delta")
-    policy = Policy.load(path, num_proposals=k, selection=params.get("selection") or None,
-                         delta=delta if isinstance(delta, (int, float)) and delta >= 0 else None)
+    policy = load_policy(params, path, device="cpu", num_proposals=recorded_k)
     sha = sha256_file(Path(path) / "model.safetensors") if (Path(path) / "model.safetensors").exists() else ""
     return policy, {"path": str(path), "sha256": sha, "recorded_sha256": recorded.get("sha256"),
                     "matches_recording": bool(sha) and sha == recorded.get("sha256"),
@@ -91,9 +91,85 @@ def _max_diff(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.abs(a - b).max()) if a.size else 0.0
 
 
+class Rerun:
+    """The node's runtime (`policy_runtime.PolicyRuntime`, built from the recorded parameters and strategy) fed
+    what the bag says the node was fed, in its order: the start event, each decision's observation (with its
+    committed prefix's length d), each hold. `notes` says what the bag could not tell it."""
+
+    def __init__(self, ep, policy, seed: int, timeline):
+        from preflow_ros.policy_params import recorded_params
+        from preflow_ros.policy_runtime import PolicyRuntime
+
+        self.ep, self.timeline, self.notes = ep, timeline, []
+        params = recorded_params(ep.run.get("params", {}))
+        self.runtime = PolicyRuntime.from_params(policy, params, warn=self.notes.append,
+                                                 execution=self._strategy(params))
+        self.fixed_delay = params.inference_delay >= 0
+        self._start(seed)
+        if self.runtime.strategy.commits and not timeline.has_committed:
+            how = f"d = {params.inference_delay} (the parameter)" if self.fixed_delay else \
+                "d inferred per decision from its recorded chunk"
+            self.notes.append(f"recorded before bags kept each decision's committed prefix: prefixes rebuilt by "
+                              f"the node's rule, {how}")
+
+    def _strategy(self, params):
+        """The strategy the bag names (its rules, as the node ran them), else its `execution` parameter's."""
+        from trainer.execution import EXECUTION, Strategy, execution_strategy
+
+        recorded = self.ep.run.get("execution")
+        if not recorded:
+            if "execution" not in self.ep.run.get("params", {}):
+                self.notes.append("recorded before the node had an execution parameter: decisions re-run as naive")
+            return execution_strategy(params.execution)
+        strategy = Strategy(**recorded)
+        if EXECUTION.get(strategy.name) != strategy:
+            self.notes.append(f"the bag's {strategy.name} is not today's {EXECUTION.get(strategy.name)}: re-run "
+                              f"with the recorded rules")
+        return strategy
+
+    def _start(self, seed: int) -> None:
+        from preflow_ros.interface.conversions import event_msg
+
+        start = self.timeline.start
+        if start is None:  # a robot without episode events: the node's seed parameter ruled
+            self.runtime.policy.reset(seed)
+            self.runtime.dt_ns = round(self.ep.chunk_dt * 1e9) or self.runtime.dt_ns
+            return
+        self.runtime.on_event(event_msg({**start, "seed": int(seed)}))
+
+    def send(self, sent, obs: np.ndarray | None = None):
+        """One recorded chunk again: a hold, or the decision on `obs` (default: the one the bag recorded)."""
+        from preflow_ros.interface.conversions import observation_msg
+
+        rt, ep = self.runtime, self.ep
+        if sent.is_hold:
+            rt.hold(sent.stamp_ns, sent.reason or "hold")
+            return None
+        i = sent.decision
+        obs = self.ep.decision_obs()[i] if obs is None else obs
+        names = ep.obs_names if len(ep.obs_names) == len(obs) else rt.expected_labels
+        return rt.answer(observation_msg(obs, names, sent.stamp_ns), self.delay(sent))
+
+    def delay(self, sent) -> int | None:
+        """d of a decision's committed prefix: the recorded prefix's length; else the node's parameter (None:
+        the runtime's own); else, for a bag from before prefixes were recorded, the longest prefix of the
+        recorded chunk the node's rule gives."""
+        rt = self.runtime
+        if sent.committed is not None:
+            return len(sent.committed)
+        if not rt.strategy.commits or self.fixed_delay:
+            return None
+        chunk = np.asarray(self.ep.chunks[sent.decision], dtype=np.float32)
+        return max(d for d in range(rt.policy.horizon) if np.array_equal(chunk[:d], rt.committed(sent.stamp_ns, d)))
+
+
 def reproduce(ep, checkpoint: str | None = None, seed: int | None = None, loaded=None) -> dict:
-    """Re-run the policy on the recorded observations; per decision, how far its outputs are from the bag's.
-    `loaded` is a (policy, checkpoint identity) pair from `_replay_policy`, to reuse one policy."""
+    """Re-run the node's decisions on the recorded observations, with their committed prefixes and the holds in
+    between, through the node's runtime; per decision, how far its outputs are from the bag's. `loaded` is a
+    (policy, checkpoint identity) pair from `_replay_policy`, to reuse one policy."""
+    from preflow_ros.bags.timeline import read_timeline
+    from preflow_ros.interface.conversions import MessageRejected
+
     policy, used = loaded or _replay_policy(ep, checkpoint)
     # The node's thread count: a kernel may split its reductions differently with another.
     threads = (ep.run.get("machine") or {}).get("threads") or ep.run.get("params", {}).get("torch_threads")
@@ -102,27 +178,44 @@ def reproduce(ep, checkpoint: str | None = None, seed: int | None = None, loaded
     seed = ep.policy_seed if seed is None else seed
     if seed is None:
         raise BagError(f"{ep.path}: no seed recorded; pass --seed")
-    policy.reset(int(seed))
-    # The node's motion limits, as recorded: the chunk it sent is the decision bounded against the chunk
-    # it sent before (preflow_ros/safety.py; hold chunks are not in the action_chunk topic).
-    limits = limits_for(policy, ep.run.get("params", {}))
-    dt_ns = round(ep.chunk_dt * 1e9) if ep.chunk_dt else 50_000_000
-    steps, previous, decision, sent = [], None, None, None
-    for i, (stamp, obs) in enumerate(zip(ep.chunk_stamp_ns, ep.decision_obs())):
-        if stamp != previous:  # a repeated observation was answered with the same chunk, no new decision
-            decision = policy.decide(obs)
-            chunk, _ = limits.apply(decision.chunk, action_before(sent, int(stamp), dt_ns, policy.action_dim))
-            sent = TimedChunk(int(stamp), dt_ns, chunk)
-        previous = stamp
-        row = {"decision": i, "stamp_ns": int(stamp), "chunk_max_abs_diff": _max_diff(chunk, ep.chunks[i]),
-               "selected": decision.selected}
-        if i < len(ep.proposals):
-            row["proposals_max_abs_diff"] = _max_diff(decision.proposals, ep.proposals[i])
-            row["q_values_max_abs_diff"] = _max_diff(decision.q_values, ep.q_values[i])
-            row["recorded_selected"] = int(ep.selected[i]) if i < len(ep.selected) else None
-        steps.append(row)
-    diffs = [r["chunk_max_abs_diff"] for r in steps]
-    first = next((r["decision"] for r in steps if r["chunk_max_abs_diff"] > 0), None)
+    timeline = read_timeline(ep)
+    rerun = Rerun(ep, policy, int(seed), timeline)
+    steps = []
+    for sent in timeline.sent:
+        try:
+            answer = rerun.send(sent)
+        except MessageRejected as e:  # the runtime refused what the node accepted: that decision differs
+            steps.append({"decision": sent.decision, "stamp_ns": sent.stamp_ns, "chunk_max_abs_diff": float("inf"),
+                          "error": str(e)})
+            continue
+        if answer is not None:
+            steps.append(_compare(ep, sent, answer))
+    return _report(ep, used, int(seed), steps, rerun, timeline)
+
+
+def _compare(ep, sent, answer) -> dict:
+    """One re-run decision against the bag's record of it."""
+    i, d = sent.decision, answer.decision
+    row = {"decision": i, "stamp_ns": int(sent.stamp_ns), "chunk_max_abs_diff": _max_diff(answer.sent, ep.chunks[i]),
+           "selected": d.selected}
+    if sent.committed is not None:
+        committed = answer.committed if answer.committed is not None else np.zeros((0, ep.chunks.shape[-1]))
+        row["committed_max_abs_diff"] = _max_diff(committed, sent.committed)
+    if i < len(ep.proposals):
+        row["proposals_max_abs_diff"] = _max_diff(d.proposals, ep.proposals[i])
+        row["q_values_max_abs_diff"] = _max_diff(d.q_values, ep.q_values[i])
+        row["recorded_selected"] = int(ep.selected[i]) if i < len(ep.selected) else None
+    return row
+
+
+def _row_diff(row: dict) -> float:
+    """A decision's difference: its chunk's, and its committed prefix's (the schedule the node decided on)."""
+    return max(row["chunk_max_abs_diff"], row.get("committed_max_abs_diff", 0.0))
+
+
+def _report(ep, used: dict, seed: int, steps: list[dict], rerun: Rerun, timeline) -> dict:
+    diffs = [_row_diff(r) for r in steps]
+    first = next((r["decision"] for r in steps if _row_diff(r) > 0), None)
     recorded_machine, here = ep.run.get("machine"), machine_info(torch.get_num_threads())
     same = same_kernels(recorded_machine, here)
     notes = []
@@ -134,14 +227,16 @@ def reproduce(ep, checkpoint: str | None = None, seed: int | None = None, loaded
                      f"so float rounding may differ")
     if not used["matches_recording"]:
         notes.append("the checkpoint re-run is not the recorded one (sha256 differs)")
-    flipped = [r["decision"] for r in steps if r.get("recorded_selected") not in (None, r["selected"])]
+    flipped = [r["decision"] for r in steps if r.get("recorded_selected") not in (None, r.get("selected"))]
     if flipped:
         notes.append(f"the critic picked another proposal at decision(s) {flipped[:5]}")
-    max_diff = max(diffs, default=0.0)
-    return {"checkpoint": used, "seed": int(seed), "decisions": len(steps), "max_abs_diff": max_diff,
-            "exact": all(d == 0.0 for d in diffs), "verdict": verdict(diffs), "tolerance": ROUNDING_TOLERANCE,
-            "same_kernels": same, "recorded_machine": recorded_machine, "machine": here,
-            "first_divergence": first, "notes": notes, "steps": steps}
+    notes += rerun.notes
+    rt = rerun.runtime
+    return {"checkpoint": used, "seed": seed, "decisions": len(steps), "holds": len(timeline.holds),
+            "execution": rt.execution, "committed_recorded": timeline.has_committed,
+            "max_abs_diff": max(diffs, default=0.0), "exact": all(d == 0.0 for d in diffs), "verdict": verdict(diffs),
+            "tolerance": ROUNDING_TOLERANCE, "same_kernels": same, "recorded_machine": recorded_machine,
+            "machine": here, "first_divergence": first, "notes": notes, "steps": steps}
 
 
 def verdict(diffs: list[float]) -> str:
@@ -153,20 +248,96 @@ def verdict(diffs: list[float]) -> str:
 
 def rerun_outcome(ep, policy) -> dict | None:
     """Run the episode again closed-loop in simulation (the recorded env seed and policy seed) and compare its
-    outcome with the recorded one; None when the bag does not say which task or seed."""
-    from trainer.envs import make_env
-    from trainer.evaluation import run_episode
+    outcome with the recorded one; None when the bag does not say which task or seed. The re-run follows the
+    recorded schedule (which decision's point ran at each tick, holds included: `bags.timeline`), deciding
+    through the node's runtime; where the bag does not show it, the recorded strategy and delay run on the
+    virtual clock of `preflow eval --inference-delay` (trainer/execution.py). `how` says which."""
+    from preflow_ros.bags.timeline import executed_schedule, read_timeline
 
     env_seed, policy_seed = ep.episode.get("seed"), ep.policy_seed
     if not ep.env or env_seed is None or policy_seed is None or not ep.outcome.get("complete", ep.complete):
         return None
-    # An episode reset before the env ended it is re-run for as long as it was recorded.
-    cap = ep.outcome.get("length") if ep.outcome.get("reason") == "reset" else None
-    success, length, _ = run_episode(make_env(ep.env), policy, int(env_seed), policy_seed=int(policy_seed),
-                                     max_steps=cap)
+    timeline = read_timeline(ep)
+    rerun = Rerun(ep, policy, int(policy_seed), timeline)
+    schedule = executed_schedule(ep, rerun.runtime.dt_ns)
+    problem = schedule.problem or _schedule_gap(ep, timeline, schedule, rerun.runtime.dt_ns)
+    if problem is None:
+        success, length = _follow(ep, rerun, timeline, schedule, int(env_seed))
+        how = {"followed": "schedule", "ticks": len(schedule), "hold_ticks": schedule.hold_ticks}
+    else:
+        success, length, how = _virtual_clock(ep, policy, int(env_seed), int(policy_seed), rerun)
+        how["why"] = problem
     recorded = {"success": bool(ep.outcome.get("success")), "length": ep.outcome.get("length")}
-    rerun = {"success": bool(success), "length": int(length)}
-    return {"recorded": recorded, "rerun": rerun, "unchanged": recorded == rerun}
+    rerun_result = {"success": bool(success), "length": int(length)}
+    return {"recorded": recorded, "rerun": rerun_result, "unchanged": recorded == rerun_result, "how": how}
+
+
+def _schedule_gap(ep, timeline, schedule, dt_ns: int) -> str | None:
+    """Why the schedule cannot be followed although every tick's source is known, or None."""
+    if timeline.start is None:
+        return "the bag has no episode start event (no state to start the schedule from)"
+    ticks = [round((t - int(timeline.start["stamp_ns"])) / dt_ns) for t in schedule.stamps_ns]
+    if ticks != list(range(len(ticks))):
+        return "executed_action misses ticks (the recorder dropped some)"
+    if ep.outcome.get("length") is not None and len(ticks) != int(ep.outcome["length"]):
+        return f"executed_action covers {len(ticks)} of the episode's {ep.outcome['length']} ticks"
+    return None
+
+
+def _follow(ep, rerun: Rerun, timeline, schedule, env_seed: int) -> tuple[bool, int]:
+    """The recorded schedule again: each decision when its tick comes (on the re-run's own state), each hold in
+    its place between them, and at every tick the point of the decision the bag says ran then, or the zero
+    action; the env stepped as the sim bridge steps it (cast and clipped, trainer/rollout.py)."""
+    from collections import deque
+
+    from trainer.envs import make_env
+    from trainer.execution import hold_chunk
+    from trainer.rollout import chunk_steps
+
+    env = make_env(ep.env)
+    obs, _ = env.reset(seed=env_seed)
+    pending, chunks = deque(timeline.sent), {}
+    zero = hold_chunk(1, rerun.runtime.policy.action_dim)[0]
+    success, length = False, 0
+    for t, source in zip(schedule.stamps_ns, schedule.sources):
+        while pending and pending[0].stamp_ns <= t:  # what the node sent up to this tick, in its order
+            sent = pending.popleft()
+            answer = rerun.send(sent, obs if sent.stamp_ns == t else None)
+            if answer is not None:
+                chunks[sent.decision] = answer.sent
+        action = zero if source is None else chunks[source[0]][source[1]]
+        (step,) = chunk_steps(env, [action], clip=True)
+        obs, length, success = step.obs, length + 1, step.success
+        if step.done:
+            break
+    return success, length
+
+
+def _virtual_clock(ep, policy, env_seed: int, policy_seed: int, rerun: Rerun) -> tuple[bool, int, dict]:
+    """The episode under the recorded strategy and delay on trainer/execution.py's virtual clock: lockstep (d = 0)
+    unless the bridge's end event says it ran in real time. Motion limits are the node's, not modelled there."""
+    from trainer.envs import make_env
+    from trainer.execution import run_delayed_episode
+
+    rt = rerun.runtime
+    realtime = any("hold_ticks" in e for e in ep.events if e.get("event") == "end")
+    prefixes = [len(s.committed) for s in rerun.timeline.sent if s.committed is not None]
+    delay = 0 if not realtime else (rt.inference_delay if rt.inference_delay >= 0 else
+                                    int(np.median(prefixes)) if prefixes else 1)
+    cap = ep.outcome.get("length") if ep.outcome.get("reason") == "reset" else None
+    run = run_delayed_episode(make_env(ep.env), policy, env_seed, delay, rt.strategy.decides_as, policy_seed, cap)
+    return run.success, run.length, {"followed": "virtual clock", "execution": rt.strategy.decides_as,
+                                     "inference_delay": delay}
+
+
+def _outcome_line(o: dict) -> str:
+    rec, now, how = o["recorded"], o["rerun"], o["how"]
+    if how["followed"] == "schedule":
+        followed = f"the recorded schedule, {how['ticks']} ticks of which {how['hold_ticks']} held"
+    else:
+        followed = f"the virtual clock, {how['execution']} with d = {how['inference_delay']}, as {how['why']}"
+    return (f"outcome {'unchanged' if o['unchanged'] else 'CHANGED'}: recorded success {rec['success']} in "
+            f"{rec['length']} steps, re-run success {now['success']} in {now['length']} steps ({followed})")
 
 
 def _rrd_path(out: str, bag: Path, many: bool) -> Path:
@@ -194,15 +365,15 @@ def _replay_one(path: Path, args, many: bool) -> dict:
             f"{r['verdict']} (max |Δ| {r['max_abs_diff']:.3g}, first at decision {r['first_divergence']})"
         sha = (r["checkpoint"]["sha256"] or "?")[:12]
         note = "" if r["checkpoint"]["matches_recording"] else " (not the recorded checkpoint)"
-        print(f"{path.name}: {r['decisions']} chunks: {said}; checkpoint {sha}{note}, seed {r['seed']}")
+        holds = f" and {r['holds']} hold{'s' * (r['holds'] > 1)}" if r["holds"] else ""
+        print(f"{path.name}: {r['decisions']} chunks{holds} ({r['execution']}): {said}; checkpoint {sha}{note}, "
+              f"seed {r['seed']}")
         for line in r["notes"]:
             print(f"  {line}")
         if not args.no_outcome and args.seed is None:
             out["outcome_check"] = o = rerun_outcome(ep, policy)
             if o is not None:
-                rec, now = o["recorded"], o["rerun"]
-                print(f"  outcome {'unchanged' if o['unchanged'] else 'CHANGED'}: recorded success {rec['success']} "
-                      f"in {rec['length']} steps, re-run success {now['success']} in {now['length']} steps")
+                print(f"  {_outcome_line(o)}")
     if args.rrd:
         from preflow_ros.viz.rerun_viz import export_episode
 

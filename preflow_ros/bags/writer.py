@@ -66,19 +66,22 @@ def sha256_file(path: str | Path) -> str:
     return h.hexdigest()
 
 
-def make_run_meta(checkpoint: str | Path | None, params: dict | None = None) -> dict:
+def make_run_meta(checkpoint: str | Path | None, params: dict | None = None, execution: dict | None = None) -> dict:
     """The `run_meta` a bag needs to reproduce decisions: checkpoint path, sha256 of its
-    model.safetensors, its config.json, the node parameters (K, delta, selection, seed, ...) and the
-    machine the decisions ran on (replay tells bit-exact from float rounding by it: trainer/machine.py).
-    `checkpoint=None` means the embedded policy. Call it after setting torch's thread count."""
+    model.safetensors, its config.json, the node parameters (K, delta, selection, seed, ...), the execution
+    strategy the decisions ran under (`trainer.execution.Strategy.describe()`: its rules and RTC's guidance,
+    which are code, not parameters) and the machine the decisions ran on (replay tells bit-exact from float
+    rounding by it: trainer/machine.py). `checkpoint=None` means the embedded policy. Call it after setting
+    torch's thread count."""
     from trainer.checkpoint import read_config, resolve_checkpoint
     from trainer.machine import machine_info
     from trainer.policy import EMBEDDED_POLICY
 
     path = resolve_checkpoint(checkpoint) if checkpoint else EMBEDDED_POLICY
-    return {"checkpoint": {"path": str(path.resolve()), "embedded": checkpoint is None,
+    meta = {"checkpoint": {"path": str(path.resolve()), "embedded": checkpoint is None,
                            "sha256": sha256_file(path / "model.safetensors"), "config": read_config(path)},
             "params": dict(params or {}), "machine": machine_info()}
+    return {**meta, "execution": dict(execution)} if execution else meta
 
 
 def _absolute(topic: str, namespace: str) -> str:
