@@ -27,9 +27,7 @@ from std_msgs.msg import Float32, String
 from std_srvs.srv import Trigger
 from trajectory_msgs.msg import JointTrajectory
 
-from preflow_ros.interface import commands as cmd
-from preflow_ros.interface import conversions as cv
-from preflow_ros.interface import topics as tp
+from preflow_ros.interface import commands, conversions, topics
 from preflow_ros.interface.guard import CallbackGuard
 from preflow_ros.interface.params import Param, declare
 from preflow_ros.interface.spin import DISCOVERY_SETTLE_S
@@ -66,9 +64,9 @@ ACK_TIMEOUT = Duration(seconds=2.0)
 class SimBridge(Node):
     def __init__(self, qos: dict):
         super().__init__("sim_bridge")
-        self.p = declare(self, PARAMS)
-        self.runner = EpisodeRunner(self.p.env, self.p.seed)
-        self.gate, self.schedule = ChunkGate(), RealtimeSchedule(self.p.request_lead)
+        self.params = declare(self, PARAMS)
+        self.runner = EpisodeRunner(self.params.env, self.params.seed)
+        self.gate, self.schedule = ChunkGate(), RealtimeSchedule(self.params.request_lead)
         self.counts: Counter = Counter()
         self.guard = CallbackGuard(self.get_logger(), lambda: self.counts)
         self.started = self.late_flagged = False
@@ -77,39 +75,40 @@ class SimBridge(Node):
         self.rejected_since_obs = 0
         self.episode_holds = 0  # hold ticks of the current episode (realtime), reported in its end event
         def publisher(kind, topic, profile=None):
-            return self.create_publisher(kind, topic, **tp.entity_qos(qos[profile or topic]))
+            return self.create_publisher(kind, topic, **topics.entity_qos(qos[profile or topic]))
 
-        self.obs_pub = publisher(JointState, tp.OBSERVATION)
-        self.joints_pub = publisher(JointState, tp.JOINT_STATES)
-        self.reward_pub = publisher(Float32, tp.REWARD)
-        self.executed_pub = publisher(JointState, tp.EXECUTED_ACTION)
-        self.event_pub = publisher(String, tp.EPISODE_EVENT, "episode/event:publisher")
-        self.diag_pub = publisher(DiagnosticArray, tp.DIAGNOSTICS)
-        self.clock_pub = publisher(Clock, tp.CLOCK) if self.p.publish_clock else None
+        self.obs_pub = publisher(JointState, topics.OBSERVATION)
+        self.joints_pub = publisher(JointState, topics.JOINT_STATES)
+        self.reward_pub = publisher(Float32, topics.REWARD)
+        self.executed_pub = publisher(JointState, topics.EXECUTED_ACTION)
+        self.event_pub = publisher(String, topics.EPISODE_EVENT, "episode/event:publisher")
+        self.diag_pub = publisher(DiagnosticArray, topics.DIAGNOSTICS)
+        self.clock_pub = publisher(Clock, topics.CLOCK) if self.params.publish_clock else None
         # the robot's state in standard messages (manipulation envs): what an observation spec reads
         self.robot_pubs = {}
         if self.runner.robot_state() is not None:
-            topics = [tp.EFFECTOR_POSE, *(tp.cube_pose(i) for i in range(self.runner.num_cubes))]
-            self.robot_pubs = {t: publisher(PoseStamped, t, tp.EFFECTOR_POSE) for t in topics}
-            self.robot_pubs[tp.GRIPPER_STATE] = publisher(JointState, tp.GRIPPER_STATE)
+            poses = [topics.EFFECTOR_POSE, *(topics.cube_pose(i) for i in range(self.runner.num_cubes))]
+            self.robot_pubs = {t: publisher(PoseStamped, t, topics.EFFECTOR_POSE) for t in poses}
+            self.robot_pubs[topics.GRIPPER_STATE] = publisher(JointState, topics.GRIPPER_STATE)
         self.pairs = CommandPairs()
-        if self.p.command_interface == "chunk":
-            self.command_topic = tp.ACTION_CHUNK
-            self.create_subscription(JointTrajectory, tp.ACTION_CHUNK, self.on_chunk,
-                                     **tp.entity_qos(qos[tp.ACTION_CHUNK]))
+        if self.params.command_interface == "chunk":
+            self.command_topic = topics.ACTION_CHUNK
+            self.create_subscription(JointTrajectory, topics.ACTION_CHUNK, self.on_chunk,
+                                     **topics.entity_qos(qos[topics.ACTION_CHUNK]))
         else:
-            self.command_topic = tp.TWIST_COMMAND
-            self.create_subscription(TwistStamped, tp.TWIST_COMMAND, self.on_twist,
-                                     **tp.entity_qos(qos[tp.TWIST_COMMAND]))
-            self.create_subscription(JointState, tp.GRIPPER_COMMAND, self.on_gripper,
-                                     **tp.entity_qos(qos[tp.GRIPPER_COMMAND]))
-        self.create_service(Trigger, tp.RESET_SERVICE, self.on_reset)
+            self.command_topic = topics.TWIST_COMMAND
+            self.create_subscription(TwistStamped, topics.TWIST_COMMAND, self.on_twist,
+                                     **topics.entity_qos(qos[topics.TWIST_COMMAND]))
+            self.create_subscription(JointState, topics.GRIPPER_COMMAND, self.on_gripper,
+                                     **topics.entity_qos(qos[topics.GRIPPER_COMMAND]))
+        self.create_service(Trigger, topics.RESET_SERVICE, self.on_reset)
         self.create_timer(0.05, lambda: self.guard("watchdog", self.on_watchdog))
         self.tick_timer = None
-        if self.p.mode == "realtime":
-            self.tick_timer = self.create_timer(self.runner.dt_ns / cv.NS, lambda: self.guard("tick", self.on_tick))
-        self.create_timer(self.p.diagnostics_period, self.publish_diagnostics)
-        self.get_logger().info(f"{self.runner.task}: {self.p.mode}, base seed {self.p.seed}, "
+        if self.params.mode == "realtime":
+            self.tick_timer = self.create_timer(self.runner.dt_ns / conversions.NS,
+                                                lambda: self.guard("tick", self.on_tick))
+        self.create_timer(self.params.diagnostics_period, self.publish_diagnostics)
+        self.get_logger().info(f"{self.runner.task}: {self.params.mode}, base seed {self.params.seed}, "
                                f"dt {self.runner.dt_ns / 1e6:.0f} ms")
 
     # ---- callbacks (each wrapped by `guard`, preflow_ros/interface/guard.py: nothing raises out of a callback) ----
@@ -118,9 +117,9 @@ class SimBridge(Node):
 
     def serve_chunk(self, msg: JointTrajectory) -> None:
         try:
-            stamp, actions = cv.chunk_from_msg(msg, self.runner.action_dim, self.p.max_chunk_points)
+            stamp, actions = conversions.chunk_from_msg(msg, self.runner.action_dim, self.params.max_chunk_points)
             self.gate.accept(stamp)
-        except cv.MessageRejected as e:
+        except conversions.MessageRejected as e:
             if e.reason == "duplicate":  # the policy's answer to a re-sent observation: harmless
                 self.counts["duplicate_chunks"] += 1
                 return
@@ -129,25 +128,27 @@ class SimBridge(Node):
             self.get_logger().warn(f"rejected action chunk: {e}", throttle_duration_sec=1.0)
             return
         self.counts["chunks_accepted"] += 1
-        if self.p.mode == "lockstep":
+        if self.params.mode == "lockstep":
             self.execute(actions)
         else:
             self.schedule.add(TimedChunk(stamp, self.runner.dt_ns, actions))
 
     def on_twist(self, msg: TwistStamped) -> None:
-        self.guard("twist_callback", lambda: self.serve_command("twist", *cmd.twist_from_msg(msg, self.p.frame_id)))
+        self.guard("twist_callback",
+                   lambda: self.serve_command("twist", *commands.twist_from_msg(msg, self.params.frame_id)))
 
     def on_gripper(self, msg: JointState) -> None:
-        self.guard("gripper_callback", lambda: self.serve_command("gripper", *cmd.gripper_rate_from_msg(msg)))
+        self.guard("gripper_callback",
+                   lambda: self.serve_command("gripper", *commands.gripper_rate_from_msg(msg)))
 
     def serve_command(self, part: str, stamp: int, value) -> None:
         """Half of a tick's command (the twist interface); the action it makes once the other half is here."""
         pair = self.pairs.add(part, stamp, value)
         if pair is None:
             return
-        action = cmd.action_from_twist(pair[1]["twist"], pair[1]["gripper"], self.runner.action_scale,
+        action = commands.action_from_twist(pair[1]["twist"], pair[1]["gripper"], self.runner.action_scale,
                                        self.runner.dt_ns)
-        if self.p.mode == "realtime":
+        if self.params.mode == "realtime":
             self.counts["commands_accepted"] += 1
             if stamp < self.runner.stamp_ns:
                 self.counts["late_commands"] += 1  # its tick has passed: never applied late
@@ -155,7 +156,7 @@ class SimBridge(Node):
             return
         try:
             self.gate.accept(stamp)
-        except cv.MessageRejected as e:
+        except conversions.MessageRejected as e:
             self.counts["duplicate_commands" if e.reason == "duplicate" else f"rejected_{e.reason}"] += 1
             return
         self.counts["commands_accepted"] += 1
@@ -178,12 +179,12 @@ class SimBridge(Node):
     def on_watchdog(self) -> None:
         """Starts episode 0 once a policy is there; re-publishes an unanswered observation (and the clock)."""
         if not self.started:
-            if not self.p.wait_for_policy or self.policy_settled():
+            if not self.params.wait_for_policy or self.policy_settled():
                 self.started = True
                 self.start_episode()
             return
         waited = time.monotonic() - self.last_obs_wall
-        timeout = self.p.flood_resend_timeout if self.rejected_since_obs else self.p.resend_timeout
+        timeout = self.params.flood_resend_timeout if self.rejected_since_obs else self.params.resend_timeout
         if self.runner.active and self.gate.pending_ns is not None and waited > timeout:
             self.counts["resends"] += 1  # lost in discovery, or the policy rejected it; same state in lockstep
             self.publish_observation()
@@ -197,7 +198,7 @@ class SimBridge(Node):
             action = np.zeros(self.runner.action_dim)  # hold: see sim_bridge.schedule
             self.counts["hold_ticks"] += 1
             self.episode_holds += 1
-            if self.p.command_interface == "chunk" and self.gate.pending_ns is not None and not self.late_flagged:
+            if self.params.command_interface == "chunk" and self.gate.pending_ns is not None and not self.late_flagged:
                 self.counts["late_chunks"] += 1
                 self.late_flagged = True
         step = self.runner.step(action)
@@ -205,7 +206,7 @@ class SimBridge(Node):
         if step.done:
             self.end_episode(self.runner.outcome())
             return
-        if self.p.command_interface == "twist" or (self.gate.pending_ns is None and
+        if self.params.command_interface == "twist" or (self.gate.pending_ns is None and
                                                    self.schedule.needs_observation(self.runner.stamp_ns)):
             self.publish_observation()
         self.advance_clock()
@@ -257,13 +258,13 @@ class SimBridge(Node):
         self.gate.clear()
         self.counts["episodes"] += 1
         end = outcome.as_event(self.runner.task, self.runner.stamp_ns)
-        if self.p.mode == "realtime":
+        if self.params.mode == "realtime":
             end["hold_ticks"] = self.episode_holds
         self.publish_event(end)
         self.get_logger().info(f"episode {outcome.episode} ended: success={outcome.success} "
                                f"return={outcome.ret:.1f} length={outcome.length}")
-        budget_left = self.p.episodes == 0 or self.runner.episode + 1 < self.p.episodes
-        if auto_continue and self.p.auto_reset and budget_left:
+        budget_left = self.params.episodes == 0 or self.runner.episode + 1 < self.params.episodes
+        if auto_continue and self.params.auto_reset and budget_left:
             self.start_episode()
         elif auto_continue and not budget_left:
             self.publish_event({"event": "finished", "episodes": self.runner.episode + 1, "task": self.runner.task})
@@ -273,44 +274,46 @@ class SimBridge(Node):
         stamp = self.runner.stamp_ns
         self.gate.published(stamp)
         self.last_obs_wall, self.late_flagged, self.rejected_since_obs = time.monotonic(), False, 0
-        self.obs_pub.publish(cv.observation_msg(self.runner.obs, self.runner.labels, stamp))
+        self.obs_pub.publish(conversions.observation_msg(self.runner.obs, self.runner.labels, stamp))
 
     def advance_clock(self) -> None:
         """/clock to the state just published (after it: a node on sim time that sees its clock at t has the state
         at t on its way; the policy node waits for it before deciding, preflow_ros/control_loop.py)."""
         if self.clock_pub is not None:
-            self.clock_pub.publish(cv.clock_msg(self.runner.stamp_ns))
+            self.clock_pub.publish(conversions.clock_msg(self.runner.stamp_ns))
 
     def publish_step(self, step: StepResult, reward: bool = True) -> None:
-        self.joints_pub.publish(cv.joint_state_msg(self.runner.joint_names, step.qpos, step.qvel, step.stamp_ns))
+        self.joints_pub.publish(conversions.joint_state_msg(self.runner.joint_names, step.qpos, step.qvel,
+                                                            step.stamp_ns))
         if step.robot is not None and self.robot_pubs:
             self.publish_robot(step.robot, step.stamp_ns)
         if step.action is not None:
-            self.executed_pub.publish(cv.joint_state_msg(self.runner.action_labels, step.action, [],
+            self.executed_pub.publish(conversions.joint_state_msg(self.runner.action_labels, step.action, [],
                                                          step.start_stamp_ns))
         if reward:
             self.reward_pub.publish(Float32(data=step.reward))
 
     def publish_robot(self, robot, stamp_ns: int) -> None:
-        frame = self.p.frame_id
-        self.robot_pubs[tp.EFFECTOR_POSE].publish(cv.pose_msg(robot.effector_pos, robot.effector_quat, frame, stamp_ns))
-        self.robot_pubs[tp.GRIPPER_STATE].publish(cv.gripper_state_msg(robot.gripper_opening, robot.gripper_contact,
-                                                                       stamp_ns))
+        frame = self.params.frame_id
+        effector = conversions.pose_msg(robot.effector_pos, robot.effector_quat, frame, stamp_ns)
+        self.robot_pubs[topics.EFFECTOR_POSE].publish(effector)
+        gripper = conversions.gripper_state_msg(robot.gripper_opening, robot.gripper_contact, stamp_ns)
+        self.robot_pubs[topics.GRIPPER_STATE].publish(gripper)
         for i, (position, quat) in enumerate(robot.cubes):
-            self.robot_pubs[tp.cube_pose(i)].publish(cv.pose_msg(position, quat, frame, stamp_ns))
+            self.robot_pubs[topics.cube_pose(i)].publish(conversions.pose_msg(position, quat, frame, stamp_ns))
 
     def publish_event(self, event: dict) -> None:
-        self.event_pub.publish(cv.event_msg(event))
+        self.event_pub.publish(conversions.event_msg(event))
         # Delivered before the next observation goes out: the policy must reseed before it answers.
         # (The publisher keeps only the latest event, so this also keeps the next from replacing it.)
         if not self.event_pub.wait_for_all_acked(ACK_TIMEOUT):
             self.counts["event_ack_timeouts"] += 1
 
     def publish_diagnostics(self) -> None:
-        values = {"mode": self.p.mode, "command_interface": self.p.command_interface, "episode": self.runner.episode,
-                  **dict(sorted(self.counts.items()))}
+        values = {"mode": self.params.mode, "command_interface": self.params.command_interface,
+                  "episode": self.runner.episode, **dict(sorted(self.counts.items()))}
         warn = any(k.startswith("rejected_") for k in self.counts)
-        self.diag_pub.publish(cv.diagnostics_msg("sim_bridge", self.runner.task, values,
+        self.diag_pub.publish(conversions.diagnostics_msg("sim_bridge", self.runner.task, values,
                                                  self.get_clock().now().nanoseconds, warn))
 
 
@@ -319,7 +322,7 @@ def main(args=None) -> int:
     from preflow_ros.interface.spin import run_node
     from trainer.envs import UnknownEnvError
 
-    return run_node(lambda: SimBridge(tp.qos_profiles()), "sim_bridge", (ParameterError, UnknownEnvError), args)
+    return run_node(lambda: SimBridge(topics.qos_profiles()), "sim_bridge", (ParameterError, UnknownEnvError), args)
 
 
 if __name__ == "__main__":

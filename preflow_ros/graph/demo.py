@@ -15,6 +15,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from trainer.errors import ConfigError, UserError
+from trainer.execution import STRATEGIES, execution_strategy
 
 HELP = "run sim_bridge + policy_node over ROS 2 (lockstep episodes, bags + .rrd written)"
 STARTUP_TIMEOUT_S = 120.0
@@ -39,7 +40,7 @@ def add_arguments(p) -> None:
     p.add_argument("--inference-delay", type=int, default=None, metavar="D",
                    help="run the bridge in real time with the policy answering D control periods after each "
                         "observation (emulated: min_decision_ms = (D - 0.5) periods); default: lockstep")
-    p.add_argument("--execution", default="naive", choices=("hold", "naive", "replace", "rtc"),
+    p.add_argument("--execution", default="naive", choices=STRATEGIES,
                    help="with --inference-delay: the execution strategy (docs/realtime.md; default naive)")
     p.add_argument("--observation-spec", default="flat", metavar="SPEC",
                    help="flat (default: the observation vector, one decision per message), standard (the bridge's "
@@ -162,7 +163,7 @@ def robot_params(policy: dict, bridge: dict, o: DemoOptions, env_name: str) -> t
     """With an observation spec: the node reads the spec's topics on the bridge's sim clock, RELIABLE (each state
     must arrive for lockstep to be exact; a spec's sensor topics default to best effort), and commands the bridge
     through `command_interface`."""
-    from preflow_ros.interface import topics as tp
+    from preflow_ros.interface import topics
     from preflow_ros.interface.observation_spec import FLAT, load_spec
     from trainer.checkpoint import read_config
     from trainer.policy import EMBEDDED_POLICY
@@ -174,7 +175,7 @@ def robot_params(policy: dict, bridge: dict, o: DemoOptions, env_name: str) -> t
     obs_dim = read_config(o.checkpoint or EMBEDDED_POLICY)["obs_dim"]
     spec = load_spec(o.observation_spec, env_name, obs_dim)
     policy = {**policy, "observation_spec": str(o.observation_spec), "command_interface": o.command_interface,
-              "use_sim_time": True, **tp.qos_overrides(spec.sources, "subscription", reliability="reliable")}
+              "use_sim_time": True, **topics.qos_overrides(spec.sources, "subscription", reliability="reliable")}
     if o.inference_delay is None:  # lockstep: every decision waits for the state of its tick, however long
         policy["observation_wait"] = LOCKSTEP_OBSERVATION_WAIT_S
     return policy, {**bridge, "command_interface": o.command_interface}
@@ -187,9 +188,10 @@ def realtime_params(policy: dict, bridge: dict, delay: int, execution: str,
     points early (`hold`: when its chunk is done), as trainer/execution.py's strategies do."""
     if delay < 0:
         raise ConfigError(f"--inference-delay must be >= 0, got {delay}")
-    policy = {**policy, "execution": execution if execution in ("replace", "rtc") else "naive",
-              "inference_delay": delay, "min_decision_ms": max(0.0, (delay - 0.5) * period_ms)}
-    bridge = {**bridge, "mode": "realtime", "request_lead": 0 if execution == "hold" else delay}
+    strategy = execution_strategy(execution)
+    policy = {**policy, "execution": strategy.decides_as, "inference_delay": delay,
+              "min_decision_ms": max(0.0, (delay - 0.5) * period_ms)}
+    bridge = {**bridge, "mode": "realtime", "request_lead": strategy.request_lead(delay)}
     return policy, bridge
 
 

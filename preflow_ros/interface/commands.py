@@ -26,8 +26,14 @@ from __future__ import annotations
 
 import numpy as np
 
-from preflow_ros.interface import conversions as cv
-from preflow_ros.interface import topics as tp
+from preflow_ros.interface import conversions
+from preflow_ros.interface.topics import (
+    ACTION_CHUNK,
+    GRIPPER_COMMAND,
+    JOINT_TRAJECTORY_COMMAND,
+    POSE_COMMAND,
+    TWIST_COMMAND,
+)
 from trainer.errors import UserError
 
 INTERFACES = ("chunk", "twist", "pose", "joint_trajectory")
@@ -40,7 +46,7 @@ class CommandError(UserError, ValueError):
 
 def velocity_factors(action_scale, dt_ns: int) -> np.ndarray:
     """Per action dimension: the physical rate of one unit of action held for one control period."""
-    return np.asarray(action_scale, dtype=np.float64) / (dt_ns / cv.NS)
+    return np.asarray(action_scale, dtype=np.float64) / (dt_ns / conversions.NS)
 
 
 def quat_multiply(a, b) -> np.ndarray:
@@ -61,7 +67,7 @@ def twist_msg(rates: np.ndarray, frame_id: str, stamp_ns: int):
     from geometry_msgs.msg import TwistStamped
 
     msg = TwistStamped()
-    msg.header.stamp, msg.header.frame_id = cv.ns_to_stamp(stamp_ns), frame_id
+    msg.header.stamp, msg.header.frame_id = conversions.ns_to_stamp(stamp_ns), frame_id
     msg.twist.linear.x, msg.twist.linear.y, msg.twist.linear.z = (float(v) for v in rates[:3])
     msg.twist.angular.z = float(rates[3])
     return msg
@@ -70,8 +76,8 @@ def twist_msg(rates: np.ndarray, frame_id: str, stamp_ns: int):
 def gripper_command_msg(rate: float, stamp_ns: int):
     from sensor_msgs.msg import JointState
 
-    msg = JointState(name=[cv.GRIPPER_JOINT], velocity=[float(rate)])
-    msg.header.stamp = cv.ns_to_stamp(stamp_ns)
+    msg = JointState(name=[conversions.GRIPPER_JOINT], velocity=[float(rate)])
+    msg.header.stamp = conversions.ns_to_stamp(stamp_ns)
     return msg
 
 
@@ -80,7 +86,7 @@ def moved_pose(current, delta: np.ndarray, stamp_ns: int):
     p, o = current.pose.position, current.pose.orientation
     position = np.array([p.x, p.y, p.z]) + delta[:3]
     quat = quat_multiply(about_z(delta[3]), [o.w, o.x, o.y, o.z])
-    return cv.pose_msg(position, quat / np.linalg.norm(quat), current.header.frame_id, stamp_ns)
+    return conversions.pose_msg(position, quat / np.linalg.norm(quat), current.header.frame_id, stamp_ns)
 
 
 def joint_targets_msg(joints, positions: np.ndarray, stamp_ns: int, dt_ns: int):
@@ -88,9 +94,9 @@ def joint_targets_msg(joints, positions: np.ndarray, stamp_ns: int, dt_ns: int):
     from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
     msg = JointTrajectory(joint_names=list(joints))
-    msg.header.stamp = cv.ns_to_stamp(stamp_ns)
+    msg.header.stamp = conversions.ns_to_stamp(stamp_ns)
     msg.points = [JointTrajectoryPoint(positions=[float(v) for v in q],
-                                       time_from_start=cv.ns_to_duration((k + 1) * dt_ns))
+                                       time_from_start=conversions.ns_to_duration((k + 1) * dt_ns))
                   for k, q in enumerate(positions)]
     return msg
 
@@ -99,21 +105,22 @@ def joint_targets_msg(joints, positions: np.ndarray, stamp_ns: int, dt_ns: int):
 def twist_from_msg(msg, frame_id: str) -> tuple[int, np.ndarray]:
     """(stamp, (vx, vy, vz, wz)); rejects another frame, rotation about x or y, and NaN/inf."""
     if msg.header.frame_id != frame_id:
-        raise cv.MessageRejected("wrong_frame", f"twist in frame {msg.header.frame_id!r}, the robot takes {frame_id!r}")
+        raise conversions.MessageRejected("wrong_frame", f"twist in frame {msg.header.frame_id!r}, the robot takes "
+                                                         f"{frame_id!r}")
     t = msg.twist
     rates = np.array([t.linear.x, t.linear.y, t.linear.z, t.angular.z], dtype=np.float64)
     if not np.isfinite(rates).all() or not (np.isfinite(t.angular.x) and np.isfinite(t.angular.y)):
-        raise cv.MessageRejected("non_finite", "twist holds NaN/inf")
+        raise conversions.MessageRejected("non_finite", "twist holds NaN/inf")
     if t.angular.x or t.angular.y:
-        raise cv.MessageRejected("unsupported", "the effector turns about z only; angular x and y must be 0")
-    return cv.stamp_to_ns(msg.header.stamp), rates
+        raise conversions.MessageRejected("unsupported", "the effector turns about z only; angular x and y must be 0")
+    return conversions.stamp_to_ns(msg.header.stamp), rates
 
 
 def gripper_rate_from_msg(msg) -> tuple[int, float]:
-    if list(msg.name) != [cv.GRIPPER_JOINT] or len(msg.velocity) != 1 or not np.isfinite(msg.velocity[0]):
-        raise cv.MessageRejected("bad_gripper", f"a gripper command is joint {cv.GRIPPER_JOINT!r} with one finite "
-                                                "velocity")
-    return cv.stamp_to_ns(msg.header.stamp), float(msg.velocity[0])
+    if list(msg.name) != [conversions.GRIPPER_JOINT] or len(msg.velocity) != 1 or not np.isfinite(msg.velocity[0]):
+        raise conversions.MessageRejected("bad_gripper", f"a gripper command is joint {conversions.GRIPPER_JOINT!r} "
+                                                         "with one finite velocity")
+    return conversions.stamp_to_ns(msg.header.stamp), float(msg.velocity[0])
 
 
 def action_from_twist(rates: np.ndarray, gripper_rate: float, action_scale, dt_ns: int) -> np.ndarray:
@@ -125,22 +132,22 @@ def action_from_twist(rates: np.ndarray, gripper_rate: float, action_scale, dt_n
 class ChunkCommands:
     """Today's interface: the chunk itself, per decision; the hold chunk (zeros) as the stay."""
 
-    topics = {tp.ACTION_CHUNK: "trajectory_msgs/msg/JointTrajectory"}
+    topics = {ACTION_CHUNK: "trajectory_msgs/msg/JointTrajectory"}
 
     def decision(self, answer, dt_ns: int) -> list:
-        return [(tp.ACTION_CHUNK, answer.chunk)]
+        return [(ACTION_CHUNK, answer.chunk)]
 
     def tick(self, stamp_ns: int, action, dt_ns: int) -> list:
         return []
 
     def hold(self, stamp_ns: int, hold_chunk, dt_ns: int) -> list:
-        return [(tp.ACTION_CHUNK, hold_chunk)]
+        return [(ACTION_CHUNK, hold_chunk)]
 
 
 class TwistCommands:
     """Each tick's action as velocities; no action (nothing scheduled, or a hold) is the zero twist."""
 
-    topics = {tp.GRIPPER_COMMAND: "sensor_msgs/msg/JointState", tp.TWIST_COMMAND: "geometry_msgs/msg/TwistStamped"}
+    topics = {GRIPPER_COMMAND: "sensor_msgs/msg/JointState", TWIST_COMMAND: "geometry_msgs/msg/TwistStamped"}
 
     def __init__(self, action_scale, frame_id: str):
         self.action_scale, self.frame_id = action_scale, frame_id
@@ -152,8 +159,8 @@ class TwistCommands:
         rates = np.zeros(CARTESIAN_ACTION_DIM) if action is None else \
             np.asarray(action, dtype=np.float64) * velocity_factors(self.action_scale, dt_ns)
         # the gripper first: the bridge pairs it with the twist of the same stamp
-        return [(tp.GRIPPER_COMMAND, gripper_command_msg(rates[4], stamp_ns)),
-                (tp.TWIST_COMMAND, twist_msg(rates, self.frame_id, stamp_ns))]
+        return [(GRIPPER_COMMAND, gripper_command_msg(rates[4], stamp_ns)),
+                (TWIST_COMMAND, twist_msg(rates, self.frame_id, stamp_ns))]
 
     def hold(self, stamp_ns: int, hold_chunk, dt_ns: int) -> list:
         return self.tick(stamp_ns, None, dt_ns)
@@ -162,7 +169,7 @@ class TwistCommands:
 class PoseCommands(TwistCommands):
     """Each tick: the current effector pose moved by the tick's delta; no action is the current pose."""
 
-    topics = {tp.GRIPPER_COMMAND: "sensor_msgs/msg/JointState", tp.POSE_COMMAND: "geometry_msgs/msg/PoseStamped"}
+    topics = {GRIPPER_COMMAND: "sensor_msgs/msg/JointState", POSE_COMMAND: "geometry_msgs/msg/PoseStamped"}
 
     def __init__(self, action_scale, messages: dict, effector_topic: str):
         super().__init__(action_scale, "")
@@ -174,15 +181,15 @@ class PoseCommands(TwistCommands):
             return []   # no pose heard yet: nothing to hold or move (no decision has been made either)
         action = np.zeros(CARTESIAN_ACTION_DIM) if action is None else np.asarray(action, dtype=np.float64)
         delta = action * np.asarray(self.action_scale, dtype=np.float64)
-        rate = delta[4] / (dt_ns / cv.NS)
-        return [(tp.GRIPPER_COMMAND, gripper_command_msg(rate, stamp_ns)),
-                (tp.POSE_COMMAND, moved_pose(current, delta, stamp_ns))]
+        rate = delta[4] / (dt_ns / conversions.NS)
+        return [(GRIPPER_COMMAND, gripper_command_msg(rate, stamp_ns)),
+                (POSE_COMMAND, moved_pose(current, delta, stamp_ns))]
 
 
 class JointTrajectoryCommands:
     """Per decision: the chunk as absolute joint targets; the hold is one point at the current positions."""
 
-    topics = {tp.JOINT_TRAJECTORY_COMMAND: "trajectory_msgs/msg/JointTrajectory"}
+    topics = {JOINT_TRAJECTORY_COMMAND: "trajectory_msgs/msg/JointTrajectory"}
 
     def __init__(self, joint_command, messages: dict):
         self.jc, self.messages = joint_command, messages
@@ -193,7 +200,8 @@ class JointTrajectoryCommands:
             return None
         index = {n: i for i, n in enumerate(msg.name)}
         if any(j not in index for j in self.jc.joints) or len(msg.position) != len(msg.name):
-            raise cv.MessageRejected("missing_joint", f"{self.jc.topic} lacks a position of {list(self.jc.joints)}")
+            raise conversions.MessageRejected("missing_joint",
+                                              f"{self.jc.topic} lacks a position of {list(self.jc.joints)}")
         return np.array([msg.position[index[j]] for j in self.jc.joints], dtype=np.float64)
 
     def targets(self, chunk: np.ndarray, current: np.ndarray) -> np.ndarray:
@@ -205,7 +213,7 @@ class JointTrajectoryCommands:
         if current is None:
             return []
         positions = self.targets(answer.sent, current)
-        return [(tp.JOINT_TRAJECTORY_COMMAND, joint_targets_msg(self.jc.joints, positions, answer.stamp_ns, dt_ns))]
+        return [(JOINT_TRAJECTORY_COMMAND, joint_targets_msg(self.jc.joints, positions, answer.stamp_ns, dt_ns))]
 
     def tick(self, stamp_ns: int, action, dt_ns: int) -> list:
         return []
@@ -214,7 +222,7 @@ class JointTrajectoryCommands:
         current = self.current()
         if current is None:
             return []
-        return [(tp.JOINT_TRAJECTORY_COMMAND, joint_targets_msg(self.jc.joints, current[None], stamp_ns, dt_ns))]
+        return [(JOINT_TRAJECTORY_COMMAND, joint_targets_msg(self.jc.joints, current[None], stamp_ns, dt_ns))]
 
 
 def make_commands(interface: str, spec, action_dim: int, frame_id: str, messages: dict):

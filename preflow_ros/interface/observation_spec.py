@@ -43,7 +43,7 @@ from pathlib import Path
 
 import numpy as np
 
-from preflow_ros.interface import topics as tp
+from preflow_ros.interface import topics
 from preflow_ros.interface.conversions import MessageRejected, stamp_to_ns
 from preflow_ros.interface.labels import UR5E_JOINTS, num_cubes
 from trainer.errors import UserError
@@ -248,20 +248,21 @@ def standard_spec_data(cubes: int) -> dict:
     joints = [f"{j}_joint" for j in UR5E_JOINTS]
     xyz = ["position.x", "position.y", "position.z"]
     centre = {"offset": [0.425, 0.0, 0.0], "scale": 10.0}
-    entries = [{"topic": tp.JOINT_STATES, "type": "sensor_msgs/msg/JointState", "field": "position", "joints": joints},
-               {"topic": tp.JOINT_STATES, "type": "sensor_msgs/msg/JointState", "field": "velocity", "joints": joints},
-               {"topic": tp.EFFECTOR_POSE, "type": "geometry_msgs/msg/PoseStamped", "fields": xyz, **centre},
-               {"topic": tp.EFFECTOR_POSE, "type": "geometry_msgs/msg/PoseStamped", "fields": ["yaw_cos", "yaw_sin"]},
-               {"topic": tp.GRIPPER_STATE, "type": "sensor_msgs/msg/JointState", "field": "position",
+    joint_state, pose = "sensor_msgs/msg/JointState", "geometry_msgs/msg/PoseStamped"
+    entries = [{"topic": topics.JOINT_STATES, "type": joint_state, "field": "position", "joints": joints},
+               {"topic": topics.JOINT_STATES, "type": joint_state, "field": "velocity", "joints": joints},
+               {"topic": topics.EFFECTOR_POSE, "type": pose, "fields": xyz, **centre},
+               {"topic": topics.EFFECTOR_POSE, "type": pose, "fields": ["yaw_cos", "yaw_sin"]},
+               {"topic": topics.GRIPPER_STATE, "type": "sensor_msgs/msg/JointState", "field": "position",
                 "joints": ["gripper"], "scale": 3.0},
-               {"topic": tp.GRIPPER_STATE, "type": "sensor_msgs/msg/JointState", "field": "effort",
+               {"topic": topics.GRIPPER_STATE, "type": "sensor_msgs/msg/JointState", "field": "effort",
                 "joints": ["gripper"]}]
     for i in range(cubes):
-        pose = {"topic": tp.cube_pose(i), "type": "geometry_msgs/msg/PoseStamped"}
+        pose = {"topic": topics.cube_pose(i), "type": "geometry_msgs/msg/PoseStamped"}
         entries += [{**pose, "fields": xyz, **centre},
                     {**pose, "fields": ["orientation.w", "orientation.x", "orientation.y", "orientation.z"]},
                     {**pose, "fields": ["yaw_cos", "yaw_sin"]}]
-    return {"observation": entries, "effector_pose": tp.EFFECTOR_POSE, "action_scale": list(OGBENCH_ACTION_SCALE)}
+    return {"observation": entries, "effector_pose": topics.EFFECTOR_POSE, "action_scale": list(OGBENCH_ACTION_SCALE)}
 
 
 def standard_spec(env: str) -> ObservationSpec:
