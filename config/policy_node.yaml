@@ -36,8 +36,8 @@
     inference_delay: -1
     # publish no sooner than this after an observation arrives: emulates a slower computer for tests and demos (blocks this node's executor meanwhile)
     min_decision_ms: 0.0
-    # seconds without a fresh observation inside an episode before one hold chunk is sent (watchdog); 0 = two chunk lengths (2 h dt: 0.5 s at 20 Hz, h = 5); negative = off
-    observation_timeout: 0.0
+    # seconds without a fresh observation inside an episode before one hold chunk is sent (watchdog); 0 = off; negative = two chunk lengths (2 h dt: 0.5 s at 20 Hz, h = 5)
+    observation_timeout: -1.0
     # seconds: an observation stamped further in the past than this (by the node's clock; use_sim_time follows /clock) is answered with a hold; 0 = off
     max_observation_age: 0.0
     # Motion limits (unset here: a ROS parameter file cannot hold an empty list). One value or one per action dimension:
