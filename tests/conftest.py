@@ -11,7 +11,7 @@ TINY_ENV = "cube-single-play-singletask-task1-v0"
 
 # Test tiers (pytest.ini): modules whose tests start ROS graphs or heavy subprocesses; the rest are unit.
 ROS_MODULES = {"test_ros_fuzz", "test_ros_install", "test_ros_lockstep", "test_ros_robustness", "test_ros_realtime",
-               "test_ros_lifecycle", "test_ros_robot",
+               "test_ros_lifecycle", "test_ros_robot", "test_ros_replay",
                "test_replay",
                "test_shipped_policies"}
 SLOW_MODULES = {"test_methods", "test_sweep_report", "test_training", "test_bench", "test_toy", "test_errors",

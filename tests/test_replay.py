@@ -20,6 +20,9 @@ ROOT = Path(__file__).resolve().parents[1]
 HELPERS = Path(bh.__file__)
 TINY_TASK = "cube-single-play-singletask-task1-v0"
 DECISION_TOPICS = ("/observation", "/action_chunk", "/policy/proposals", "/policy/q_values", "/policy/refinement")
+# The rerun CLI of this interpreter's environment (beside it in bin/), not whatever `rerun` PATH finds first: the
+# tests pass with the venv not activated, and never run another installation's viewer.
+RERUN = str(Path(sys.executable).with_name("rerun"))
 
 
 @pytest.fixture(scope="module")
@@ -100,9 +103,9 @@ def test_rrd_export_passes_rerun_verify(bags, tmp_path):
     assert main(["replay", str(bags[0]), "--no-check", "--rrd", str(out), "--json", str(tmp_path / "r.json")]) == 0
     report = json.loads((tmp_path / "r.json").read_text())["episodes"][0]["rerun"]
     assert report["resim_obs_max_abs_diff"] == 0.0 and report["decisions"] == _decisions(bags[0])  # rebuilt exactly
-    verify = subprocess.run(["rerun", "rrd", "verify", str(out)], capture_output=True, text=True, timeout=120)
+    verify = subprocess.run([RERUN, "rrd", "verify", str(out)], capture_output=True, text=True, timeout=120)
     assert verify.returncode == 0, verify.stderr
-    printed = subprocess.run(["rerun", "rrd", "print", str(out)], capture_output=True, text=True, timeout=120)
+    printed = subprocess.run([RERUN, "rrd", "print", str(out)], capture_output=True, text=True, timeout=120)
     assert "Blueprint" in printed.stdout + printed.stderr  # the layout travels inside the file
 
     from test_rerun_view import read_rrd
@@ -130,7 +133,7 @@ def test_rrd_export_passes_rerun_verify(bags, tmp_path):
     unseeded.episode = {"task": unseeded.env}
     report = export_episode(unseeded, tmp_path / "unseeded.rrd")
     assert report["decisions"] == _decisions(bags[0]) and "not re-simulated" in report["notes"][0]
-    verify = subprocess.run(["rerun", "rrd", "verify", report["rrd"]], capture_output=True, text=True, timeout=120)
+    verify = subprocess.run([RERUN, "rrd", "verify", report["rrd"]], capture_output=True, text=True, timeout=120)
     assert verify.returncode == 0, verify.stderr
 
 
@@ -237,7 +240,7 @@ def test_node_view_file_mode(bags, tmp_path):
 
     out = tmp_path / "node.rrd"
     _node_style_logging(open_live_view("file", out, task=TINY_TASK), bags[0])
-    verify = subprocess.run(["rerun", "rrd", "verify", str(out)], capture_output=True, text=True, timeout=120)
+    verify = subprocess.run([RERUN, "rrd", "verify", str(out)], capture_output=True, text=True, timeout=120)
     assert verify.returncode == 0, verify.stderr
     rows = read_rrd(out)
     for entity in (rv.PROPOSALS, rv.REFINED, f"{rv.Q_BARS}/k07", f"{rv.Q_BARS}/picked", rv.LATENCY, rv.DECISION):
@@ -289,10 +292,10 @@ def test_node_view_live_mode_streams_to_a_localhost_viewer(bags, tmp_path):
             server.kill()
             server.wait(timeout=10)
     # The server was interrupted, so the stream has no footer; everything before it must load.
-    verify = subprocess.run(["rerun", "rrd", "verify", "--check-footers", "false", str(out)], capture_output=True,
+    verify = subprocess.run([RERUN, "rrd", "verify", "--check-footers", "false", str(out)], capture_output=True,
                             text=True, timeout=120)
     assert verify.returncode == 0, verify.stderr
-    printed = subprocess.run(["rerun", "rrd", "print", "-v", str(out)], capture_output=True, text=True, timeout=120)
+    printed = subprocess.run([RERUN, "rrd", "print", "-v", str(out)], capture_output=True, text=True, timeout=120)
     assert "world/plan/selected" in printed.stdout + printed.stderr
 
 
@@ -391,12 +394,12 @@ def test_rerun_mcap_importer_decodes_every_message(bags, tmp_path):
     from preflow_ros.bags.reader import read_episode
 
     out = tmp_path / "imported.rrd"
-    check = subprocess.run(["rerun", "mcap", "check", str(bags[0])], capture_output=True, text=True, timeout=120)
+    check = subprocess.run([RERUN, "mcap", "check", str(bags[0])], capture_output=True, text=True, timeout=120)
     assert check.returncode == 0, check.stdout + check.stderr
-    conv = subprocess.run(["rerun", "mcap", "convert", "-d", "ros2_reflection", "--disable-raw-fallback", "-o",
+    conv = subprocess.run([RERUN, "mcap", "convert", "-d", "ros2_reflection", "--disable-raw-fallback", "-o",
                            str(out), str(bags[0])], capture_output=True, text=True, timeout=120)
     assert conv.returncode == 0, conv.stderr
-    printed = subprocess.run(["rerun", "rrd", "print", "-v", str(out)], capture_output=True, text=True, timeout=120)
+    printed = subprocess.run([RERUN, "rrd", "print", "-v", str(out)], capture_output=True, text=True, timeout=120)
     rows: dict[str, int] = {}
     for n, entity in re.findall(r"with (\d+) rows \([^)]*\) - (/\S+)", printed.stdout + printed.stderr):
         rows[entity] = rows.get(entity, 0) + int(n)

@@ -10,9 +10,10 @@ keeps the two in sync.
 """
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from types import SimpleNamespace
-from typing import Any, Sequence
+from typing import Any
 
 from trainer.errors import UserError
 
@@ -36,7 +37,8 @@ class Param:
 def _numbers(spec: Param, value: Any) -> tuple[float, ...]:
     if value is None:
         return ()
-    values = list(value) if isinstance(value, (list, tuple)) else [value]
+    # A list from a parameter file, or an array('d') as rclpy returns a double array set over ~/set_parameters.
+    values = list(value) if isinstance(value, Sequence) and not isinstance(value, str) else [value]
     if not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in values):
         raise ParameterError(f"parameter {spec.name}={value!r} must be a number or a list of numbers")
     return tuple(float(v) for v in values)
