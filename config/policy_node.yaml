@@ -32,9 +32,9 @@
     stats_period: 10.0
     # chunk overlap under inference delay (docs/realtime.md): naive answers each observation as it is; replace / rtc start the chunk with the actions that run while it is computed and continue them (run the bridge with request_lead = d) (naive, replace, rtc)
     execution: "naive"
-    # replace/rtc: control steps d from an observation to its chunk's first executable point; -1 = this node's p99 decision latency in steps
+    # replace/rtc: control steps d from an observation to its chunk's first executable point; 0 = none; -1 = this node's p99 decision latency in steps
     inference_delay: -1
-    # publish no sooner than this after an observation arrives: emulates a slower computer for tests and demos (blocks this node's executor meanwhile)
+    # publish no sooner than this after an observation arrives: emulates a slower computer for tests and demos (blocks this node's executor meanwhile); 0 = off
     min_decision_ms: 0.0
     # seconds without a fresh observation inside an episode before one hold chunk is sent (watchdog); 0 = off; negative = two chunk lengths (2 h dt: 0.5 s at 20 Hz, h = 5)
     observation_timeout: -1.0
@@ -50,7 +50,7 @@
     command_interface: "chunk"
     # frame_id of twist commands (OGBench's actions move the effector in the world frame: the robot base at the origin)
     command_frame: "world"
-    # with a spec: seconds a deciding tick waits for every stamped source to reach the tick's time before it decides on the newest it has (lockstep: a simulator's state and clock arrive in either order)
+    # with a spec: seconds a deciding tick waits for every stamped source to reach the tick's time before it decides on the newest it has (lockstep: a simulator's state and clock arrive in either order); 0 = off
     observation_wait: 0.01
     # QoS of any topic, by parameter (docs/ros.md#qos), e.g. a best-effort driver's joint_states read reliably:
     # qos_overrides:

@@ -44,9 +44,11 @@ PARAMS = (
                                 "while it is computed and continue them (run the bridge with request_lead = d)",
           choices=NODE_STRATEGIES),
     Param("inference_delay", -1, "replace/rtc: control steps d from an observation to its chunk's first "
-                                 "executable point; -1 = this node's p99 decision latency in steps", min=-1),
+                                 "executable point; 0 = none; -1 = this node's p99 decision latency in steps",
+          min=-1),
     Param("min_decision_ms", 0.0, "publish no sooner than this after an observation arrives: emulates a slower "
-                                  "computer for tests and demos (blocks this node's executor meanwhile)", min=0.0),
+                                  "computer for tests and demos (blocks this node's executor meanwhile); 0 = off",
+          min=0.0),
     Param("observation_timeout", -1.0, "seconds without a fresh observation inside an episode before one hold "
                                        "chunk is sent (watchdog); 0 = off; negative = two chunk lengths (2 h dt: "
                                        "0.5 s at 20 Hz, h = 5)", min=-1.0),
@@ -71,7 +73,7 @@ PARAMS = (
                                     "frame: the robot base at the origin)"),
     Param("observation_wait", 0.01, "with a spec: seconds a deciding tick waits for every stamped source to reach "
                                     "the tick's time before it decides on the newest it has (lockstep: a simulator's "
-                                    "state and clock arrive in either order)", min=0.0),
+                                    "state and clock arrive in either order); 0 = off", min=0.0),
     Param("markers", True, "publish policy/proposal_markers (visualization_msgs/MarkerArray) per decision"),
     Param("marker_frame", "world", "frame_id of the markers (OGBench's world frame: the robot base at the origin)"),
     Param("autostart", True, "configure and activate on start (as a lifecycle manager would)", fixed=True),

@@ -117,6 +117,36 @@ def test_the_env_receives_the_scheduled_points_and_zeros_while_holding(policy, e
     assert np.isclose(sum(ep.switch_jumps) + sum(ep.inner_deltas), sum(after_start_up))
 
 
+def test_each_strategy_is_named_and_mapped_once_and_the_node_and_the_demo_take_them_from_there():
+    from preflow_ros.graph import demo
+    from preflow_ros.policy_params import PARAMS
+    from trainer.execution import EXECUTION, NODE_STRATEGIES, RTC_GUIDANCE, STRATEGIES
+
+    rules = {name: (s.request_lead(2), s.commits, s.guidance, s.decides_as) for name, s in EXECUTION.items()}
+    assert rules == {"hold": (0, False, 0.0, "naive"), "naive": (2, False, 0.0, "naive"),
+                     "replace": (2, True, 0.0, "replace"), "rtc": (2, True, RTC_GUIDANCE, "rtc")}
+    assert STRATEGIES == ("hold", "naive", "replace", "rtc") and NODE_STRATEGIES == ("naive", "replace", "rtc")
+    assert {p.name: p for p in PARAMS}["execution"].choices == NODE_STRATEGIES
+    for name in STRATEGIES:  # what `preflow demo --execution` asks of the two nodes
+        node, bridge = demo.realtime_params({}, {}, 2, name)
+        assert node["execution"] == EXECUTION[name].decides_as and bridge["request_lead"] == rules[name][0]
+
+
+def test_a_strategy_decides_with_the_committed_prefix_only_if_it_commits(policy):
+    from trainer.execution import EXECUTION
+
+    obs = np.linspace(-1, 1, policy.obs_dim).astype(np.float32)
+    committed = np.array([[0.1, 0.2, -0.3, 0.0, 0.5], [0.05, 0.1, 0.0, 0.2, -0.5]], np.float32)
+    chunks = {}
+    for name, strategy in EXECUTION.items():
+        policy.reset(0)
+        chunks[name] = strategy.decide(policy, obs, committed).chunk
+    policy.reset(0)
+    assert np.array_equal(chunks["hold"], policy.decide(obs).chunk) and np.array_equal(chunks["naive"], chunks["hold"])
+    assert np.array_equal(chunks["replace"][:2], committed) and np.array_equal(chunks["rtc"][:2], committed)
+    assert not np.array_equal(chunks["replace"], chunks["rtc"])  # guided inpainting, not replacement
+
+
 def test_strategies_and_delays_are_checked():
     assert request_lead("hold", 3) == 0 and request_lead("naive", 3) == 3 == request_lead("replace", 3)
     with pytest.raises(ValueError, match="unknown execution strategy 'rtc2'"):

@@ -154,3 +154,49 @@ def test_the_episode_re_runs_by_its_recorded_schedule_to_the_same_outcome(bags, 
     assert outcome["how"]["followed"] == "schedule", outcome["how"]
     assert outcome["unchanged"], outcome
     assert outcome["how"]["ticks"] == read_episode(bags[case]).outcome["length"]
+
+
+def rewrite_bag(src, dst, drop_topics=(), drop_run_keys=(), params=None):
+    """A copy of `src` without `drop_topics` and with its run record edited: a bag as an older node wrote it."""
+    from mcap.reader import make_reader
+    from mcap.writer import Writer
+
+    from preflow_ros.bags.layout import RUN_RECORD, metadata_payload, metadata_record
+
+    with open(src, "rb") as f, open(dst, "wb") as out:
+        reader, writer = make_reader(f), Writer(out)
+        header, summary = reader.get_header(), reader.get_summary()
+        writer.start(header.profile, header.library)
+        schemas = {i: writer.register_schema(s.name, s.encoding, s.data) for i, s in summary.schemas.items()}
+        channels = {i: writer.register_channel(c.topic, c.message_encoding, schemas[c.schema_id], c.metadata)
+                    for i, c in summary.channels.items() if c.topic not in drop_topics}
+        for record in reader.iter_metadata():
+            payload = metadata_payload(record.metadata)
+            if record.name == RUN_RECORD:
+                payload = {k: v for k, v in payload.items() if k not in drop_run_keys}
+                payload["params"] = {**payload["params"], **(params or {})}
+            writer.add_metadata(record.name, metadata_record(payload) if "json" in record.metadata else payload)
+        for _, channel, message in reader.iter_messages(log_time_order=True):
+            if channel.id in channels:
+                writer.add_message(channels[channel.id], message.log_time, message.data, message.publish_time,
+                                   message.sequence)
+        writer.finish()
+    return dst
+
+
+def test_a_bag_from_before_replays_and_says_what_it_cannot_check(bags, tmp_path):
+    """The rtc bag as the node wrote it before bags kept the committed prefixes and the strategy: the prefixes are
+    rebuilt by the node's rule, with the recorded delay parameter or, without one, from each recorded chunk; and
+    without executed_action the episode re-runs on the virtual clock, which the report names."""
+    from preflow_ros.replay import _replay_policy, reproduce, rerun_outcome
+
+    for params, how in (({}, "d = 2 (the parameter)"), ({"inference_delay": -1}, "d inferred per decision")):
+        old = rewrite_bag(bags["rtc"], tmp_path / f"old{len(params)}.mcap", {"/policy/committed"}, {"execution"},
+                          params)
+        r = reproduce(read_episode(old))
+        assert r["verdict"] == "exact" and not r["committed_recorded"] and r["execution"] == "rtc", r["notes"]
+        assert any("committed prefix" in n and how in n for n in r["notes"]), r["notes"]
+    blind = read_episode(rewrite_bag(bags["rtc"], tmp_path / "blind.mcap", {"/executed_action"}))
+    outcome = rerun_outcome(blind, _replay_policy(blind, None)[0])
+    assert outcome["how"]["followed"] == "virtual clock" and outcome["how"]["execution"] == "rtc"
+    assert outcome["how"]["inference_delay"] == DELAY and "executed_action" in outcome["how"]["why"]

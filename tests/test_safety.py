@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from preflow_ros.node_health import ERROR, OK, WARN, HealthReport, NodeState
-from preflow_ros.safety import LimitsError, MotionLimits, Watchdog
+from preflow_ros.safety import LimitsError, MotionLimits, Watchdog, watchdog_timeout_ns
 
 
 def test_limits_bound_each_dimension_then_the_change_between_consecutive_actions():
@@ -50,6 +50,29 @@ def test_watchdog_trips_once_per_silence_and_only_when_armed():
     dog.fresh(600)
     dog.disarm()                      # an episode end
     assert dog.check(10_000) is None
+
+
+def test_the_watchdog_timeout_is_off_at_zero_as_every_duration_and_derived_when_negative():
+    dt = 50_000_000
+    assert watchdog_timeout_ns(0.0, 5, dt) == 0 and not Watchdog(0).check(10**12)  # off, like max_observation_age 0
+    assert watchdog_timeout_ns(-1.0, 5, dt) == 2 * 5 * dt  # two chunk lengths: 0.5 s at 20 Hz
+    assert watchdog_timeout_ns(0.3, 5, dt) == 300_000_000
+
+
+def test_every_duration_parameter_is_off_at_zero_and_derived_when_negative():
+    """One rule for the node's durations: 0 is off (or none), a negative value (where allowed) is derived; the
+    periods, which cannot be 0, say so by their bound."""
+    from preflow_ros.policy_params import PARAMS
+
+    durations = [p for p in PARAMS if p.name.endswith(("_timeout", "_age", "_ms", "_wait", "_period", "_delay"))]
+    assert {p.name for p in durations} == {"observation_timeout", "max_observation_age", "min_decision_ms",
+                                           "observation_wait", "record_flush_period", "stats_period",
+                                           "diagnostics_period", "inference_delay"}
+    for spec in durations:
+        if spec.min is not None and spec.min > 0:
+            continue
+        assert "0 = off" in spec.description or "0 = none" in spec.description, spec.name
+        assert (spec.min or 0) >= 0 or "negative =" in spec.description or "-1 =" in spec.description, spec.name
 
 
 def _state(**kw):
