@@ -17,28 +17,33 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+import yaml
+from mcap.records import Schema
+from mcap.well_known import MessageEncoding, SchemaEncoding
+from mcap_ros2.decoder import DecoderFactory
 
 from preflow_ros.bags import layout as bf
 from preflow_ros.bags.layout import BagError
 from preflow_ros.bags.raw import RawBag, RawMessage, read_raw
-from preflow_ros.interface import conversions as cv
-from preflow_ros.interface import topics as tp
+from preflow_ros.interface import conversions, topics
 
 
 class Decoder:
-    """CDR -> Python objects through mcap_ros2, built from the bag's schema texts."""
+    """CDR -> Python objects through mcap_ros2's public decoder factory, built from the bag's schema texts."""
 
     def __init__(self, schemas: dict[str, str]):
-        self.schemas, self._fns = schemas, {}
+        self.schemas, self._factory, self._fns = schemas, DecoderFactory(), {}
+
+    def _decoder(self, type_name: str):
+        if type_name not in self._fns:
+            schema = Schema(id=len(self._fns) + 1, name=type_name, encoding=SchemaEncoding.ROS2,
+                            data=self.schemas[type_name].encode())
+            self._fns[type_name] = self._factory.decoder_for(MessageEncoding.CDR, schema)
+        return self._fns[type_name]
 
     def __call__(self, msg: RawMessage):
-        fn = self._fns.get(msg.type_name)
-        if fn is None:
-            from mcap_ros2._dynamic import generate_dynamic
-
-            fn = self._fns[msg.type_name] = generate_dynamic(msg.type_name, self.schemas[msg.type_name])[msg.type_name]
         try:
-            return fn(msg.data)
+            return self._decoder(msg.type_name)(msg.data)
         except Exception as e:  # a CDR payload that does not fit its schema is a corrupt bag
             raise BagError(f"cannot decode a {msg.type_name} message on {msg.topic}: {e}") from None
 
@@ -120,15 +125,15 @@ class Episode:
 def _multiarray(msg, topic: str) -> np.ndarray:
     """`conversions.array_from_multiarray`, with a layout that does not fit its data as a BagError."""
     try:
-        return cv.array_from_multiarray(msg)[0]
+        return conversions.array_from_multiarray(msg)[0]
     except ValueError:  # numpy's reshape: the dims' sizes do not multiply to the number of values
         dims, n = [int(d.size) for d in msg.layout.dim], len(msg.data[int(msg.layout.data_offset):])
         raise BagError(f"{topic}: layout {dims} does not match {n} values") from None
 
 
-def _find(topics: dict[str, list[RawMessage]], rel: str) -> list[RawMessage]:
+def _find(by_topic: dict[str, list[RawMessage]], rel: str) -> list[RawMessage]:
     """Messages of the relative topic `rel` under whatever namespace the bag used."""
-    for name, msgs in topics.items():
+    for name, msgs in by_topic.items():
         if name == "/" + rel or name.endswith("/" + rel):
             return msgs
     return []
@@ -149,9 +154,9 @@ def _ns(values) -> np.ndarray:
 
 def _observation_fields(decode, msgs) -> dict:
     pairs = [(decode(m), m.log_time_ns) for m in msgs]
-    return {"obs": _stack([np.asarray(o.position, dtype=np.float64) for o, _ in pairs], (0,), tp.OBSERVATION),
+    return {"obs": _stack([np.asarray(o.position, dtype=np.float64) for o, _ in pairs], (0,), topics.OBSERVATION),
             "obs_names": list(pairs[0][0].name) if pairs else [],
-            "obs_stamp_ns": _ns(cv.stamp_to_ns(o.header.stamp) for o, _ in pairs),
+            "obs_stamp_ns": _ns(conversions.stamp_to_ns(o.header.stamp) for o, _ in pairs),
             "obs_log_ns": _ns(t for _, t in pairs)}
 
 
@@ -162,21 +167,21 @@ def _chunk_fields(decode, msgs) -> dict:
         t1 = pairs[0][0].points[1].time_from_start
         dt = t1.sec + t1.nanosec * 1e-9
     return {"chunks": _stack([np.asarray([p.positions for p in c.points], dtype=np.float64) for c, _ in pairs],
-                             (0, 0), tp.ACTION_CHUNK),
+                             (0, 0), topics.ACTION_CHUNK),
             "action_names": list(pairs[0][0].joint_names) if pairs else [], "chunk_dt": dt,
-            "chunk_stamp_ns": _ns(cv.stamp_to_ns(c.header.stamp) for c, _ in pairs),
+            "chunk_stamp_ns": _ns(conversions.stamp_to_ns(c.header.stamp) for c, _ in pairs),
             "chunk_log_ns": _ns(t for _, t in pairs)}
 
 
 def _proposal_fields(decode, msgs) -> dict:
-    return {"proposals": _stack([_multiarray(decode(m), m.topic) for m in msgs], (0, 0, 0), tp.PROPOSALS)}
+    return {"proposals": _stack([_multiarray(decode(m), m.topic) for m in msgs], (0, 0, 0), topics.PROPOSALS)}
 
 
 def _labelled_selected(q_msgs) -> np.ndarray | None:
     """Each q_values message's `topics.selected_label` index; None if there are none or one lacks it."""
     out = []
     for q in q_msgs:
-        k = tp.selected_from_label(q.layout.dim[0].label if q.layout.dim else "")
+        k = topics.selected_from_label(q.layout.dim[0].label if q.layout.dim else "")
         if k is None:
             return None
         out.append(k)
@@ -186,12 +191,12 @@ def _labelled_selected(q_msgs) -> np.ndarray | None:
 def _q_value_fields(decode, msgs) -> dict:
     """q_values and the proposal each chunk came from (None here when unlabelled: see `_legacy_selected`)."""
     q_msgs = [decode(m) for m in msgs]
-    return {"q_values": _stack([_multiarray(q, tp.Q_VALUES) for q in q_msgs], (0,), tp.Q_VALUES),
+    return {"q_values": _stack([_multiarray(q, topics.Q_VALUES) for q in q_msgs], (0,), topics.Q_VALUES),
             "selected": _labelled_selected(q_msgs)}
 
 
 def _refinement_fields(decode, msgs) -> dict:
-    return {"refinement": _stack([_multiarray(decode(m), m.topic) for m in msgs], (0, 0), tp.REFINEMENT)}
+    return {"refinement": _stack([_multiarray(decode(m), m.topic) for m in msgs], (0, 0), topics.REFINEMENT)}
 
 
 def _latency_fields(decode, msgs) -> dict:
@@ -208,15 +213,15 @@ def _joint_fields(decode, msgs) -> dict:
     joints = [(decode(m), m.log_time_ns) for m in msgs]
     return {"joint_names": list(joints[0][0].name) if joints else [],
             "joint_positions": _stack([np.asarray(j.position, dtype=np.float64) for j, _ in joints], (0,),
-                                      tp.JOINT_STATES),
+                                      topics.JOINT_STATES),
             "joint_log_ns": _ns(t for _, t in joints)}
 
 
 def _executed_fields(decode, msgs) -> dict:
     executed = [decode(m) for m in msgs]
     return {"executed": _stack([np.asarray(e.position, dtype=np.float64) for e in executed], (0,),
-                               tp.EXECUTED_ACTION),
-            "executed_stamp_ns": _ns(cv.stamp_to_ns(e.header.stamp) for e in executed)}
+                               topics.EXECUTED_ACTION),
+            "executed_stamp_ns": _ns(conversions.stamp_to_ns(e.header.stamp) for e in executed)}
 
 
 def _event_fields(decode, msgs) -> dict:
@@ -232,10 +237,11 @@ def _event_fields(decode, msgs) -> dict:
 
 
 # How each topic of `bags.layout.EPISODE_FIELDS` is decoded: (decode, its messages) -> exactly its fields.
-TOPIC_READERS = {tp.OBSERVATION: _observation_fields, tp.ACTION_CHUNK: _chunk_fields, tp.PROPOSALS: _proposal_fields,
-                 tp.Q_VALUES: _q_value_fields, tp.REFINEMENT: _refinement_fields, tp.LATENCY: _latency_fields,
-                 tp.REWARD: _reward_fields, tp.JOINT_STATES: _joint_fields, tp.EXECUTED_ACTION: _executed_fields,
-                 tp.EPISODE_EVENT: _event_fields}
+TOPIC_READERS = {topics.OBSERVATION: _observation_fields, topics.ACTION_CHUNK: _chunk_fields,
+                 topics.PROPOSALS: _proposal_fields, topics.Q_VALUES: _q_value_fields,
+                 topics.REFINEMENT: _refinement_fields, topics.LATENCY: _latency_fields, topics.REWARD: _reward_fields,
+                 topics.JOINT_STATES: _joint_fields, topics.EXECUTED_ACTION: _executed_fields,
+                 topics.EPISODE_EVENT: _event_fields}
 
 
 def _legacy_selected(fields: dict, config: dict) -> np.ndarray:
@@ -252,8 +258,6 @@ def _legacy_selected(fields: dict, config: dict) -> np.ndarray:
 def _metadata_fields(raw: RawBag) -> dict:
     rosbag2 = {}
     if bf.ROSBAG2_KEY in raw.metadata.get(bf.ROSBAG2_RECORD, {}):
-        import yaml
-
         rosbag2 = yaml.safe_load(raw.metadata[bf.ROSBAG2_RECORD][bf.ROSBAG2_KEY]) or {}
     outcome = raw.metadata.get(bf.OUTCOME_RECORD, {"complete": False, "reason": raw.problem or "no outcome record"})
     return {"complete": raw.complete and bool(outcome.get("complete", False)), "outcome": outcome,
@@ -274,8 +278,8 @@ def read_episode(path: str | Path) -> Episode:
         fields.update(read(decode, _find(by_topic, topic)))
     if fields["selected"] is None:
         fields["selected"] = _legacy_selected(fields, meta["run"].get("checkpoint", {}).get("config", {}))
-    topics = {t: TopicInfo(ms[0].type_name, len(ms), ms[0].qos) for t, ms in by_topic.items()}
-    return Episode(path=raw.path, topics=topics, **meta, **fields)
+    infos = {t: TopicInfo(ms[0].type_name, len(ms), ms[0].qos) for t, ms in by_topic.items()}
+    return Episode(path=raw.path, topics=infos, **meta, **fields)
 
 
 def episode_files(path: str | Path) -> list[Path]:

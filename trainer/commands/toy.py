@@ -5,8 +5,7 @@
 from __future__ import annotations
 
 from trainer.device import add_device_argument
-
-HELP = "the three-peak bandit of App. toy-edit-family (flow / Gaussian / QAM)"
+from trainer.studies.toy import run_toy, toy_config
 
 
 def add_arguments(p) -> None:
@@ -19,12 +18,9 @@ def add_arguments(p) -> None:
     p.add_argument("--paper", action="store_true", help="the paper's budget: 100K steps, its batch sizes, "
                                                         "100K KL samples (1-4 days per method on one CPU core)")
     add_device_argument(p, default="cpu")  # the toy's networks are small: a GPU only pays at --paper's batches
-    p.add_argument("--json", help="write the summary here")
 
 
 def run(args) -> dict:
-    from trainer.studies.toy import run_toy, toy_config
-
     cfg = toy_config(args.method, paper=args.paper, seed=args.seed, steps=args.steps, batch_size=args.batch_size,
                      eval_samples=args.eval_samples, device=args.device)
     result = run_toy(cfg, args.out or f"runs/toy/{args.method}")

@@ -16,18 +16,17 @@ from __future__ import annotations
 
 import csv
 import json
-import math
 from pathlib import Path
 
 from trainer.checkpoint import SHIPPED_POLICIES, read_config, resolve_checkpoint, run_checkpoints
 from trainer.device import CPU, Compute, add_device_argument
 from trainer.errors import ConfigError
 from trainer.evaluation import evaluate
+from trainer.intervals import paired_difference
 from trainer.policy import Policy
 
 EMBEDDED_POLICY_NAME = next(iter(SHIPPED_POLICIES))
 
-HELP = "ablation of selection and refinement on one checkpoint: K=1/delta=0, K=1/delta, K/delta=0, K/delta"
 
 
 def settings(k: int, delta: float, refinement: str = "refinement") -> list[tuple[str, int, float]]:
@@ -35,15 +34,6 @@ def settings(k: int, delta: float, refinement: str = "refinement") -> list[tuple
     bounds: PReFlow's refinement, or FEdit's edit (trainer/agents/editor.py)."""
     return [("behavior flow alone", 1, 0.0), (f"{refinement} alone", 1, delta), ("selection alone", k, 0.0),
             (f"selection + {refinement} (shipped)", k, delta)]
-
-
-def paired_difference(a: list[int], b: list[int], z: float = 1.96) -> tuple[float, float, float]:
-    """Mean of a_i - b_i over paired episodes and its 95% interval (normal approximation)."""
-    d = [x - y for x, y in zip(a, b, strict=True)]
-    mean = sum(d) / len(d)
-    sd = math.sqrt(sum((x - mean) ** 2 for x in d) / max(len(d) - 1, 1))
-    half = z * sd / math.sqrt(len(d))
-    return mean, max(mean - half, -1.0), min(mean + half, 1.0)
 
 
 def run_ablation(checkpoint, episodes: int, seed: int, k: int | None, delta: float | None, progress: bool,
@@ -142,7 +132,6 @@ def add_arguments(p) -> None:
     p.add_argument("--out", default=None, help="with --all-snapshots: where the CSV and plot go (default RUN/ablation)")
     add_device_argument(p, batch=True)
     p.add_argument("--no-progress", action="store_true")
-    p.add_argument("--json", help="write the result here")
 
 
 def run_over_training(args) -> dict:
