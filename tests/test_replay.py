@@ -339,7 +339,7 @@ def test_committed_sample_bag():
 
     from preflow_ros.bags.reader import read_episode
     from preflow_ros.bags.writer import sha256_file
-    from preflow_ros.replay import ROUNDING_TOLERANCE, reproduce
+    from preflow_ros.replay import ROUNDING_TOLERANCE, _replay_policy, reproduce, rerun_outcome
     from trainer.policy import EMBEDDED_POLICY
 
     sample = sorted((ROOT / "bags" / "sample").glob("episode_*.mcap"))
@@ -355,12 +355,17 @@ def test_committed_sample_bag():
             assert sum(1 for _ in r.messages()) == sum(i.count for i in ep.topics.values())
     if ep.run["checkpoint"]["sha256"] != sha256_file(EMBEDDED_POLICY / "model.safetensors"):
         pytest.skip("the embedded policy changed since the sample was recorded; regenerate bags/sample")
-    r = reproduce(read_episode(sample[0]))
+    ep = read_episode(sample[0])
+    r = reproduce(ep)
     if r["same_kernels"]:
         assert r["exact"], r["notes"]
     else:
         assert r["verdict"] in ("exact", "matches to float rounding"), (r["max_abs_diff"], r["notes"])
         assert r["max_abs_diff"] <= ROUNDING_TOLERANCE
+    # recorded before the node had an execution parameter: replay says what it took instead
+    assert r["execution"] == "naive" and any("before the node had an execution parameter" in n for n in r["notes"])
+    outcome = rerun_outcome(ep, _replay_policy(ep, None)[0])  # by the schedule its executed_action shows
+    assert outcome["unchanged"] and outcome["how"] == {"followed": "schedule", "ticks": 30, "hold_ticks": 0}
 
 
 def test_replay_on_other_kernels_matches_to_rounding(bags, tmp_path):
