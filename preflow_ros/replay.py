@@ -7,16 +7,20 @@
     preflow replay episode_0003.mcap.partial --recover           # finalise a crashed episode, then replay it
     preflow replay episode_0000.mcap --seed 7 --json diff.json   # a different seed: chunks must differ
 
-The check reseeds the policy with the episode's seed and calls `decide` on the recorded
-observations in order, exactly as the policy node did, and reports per decision the max |Δ|
-between its chunk and the recorded one. The verdict is one of
+The check runs the policy node's own runtime (`policy_runtime.PolicyRuntime`, from the recorded parameters and
+execution strategy) on what the bag says the node was fed, in its order (`bags.timeline`): the episode's start
+event (the seed), each decision's observation with its committed prefix's length, each hold; so a real-time
+decision gets the prefix and the rate-limit reference it had. It reports per decision the max |Δ| between its
+chunk (and prefix) and the recorded ones. The verdict is one of
   exact                        every chunk bit-identical (same checkpoint + seed on the same kernels)
   matches to float rounding    max |Δ| <= ROUNDING_TOLERANCE: another CPU's kernels round differently
   DIFFERS                      beyond it: another checkpoint, seed, K or delta, or a flipped selection
 The bag records the machine it was served on (trainer/machine.py); replay says whether this one runs
 the same kernels, so "not exact" on another CPU is expected and on the same one is a finding. When the
-bag names its task and seed, the episode is also run again closed-loop in simulation and its outcome
-(success, length) compared with the recorded one.
+bag names its task and seed, the episode is also run again closed-loop in simulation, by the schedule its
+executed_action shows (which decision's point ran at each tick, holds included) or, where it shows none, under
+the recorded strategy and delay on trainer/execution.py's virtual clock, and its outcome (success, length)
+compared with the recorded one. docs/replay.md#replay-as-it-ran has the whole of it.
 """
 from __future__ import annotations
 
@@ -54,7 +58,7 @@ def add_arguments(p) -> None:
                    help="turn a crashed .mcap.partial into a valid .incomplete.mcap before replaying it")
 
 
-def _replay_policy(ep, checkpoint: str | None):
+def replay_policy(ep, checkpoint: str | None):
     """Load the checkpoint to re-run with the node's recorded overrides (K, delta, selection, precision), through
     the node's own mapping of its parameters (`policy_runtime.load_policy`); decisions re-run on the CPU."""
     from preflow_ros.bags.writer import sha256_file
@@ -90,7 +94,7 @@ def _max_diff(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.abs(a - b).max()) if a.size else 0.0
 
 
-class Rerun:
+class Replayer:
     """The node's runtime (`policy_runtime.PolicyRuntime`, built from the recorded parameters and strategy) fed
     what the bag says the node was fed, in its order: the start event, each decision's observation (with its
     committed prefix's length d), each hold. `notes` says what the bag could not tell it."""
@@ -165,11 +169,11 @@ class Rerun:
 def reproduce(ep, checkpoint: str | None = None, seed: int | None = None, loaded=None) -> dict:
     """Re-run the node's decisions on the recorded observations, with their committed prefixes and the holds in
     between, through the node's runtime; per decision, how far its outputs are from the bag's. `loaded` is a
-    (policy, checkpoint identity) pair from `_replay_policy`, to reuse one policy."""
+    (policy, checkpoint identity) pair from `replay_policy`, to reuse one policy."""
     from preflow_ros.bags.timeline import read_timeline
     from preflow_ros.interface.conversions import MessageRejected
 
-    policy, used = loaded or _replay_policy(ep, checkpoint)
+    policy, used = loaded or replay_policy(ep, checkpoint)
     # The node's thread count: a kernel may split its reductions differently with another.
     threads = (ep.run.get("machine") or {}).get("threads") or ep.run.get("params", {}).get("torch_threads")
     if threads:
@@ -178,18 +182,18 @@ def reproduce(ep, checkpoint: str | None = None, seed: int | None = None, loaded
     if seed is None:
         raise BagError(f"{ep.path}: no seed recorded; pass --seed")
     timeline = read_timeline(ep)
-    rerun = Rerun(ep, policy, int(seed), timeline)
+    replayer = Replayer(ep, policy, int(seed), timeline)
     steps = []
     for sent in timeline.sent:
         try:
-            answer = rerun.send(sent)
+            answer = replayer.send(sent)
         except MessageRejected as e:  # the runtime refused what the node accepted: that decision differs
             steps.append({"decision": sent.decision, "stamp_ns": sent.stamp_ns, "chunk_max_abs_diff": float("inf"),
                           "error": str(e)})
             continue
         if answer is not None:
             steps.append(_compare(ep, sent, answer))
-    return _report(ep, used, int(seed), steps, rerun, timeline)
+    return _report(ep, used, int(seed), steps, replayer, timeline)
 
 
 def _compare(ep, sent, answer) -> dict:
@@ -212,7 +216,7 @@ def _row_diff(row: dict) -> float:
     return max(row["chunk_max_abs_diff"], row.get("committed_max_abs_diff", 0.0))
 
 
-def _report(ep, used: dict, seed: int, steps: list[dict], rerun: Rerun, timeline) -> dict:
+def _report(ep, used: dict, seed: int, steps: list[dict], replayer: Replayer, timeline) -> dict:
     diffs = [_row_diff(r) for r in steps]
     first = next((r["decision"] for r in steps if _row_diff(r) > 0), None)
     recorded_machine, here = ep.run.get("machine"), machine_info(torch.get_num_threads())
@@ -229,8 +233,8 @@ def _report(ep, used: dict, seed: int, steps: list[dict], rerun: Rerun, timeline
     flipped = [r["decision"] for r in steps if r.get("recorded_selected") not in (None, r.get("selected"))]
     if flipped:
         notes.append(f"the critic picked another proposal at decision(s) {flipped[:5]}")
-    notes += rerun.notes
-    rt = rerun.runtime
+    notes += replayer.notes
+    rt = replayer.runtime
     return {"checkpoint": used, "seed": seed, "decisions": len(steps), "holds": len(timeline.holds),
             "execution": rt.execution, "committed_recorded": timeline.has_committed,
             "max_abs_diff": max(diffs, default=0.0), "exact": all(d == 0.0 for d in diffs), "verdict": verdict(diffs),
@@ -257,14 +261,14 @@ def rerun_outcome(ep, policy) -> dict | None:
     if not ep.env or env_seed is None or policy_seed is None or not ep.outcome.get("complete", ep.complete):
         return None
     timeline = read_timeline(ep)
-    rerun = Rerun(ep, policy, int(policy_seed), timeline)
-    schedule = executed_schedule(ep, rerun.runtime.dt_ns)
-    problem = schedule.problem or _schedule_gap(ep, timeline, schedule, rerun.runtime.dt_ns)
+    replayer = Replayer(ep, policy, int(policy_seed), timeline)
+    schedule = executed_schedule(ep, replayer.runtime.dt_ns)
+    problem = schedule.problem or _schedule_gap(ep, timeline, schedule, replayer.runtime.dt_ns)
     if problem is None:
-        success, length = _follow(ep, rerun, timeline, schedule, int(env_seed))
+        success, length = _follow(ep, replayer, timeline, schedule, int(env_seed))
         how = {"followed": "schedule", "ticks": len(schedule), "hold_ticks": schedule.hold_ticks}
     else:
-        success, length, how = _virtual_clock(ep, policy, int(env_seed), int(policy_seed), rerun)
+        success, length, how = _virtual_clock(ep, policy, int(env_seed), int(policy_seed), replayer)
         how["why"] = problem
     recorded = {"success": bool(ep.outcome.get("success")), "length": ep.outcome.get("length")}
     rerun_result = {"success": bool(success), "length": int(length)}
@@ -283,7 +287,7 @@ def _schedule_gap(ep, timeline, schedule, dt_ns: int) -> str | None:
     return None
 
 
-def _follow(ep, rerun: Rerun, timeline, schedule, env_seed: int) -> tuple[bool, int]:
+def _follow(ep, replayer: Replayer, timeline, schedule, env_seed: int) -> tuple[bool, int]:
     """The recorded schedule again: each decision when its tick comes (on the re-run's own state), each hold in
     its place between them, and at every tick the point of the decision the bag says ran then, or the zero
     action; the env stepped as the sim bridge steps it (cast and clipped, trainer/rollout.py)."""
@@ -296,12 +300,12 @@ def _follow(ep, rerun: Rerun, timeline, schedule, env_seed: int) -> tuple[bool, 
     env = make_env(ep.env)
     obs, _ = env.reset(seed=env_seed)
     pending, chunks = deque(timeline.sent), {}
-    zero = hold_chunk(1, rerun.runtime.policy.action_dim)[0]
+    zero = hold_chunk(1, replayer.runtime.policy.action_dim)[0]
     success, length = False, 0
     for t, source in zip(schedule.stamps_ns, schedule.sources):
         while pending and pending[0].stamp_ns <= t:  # what the node sent up to this tick, in its order
             sent = pending.popleft()
-            answer = rerun.send(sent, obs if sent.stamp_ns == t else None)
+            answer = replayer.send(sent, obs if sent.stamp_ns == t else None)
             if answer is not None:
                 chunks[sent.decision] = answer.sent
         action = zero if source is None else chunks[source[0]][source[1]]
@@ -312,15 +316,15 @@ def _follow(ep, rerun: Rerun, timeline, schedule, env_seed: int) -> tuple[bool, 
     return success, length
 
 
-def _virtual_clock(ep, policy, env_seed: int, policy_seed: int, rerun: Rerun) -> tuple[bool, int, dict]:
+def _virtual_clock(ep, policy, env_seed: int, policy_seed: int, replayer: Replayer) -> tuple[bool, int, dict]:
     """The episode under the recorded strategy and delay on trainer/execution.py's virtual clock: lockstep (d = 0)
     unless the bridge's end event says it ran in real time. Motion limits are the node's, not modelled there."""
     from trainer.envs import make_env
     from trainer.execution import run_delayed_episode
 
-    rt = rerun.runtime
+    rt = replayer.runtime
     realtime = any("hold_ticks" in e for e in ep.events if e.get("event") == "end")
-    prefixes = [len(s.committed) for s in rerun.timeline.sent if s.committed is not None]
+    prefixes = [len(s.committed) for s in replayer.timeline.sent if s.committed is not None]
     delay = 0 if not realtime else (rt.inference_delay if rt.inference_delay >= 0 else
                                     int(np.median(prefixes)) if prefixes else 1)
     cap = ep.outcome.get("length") if ep.outcome.get("reason") == "reset" else None
@@ -358,7 +362,7 @@ def _replay_one(path: Path, args, many: bool) -> dict:
     out = {"bag": str(path), "complete": ep.complete, "episode": ep.episode, "outcome": ep.outcome,
            "topics": {t: {"type": i.type_name, "count": i.count} for t, i in ep.topics.items()}}
     if not args.no_check:
-        policy, used = _replay_policy(ep, args.checkpoint)
+        policy, used = replay_policy(ep, args.checkpoint)
         out["reproduce"] = r = reproduce(ep, seed=args.seed, loaded=(policy, used))
         said = r["verdict"] if r["exact"] else \
             f"{r['verdict']} (max |Δ| {r['max_abs_diff']:.3g}, first at decision {r['first_divergence']})"

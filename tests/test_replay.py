@@ -339,7 +339,7 @@ def test_committed_sample_bag():
 
     from preflow_ros.bags.reader import read_episode
     from preflow_ros.bags.writer import sha256_file
-    from preflow_ros.replay import ROUNDING_TOLERANCE, _replay_policy, reproduce, rerun_outcome
+    from preflow_ros.replay import ROUNDING_TOLERANCE, replay_policy, reproduce, rerun_outcome
     from trainer.policy import EMBEDDED_POLICY
 
     sample = sorted((ROOT / "bags" / "sample").glob("episode_*.mcap"))
@@ -364,7 +364,7 @@ def test_committed_sample_bag():
         assert r["max_abs_diff"] <= ROUNDING_TOLERANCE
     # recorded before the node had an execution parameter: replay says what it took instead
     assert r["execution"] == "naive" and any("before the node had an execution parameter" in n for n in r["notes"])
-    outcome = rerun_outcome(ep, _replay_policy(ep, None)[0])  # by the schedule its executed_action shows
+    outcome = rerun_outcome(ep, replay_policy(ep, None)[0])  # by the schedule its executed_action shows
     assert outcome["unchanged"] and outcome["how"] == {"followed": "schedule", "ticks": 30, "hold_ticks": 0}
 
 

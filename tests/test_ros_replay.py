@@ -188,7 +188,7 @@ def test_a_bag_from_before_replays_and_says_what_it_cannot_check(bags, tmp_path)
     """The rtc bag as the node wrote it before bags kept the committed prefixes and the strategy: the prefixes are
     rebuilt by the node's rule, with the recorded delay parameter or, without one, from each recorded chunk; and
     without executed_action the episode re-runs on the virtual clock, which the report names."""
-    from preflow_ros.replay import _replay_policy, reproduce, rerun_outcome
+    from preflow_ros.replay import replay_policy, reproduce, rerun_outcome
 
     for params, how in (({}, "d = 2 (the parameter)"), ({"inference_delay": -1}, "d inferred per decision")):
         old = rewrite_bag(bags["rtc"], tmp_path / f"old{len(params)}.mcap", {"/policy/committed"}, {"execution"},
@@ -197,6 +197,6 @@ def test_a_bag_from_before_replays_and_says_what_it_cannot_check(bags, tmp_path)
         assert r["verdict"] == "exact" and not r["committed_recorded"] and r["execution"] == "rtc", r["notes"]
         assert any("committed prefix" in n and how in n for n in r["notes"]), r["notes"]
     blind = read_episode(rewrite_bag(bags["rtc"], tmp_path / "blind.mcap", {"/executed_action"}))
-    outcome = rerun_outcome(blind, _replay_policy(blind, None)[0])
+    outcome = rerun_outcome(blind, replay_policy(blind, None)[0])
     assert outcome["how"]["followed"] == "virtual clock" and outcome["how"]["execution"] == "rtc"
     assert outcome["how"]["inference_delay"] == DELAY and "executed_action" in outcome["how"]["why"]
