@@ -24,13 +24,24 @@ compared with the recorded one. docs/replay.md#replay-as-it-ran has the whole of
 """
 from __future__ import annotations
 
+from collections import deque
 from pathlib import Path
 
 import numpy as np
 import torch
 
 from preflow_ros.bags.layout import PARTIAL_SUFFIX, SUFFIX, BagError
+from preflow_ros.bags.timeline import executed_schedule, read_timeline
+from preflow_ros.bags.writer import sha256_file
+from preflow_ros.interface.conversions import MessageRejected, event_msg, observation_msg
+from preflow_ros.policy_params import recorded_params
+from preflow_ros.policy_runtime import PolicyRuntime, load_policy
+from trainer.envs import make_env
+from trainer.execution import EXECUTION, Strategy, execution_strategy, hold_chunk, run_delayed_episode
 from trainer.machine import describe, machine_info, same_kernels
+from trainer.policy import EMBEDDED_POLICY
+from trainer.precision import preferred_precision
+from trainer.rollout import chunk_steps
 
 HELP = "re-check, re-publish (like ros2 bag play) or export to Rerun a recorded episode bag"
 
@@ -61,12 +72,6 @@ def add_arguments(p) -> None:
 def replay_policy(ep, checkpoint: str | None):
     """Load the checkpoint to re-run with the node's recorded overrides (K, delta, selection, precision), through
     the node's own mapping of its parameters (`policy_runtime.load_policy`); decisions re-run on the CPU."""
-    from preflow_ros.bags.writer import sha256_file
-    from preflow_ros.policy_params import recorded_params
-    from preflow_ros.policy_runtime import load_policy
-    from trainer.policy import EMBEDDED_POLICY
-    from trainer.precision import preferred_precision
-
     recorded = ep.run.get("checkpoint", {})
     if checkpoint:
         path = Path(checkpoint)
@@ -100,10 +105,8 @@ class Replayer:
     committed prefix's length d), each hold. `notes` says what the bag could not tell it."""
 
     def __init__(self, ep, policy, seed: int, timeline):
-        from preflow_ros.policy_params import recorded_params
-        from preflow_ros.policy_runtime import PolicyRuntime
-
         self.ep, self.timeline, self.notes = ep, timeline, []
+        self.decision_obs = ep.decision_obs()  # the observation each recorded chunk answered
         params = recorded_params(ep.run.get("params", {}))
         self.runtime = PolicyRuntime.from_params(policy, params, warn=self.notes.append,
                                                  execution=self._strategy(params))
@@ -117,8 +120,6 @@ class Replayer:
 
     def _strategy(self, params):
         """The strategy the bag names (its rules, as the node ran them), else its `execution` parameter's."""
-        from trainer.execution import EXECUTION, Strategy, execution_strategy
-
         recorded = self.ep.run.get("execution")
         if not recorded:
             if "execution" not in self.ep.run.get("params", {}):
@@ -131,8 +132,6 @@ class Replayer:
         return strategy
 
     def _start(self, seed: int) -> None:
-        from preflow_ros.interface.conversions import event_msg
-
         start = self.timeline.start
         if start is None:  # a robot without episode events: the node's seed parameter ruled
             self.runtime.policy.reset(seed)
@@ -142,14 +141,12 @@ class Replayer:
 
     def send(self, sent, obs: np.ndarray | None = None):
         """One recorded chunk again: a hold, or the decision on `obs` (default: the one the bag recorded)."""
-        from preflow_ros.interface.conversions import observation_msg
-
         rt, ep = self.runtime, self.ep
         if sent.is_hold:
             rt.hold(sent.stamp_ns, sent.reason or "hold")
             return None
         i = sent.decision
-        obs = self.ep.decision_obs()[i] if obs is None else obs
+        obs = self.decision_obs[i] if obs is None else obs
         names = ep.obs_names if len(ep.obs_names) == len(obs) else rt.expected_labels
         return rt.answer(observation_msg(obs, names, sent.stamp_ns), self.delay(sent))
 
@@ -170,9 +167,6 @@ def reproduce(ep, checkpoint: str | None = None, seed: int | None = None, loaded
     """Re-run the node's decisions on the recorded observations, with their committed prefixes and the holds in
     between, through the node's runtime; per decision, how far its outputs are from the bag's. `loaded` is a
     (policy, checkpoint identity) pair from `replay_policy`, to reuse one policy."""
-    from preflow_ros.bags.timeline import read_timeline
-    from preflow_ros.interface.conversions import MessageRejected
-
     policy, used = loaded or replay_policy(ep, checkpoint)
     # The node's thread count: a kernel may split its reductions differently with another.
     threads = (ep.run.get("machine") or {}).get("threads") or ep.run.get("params", {}).get("torch_threads")
@@ -255,8 +249,6 @@ def rerun_outcome(ep, policy) -> dict | None:
     recorded schedule (which decision's point ran at each tick, holds included: `bags.timeline`), deciding
     through the node's runtime; where the bag does not show it, the recorded strategy and delay run on the
     virtual clock of `preflow eval --inference-delay` (trainer/execution.py). `how` says which."""
-    from preflow_ros.bags.timeline import executed_schedule, read_timeline
-
     env_seed, policy_seed = ep.episode.get("seed"), ep.policy_seed
     if not ep.env or env_seed is None or policy_seed is None or not ep.outcome.get("complete", ep.complete):
         return None
@@ -291,12 +283,6 @@ def _follow(ep, replayer: Replayer, timeline, schedule, env_seed: int) -> tuple[
     """The recorded schedule again: each decision when its tick comes (on the re-run's own state), each hold in
     its place between them, and at every tick the point of the decision the bag says ran then, or the zero
     action; the env stepped as the sim bridge steps it (cast and clipped, trainer/rollout.py)."""
-    from collections import deque
-
-    from trainer.envs import make_env
-    from trainer.execution import hold_chunk
-    from trainer.rollout import chunk_steps
-
     env = make_env(ep.env)
     obs, _ = env.reset(seed=env_seed)
     pending, chunks = deque(timeline.sent), {}
@@ -319,9 +305,6 @@ def _follow(ep, replayer: Replayer, timeline, schedule, env_seed: int) -> tuple[
 def _virtual_clock(ep, policy, env_seed: int, policy_seed: int, replayer: Replayer) -> tuple[bool, int, dict]:
     """The episode under the recorded strategy and delay on trainer/execution.py's virtual clock: lockstep (d = 0)
     unless the bridge's end event says it ran in real time. Motion limits are the node's, not modelled there."""
-    from trainer.envs import make_env
-    from trainer.execution import run_delayed_episode
-
     rt = replayer.runtime
     realtime = any("hold_ticks" in e for e in ep.events if e.get("event") == "end")
     prefixes = [len(s.committed) for s in replayer.timeline.sent if s.committed is not None]
