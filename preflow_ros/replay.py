@@ -125,7 +125,10 @@ class Replayer:
             if "execution" not in self.ep.run.get("params", {}):
                 self.notes.append("recorded before the node had an execution parameter: decisions re-run as naive")
             return execution_strategy(params.execution)
-        strategy = Strategy(**recorded)
+        try:
+            strategy = Strategy(**recorded)
+        except TypeError:  # another writer's record, or a damaged one: say so rather than guess
+            raise BagError(f"{self.ep.path}: the execution record {recorded!r:.120} is not a strategy's") from None
         if EXECUTION.get(strategy.name) != strategy:
             self.notes.append(f"the bag's {strategy.name} is not today's {EXECUTION.get(strategy.name)}: re-run "
                               f"with the recorded rules")
