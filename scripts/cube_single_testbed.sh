@@ -17,6 +17,15 @@ RECIPE=trainer/configs/embedded/cube-single-task1-1000ep.yaml
 mkdir -p "$OUT"
 
 [ -f "$DATA/cube-single-play-v0-val.npz" ] || preflow data generate --domain cube-single --episodes 300 --seed 0 --out "$DATA"
+# The runs so far trained on this generation (a Zen 3 EPYC's; another CPU can generate other episodes from the seed):
+# a run resumed, or compared with them, on other data would not be paired with them.
+TESTBED_DATA_SHA256=e557300de36fde68eead8ef48e56c1285cd996a8f9854fbe889809e2acd90dcd
+got=$(python -c "from trainer.data.generate import content_digest as d; print(d('$DATA/cube-single-play-v0.npz'))")
+if [ "$got" != "$TESTBED_DATA_SHA256" ]; then
+    echo "error: $DATA holds other data (sha256 $got) than the test bed's runs ($TESTBED_DATA_SHA256): start the" \
+         "test bed afresh in a new RUNS folder and record the new digest here" >&2
+    exit 2
+fi
 train() {  # name, then overrides; skipped when finished, resumed when a checkpoint exists
     local name=$1; shift
     [ -f "$RUNS/$name/summary.json" ] && return

@@ -49,8 +49,9 @@ TRAINER_COMMANDS = {
                        "PReFlow against the baselines: offline and online ends on the same test episodes, paired"),
     "q-gain": Command("trainer.studies.q_gain",
                       "how far each policy's chunk beats its behavior flow under its own critic (no simulator)"),
-    "refine-probe": Command("trainer.studies.refine_probe", "probe PReFlow's refinement: its training trace, its "
-                                                            "learned mean against the tilt's, acting variants"),
+    "refine-probe": Command("trainer.studies.refine_probe",
+                            "probe PReFlow's refinement (or FEdit's edit) against its critic: training trace, learned "
+                            "mean against the tilt's, acting variants"),
     "screen": Command("trainer.studies.screen",
                       "choose each method's configuration from offline screening runs' validation curves"),
 }
