@@ -138,11 +138,11 @@ def apply_overrides(cfg: TrainConfig, overrides: dict[str, Any]) -> TrainConfig:
     return dataclasses.replace(cfg, agent=agent, **top_updates)
 
 
-def _flatten(d: dict, prefix: str = "") -> dict[str, Any]:
+def flatten(d: dict, prefix: str = "") -> dict[str, Any]:
     out = {}
     for k, v in d.items():
         if isinstance(v, dict):
-            out.update(_flatten(v, f"{prefix}{k}."))
+            out.update(flatten(v, f"{prefix}{k}."))
         else:
             out[f"{prefix}{k}"] = v
     return out
@@ -150,7 +150,7 @@ def _flatten(d: dict, prefix: str = "") -> dict[str, Any]:
 
 def domain_defaults(domain: str) -> dict[str, Any]:
     path = CONFIG_DIR / f"{domain}.yaml"
-    return _flatten(yaml.safe_load(path.read_text()) or {}) if path.exists() else {}
+    return flatten(yaml.safe_load(path.read_text()) or {}) if path.exists() else {}
 
 
 def build_config(env: str | None = None, config_file: str | None = None,
@@ -158,7 +158,7 @@ def build_config(env: str | None = None, config_file: str | None = None,
     overrides = dict(overrides or {})
     if config_file and not Path(config_file).is_file():
         raise ConfigError(f"config file not found: {config_file}")
-    file_values = _flatten(yaml.safe_load(Path(config_file).read_text()) or {}) if config_file else {}
+    file_values = flatten(yaml.safe_load(Path(config_file).read_text()) or {}) if config_file else {}
     env = env or file_values.get("env") or TrainConfig.env
     spec = parse_env_name(env)
     merged = {**domain_defaults(spec.domain), **file_values, **overrides, "env": spec.name}

@@ -106,8 +106,7 @@ class CapturedUpdate:
             self.info = update_step(agent, optimizer, self.static, validate=False)
 
     def _state(self) -> dict:
-        params = {id(t): t.detach().clone() for t in self._tensors()}
-        return params
+        return {id(t): t.detach().clone() for t in self._tensors()}
 
     def _tensors(self):
         yield from self.agent.parameters()

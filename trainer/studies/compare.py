@@ -240,7 +240,8 @@ def plot_online(trials: list[Trial], out: Path) -> Path:
     return path
 
 
-def find_trials(paths: list[Path]) -> list[Trial]:
+def run_directories(paths: list[Path]) -> list[Path]:
+    """Each path as a run directory (it has config.yaml), or the run directories one level below it (a sweep)."""
     dirs = []
     for root in paths:
         if not root.exists():
@@ -248,7 +249,11 @@ def find_trials(paths: list[Path]) -> list[Trial]:
         dirs += [root] if (root / "config.yaml").exists() else sorted(p.parent for p in root.glob("*/config.yaml"))
     if not dirs:
         raise ConfigError(f"no run directories (with config.yaml) in {', '.join(map(str, paths))}")
-    trials = [load_trial(d) for d in dirs]
+    return dirs
+
+
+def find_trials(paths: list[Path]) -> list[Trial]:
+    trials = [load_trial(d) for d in run_directories(paths)]
     budgets = {(t.env, t.offline_steps, t.online_steps) for t in trials}
     if len(budgets) > 1:  # a comparison is one task at one budget: anything else pairs unlike episodes
         raise ConfigError("these runs differ in task or budget (env, offline steps, online env steps): "

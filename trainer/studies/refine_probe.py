@@ -122,16 +122,9 @@ def edit_field(policy: Policy, obs: np.ndarray, seed: int) -> dict[str, np.ndarr
 @torch.no_grad()
 def edit_move(policy: Policy, obs: np.ndarray, seed: int) -> float:
     """A FEdit checkpoint's mean move |a_edit - a| at these states, as it acts (K = 1)."""
-    agent = policy.agent
-    if agent.method != "editor":
-        raise ConfigError(f"--match-move needs a FEdit (editor) checkpoint, got method {agent.method!r}")
-    gen = torch.Generator().manual_seed(seed)
-    moves = []
-    for start in range(0, len(obs), BLOCK):
-        o = torch.from_numpy(obs[start:start + BLOCK]).to(policy.device)
-        d = agent.act(o, num_proposals=1, generator=gen)
-        moves.append((d.action - d.proposals[:, 0]).norm(dim=-1))
-    return float(torch.cat(moves).mean())
+    if policy.agent.method != "editor":
+        raise ConfigError(f"--match-move needs a FEdit (editor) checkpoint, got method {policy.agent.method!r}")
+    return float(edit_field(policy, obs, seed)["move_acting"].mean())
 
 
 # ---- 3. acting ----

@@ -18,7 +18,9 @@ from pathlib import Path
 
 import yaml
 
+from trainer.config import flatten
 from trainer.errors import ConfigError
+from trainer.studies.compare import run_directories
 from trainer.studies.compare_runs import read_csv
 from trainer.studies.report import method_label
 
@@ -41,18 +43,11 @@ class ScreenTrial:
         return sum(s for _, s in self.curve[-last:]) / len(self.curve[-last:]) if self.curve else None
 
 
-def _flatten(d: dict, prefix: str = "") -> dict:
-    out = {}
-    for k, v in d.items():
-        out.update(_flatten(v, f"{prefix}{k}.") if isinstance(v, dict) else {f"{prefix}{k}": v})
-    return out
-
-
 def load(run: Path) -> ScreenTrial:
     cfg = yaml.safe_load((run / "config.yaml").read_text())
     rows = read_csv(run / "eval.csv") if (run / "eval.csv").exists() else []
     curve = [(int(float(r["step"])), float(r["success"])) for r in rows if r["phase"] == "offline"]
-    return ScreenTrial(run, method_label(cfg), int(cfg["steps"]), _flatten(cfg), curve)
+    return ScreenTrial(run, method_label(cfg), int(cfg["steps"]), flatten(cfg), curve)
 
 
 def differing(trials: list[ScreenTrial]) -> list[str]:
@@ -90,14 +85,7 @@ def markdown(trials: list[ScreenTrial], last: int) -> str:
 def screen(paths: list[Path], last: int = 2, out: Path | None = None) -> dict:
     if last < 1:
         raise ConfigError(f"--last must be at least 1, got {last}")
-    dirs = []
-    for root in paths:
-        if not root.exists():
-            raise ConfigError(f"no such directory: {root}")
-        dirs += [root] if (root / "config.yaml").exists() else sorted(p.parent for p in root.glob("*/config.yaml"))
-    if not dirs:
-        raise ConfigError(f"no run directories (with config.yaml) in {', '.join(map(str, paths))}")
-    trials = [load(d) for d in dirs]
+    trials = [load(d) for d in run_directories(paths)]
     text = markdown(trials, last)
     print(text)
     if out is not None:
