@@ -1,4 +1,6 @@
 """The policy node's parameters, declared once: names, defaults, descriptions, choices and bounds (`PARAMS`).
+A parameter that overrides a policy knob takes the knob's description from its config field (trainer/config.py,
+trainer/agents/knobs.py; trainer/field_help.py) and adds only what its unset value means.
 
 No ROS here, so whatever must know what a parameter meant can read it: the node declares and reads the table
 (preflow_ros/policy_node.py through preflow_ros/managed_node.py), `config/policy_node.yaml` mirrors it (a test
@@ -17,21 +19,25 @@ from types import SimpleNamespace
 
 from preflow_ros.interface.commands import INTERFACES
 from preflow_ros.interface.params import Param
-from trainer.config import PRECISIONS, SELECTIONS
+from trainer.config import AgentConfig, TrainConfig
 from trainer.execution import NODE_STRATEGIES
+from trainer.field_help import choices_of, help_of
 
 PARAMS = (
     Param("checkpoint", "", "a shipped policy's name (preflow eval --list-policies) or a checkpoint directory; "
                             "'' = the embedded default policy"),
-    Param("num_proposals", 0, "K behavior proposals per decision; 0 = the checkpoint's", min=0),
-    Param("delta", -1.0, "refinement scale override (FEdit: the edit scale); negative = the checkpoint's"),
-    Param("selection", "", "proposal selection; '' = the checkpoint's", choices=("", *SELECTIONS)),
+    Param("num_proposals", 0, help_of(AgentConfig, "num_proposals", unset="0 = the checkpoint's"), min=0),
+    Param("delta", -1.0, help_of(AgentConfig, "delta", unset="for FEdit it sets edit_scale; negative = the "
+                                                             "checkpoint's")),
+    Param("selection", "", help_of(AgentConfig, "selection", unset="'' = the checkpoint's"),
+          choices=("", *choices_of(AgentConfig, "selection"))),
     Param("seed", 0, "noise seed used until an episode start event reseeds the policy"),
-    Param("device", "cpu", "torch device (cpu, cuda, cuda:1, ...)"),
-    Param("torch_threads", 1, "torch intra-op threads; 1 holds up on a shared machine (docs/reliability.md); "
-                              "0 = torch's default (all cores)", min=0),
-    Param("precision", "fp32", "compute precision of decisions (bf16 needs AMX/AVX512-BF16 or a GPU)",
-          choices=PRECISIONS),
+    Param("device", "cpu", help_of(TrainConfig, "device", unset="default cpu, not auto: a controller should not "
+                                                                "move to a GPU because one appeared")),
+    Param("torch_threads", 1, help_of(TrainConfig, "threads", unset="1 holds up on a shared machine "
+                                                                    "(docs/reliability.md)"), min=0),
+    Param("precision", "fp32", help_of(AgentConfig, "precision", unset="the checkpoint's is not used"),
+          choices=choices_of(AgentConfig, "precision")),
     Param("record_dir", "", "directory for one MCAP bag per episode; '' = no recording"),
     Param("record_flush_period", 1.0, "seconds between bag flushes: the most of an open episode a crash loses",
           min=0.01),
@@ -56,11 +62,12 @@ PARAMS = (
                                       "node's clock; use_sim_time follows /clock) is answered with a hold; 0 = off",
           min=0.0),
     Param("action_lower", None, "per-dimension lower bounds of sent actions (one value or one per dimension); "
-                                "unset = the checkpoint's action bounds", numbers=True),
-    Param("action_upper", None, "per-dimension upper bounds of sent actions; unset = the checkpoint's", numbers=True),
+                                "unset = the checkpoint's action bounds", numbers=True, example=(-1.0,) * 5),
+    Param("action_upper", None, "per-dimension upper bounds of sent actions; unset = the checkpoint's", numbers=True,
+          example=(1.0,) * 5),
     Param("max_action_change", None, "bound on |a_k - a_(k-1)| between consecutive sent actions, inside a chunk "
                                      "and across the switch (one value or one per dimension); unset = none",
-          numbers=True),
+          numbers=True, example=(0.5,)),
     Param("observation_spec", "flat", "where the observation comes from: flat (the whole vector in one JointState on "
                                       "observation, one decision per message), standard (the sim bridge's standard "
                                       "topics) or a spec YAML file (docs/ros.md#on-your-robot): decisions on the "
@@ -79,7 +86,15 @@ PARAMS = (
     Param("autostart", True, "configure and activate on start (as a lifecycle manager would)", fixed=True),
     Param("diagnostics_period", 1.0, "seconds between diagnostics messages (every state)", min=0.05, fixed=True),
 )
+# The end of config/policy_node.yaml (scripts/write_param_files.py): what a parameter file can hold beside the table.
+PARAM_FILE_NOTES = (
+    "QoS of any topic, by parameter (docs/ros.md#qos), e.g. a best-effort driver's joint_states read reliably:",
+    "qos_overrides:",
+    "  /joint_states:",
+    "    subscription: {reliability: reliable, depth: 1}",
+)
 FIXED = {spec.name for spec in PARAMS if spec.fixed}
+BY_NAME = {spec.name: spec for spec in PARAMS}
 
 
 def recorded_params(recorded: dict) -> SimpleNamespace:

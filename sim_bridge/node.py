@@ -33,10 +33,11 @@ from preflow_ros.interface.params import Param, declare
 from preflow_ros.interface.spin import DISCOVERY_SETTLE_S
 from sim_bridge.episode import EpisodeRunner, StepResult
 from sim_bridge.schedule import ChunkGate, CommandPairs, RealtimeSchedule, TimedChunk
+from trainer.config import TrainConfig
+from trainer.field_help import help_of
 
 PARAMS = (
-    Param("env", "cube-single-play-singletask-task1-v0",
-          "OGBench single-task env id (short forms like cube-single-task2 work)"),
+    Param("env", TrainConfig.env, help_of(TrainConfig, "env")),
     Param("mode", "lockstep", "lockstep waits for each chunk (deterministic); realtime steps at the control rate",
           choices=("lockstep", "realtime")),
     Param("seed", 0, "base seed: episode i resets the env with seed + i, as trainer.evaluation does", min=0),

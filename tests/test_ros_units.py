@@ -109,13 +109,19 @@ def test_cube_labels_follow_ogbench_layout():
 @pytest.mark.parametrize("module,yaml_file", [("preflow_ros.policy_node", "policy_node.yaml"),
                                               ("sim_bridge.node", "sim_bridge.yaml")])
 def test_yaml_files_mirror_the_parameter_tables(module, yaml_file):
+    """The parameter files are generated from the tables (scripts/write_param_files.py): the same defaults, and the
+    same text, so a description is edited in one place."""
     import importlib
+    import runpy
 
     table = importlib.import_module(module).PARAMS
-    values = yaml.safe_load((REPO / "config" / yaml_file).read_text())["/**"]["ros__parameters"]
+    path = REPO / "config" / yaml_file
+    values = yaml.safe_load(path.read_text())["/**"]["ros__parameters"]
     assert values == defaults(table)
     for spec in table:
         check(spec, spec.default)
+    writer = runpy.run_path(str(REPO / "scripts" / "write_param_files.py"))
+    assert path.read_text() == writer["render"](path.stem), "run python scripts/write_param_files.py"
 
 
 def test_parameter_choices_and_bounds_are_enforced():

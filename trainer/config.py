@@ -2,6 +2,8 @@
 
 Precedence: dataclass defaults < `trainer/configs/<domain>.yaml` < `--config FILE` < `--agent.x=V`.
 Imports no torch (nor does anything it imports), so reading a config, and every command's `--help`, stays light.
+Every field carries its description (`described`, trainer/field_help.py): the one text `--help` and the policy
+node's parameters show.
 """
 from __future__ import annotations
 
@@ -16,6 +18,7 @@ from trainer.agents import METHOD_NAMES
 from trainer.agents.knobs import EditorKnobs, PReFlowKnobs, QAMKnobs
 from trainer.envs import parse_env_name
 from trainer.errors import ConfigError
+from trainer.field_help import described, fields_epilog
 
 CONFIG_DIR = Path(__file__).parent / "configs"
 ACTIVATION_NAMES = ("gelu_tanh", "gelu")
@@ -30,25 +33,30 @@ class AgentConfig(EditorKnobs, QAMKnobs, PReFlowKnobs):
     checkpoint and `--agent.x` stay one flat namespace (paper App. hparams, Table tab:app-domain; docs/qam-reference.md
     §8)."""
 
-    method: str = "preflow"        # preflow | qam (edit_scale > 0: QAM-E) | editor (FEdit/EXPO); see agents/
-    hidden: tuple[int, ...] = (512, 512, 512, 512)  # every MLP's hidden layers (critic, both flows)
-    activation: str = "gelu_tanh"  # gelu_tanh (Flax/QAM) | gelu (exact erf GELU; faster on CPU, networks.py)
-    precision: str = "fp32"        # compute precision of hidden layers: fp32 | bf16 | auto (trainer/precision.py)
-    num_critics: int = 10          # critic ensemble size M
-    flow_steps: int = 10           # Euler steps of both the behavior and the refinement flow
-    horizon: int = 5               # action chunk length h
-    discount: float = 0.99         # gamma; the bootstrap uses gamma**h
-    rho: float = 0.5               # pessimism: target = mean - rho * std of the target ensemble
-    kappa: float = 0.5             # expectile of the TD loss (0.5 = squared error)
-    num_proposals: int = 1         # K proposals at action time (selection by Q; every method can use it)
-    selection: str = "argmax"      # argmax | softmax (w ~ exp(tau Q)) | uniform
-    lr: float = 3e-4
-    target_ema: float = 0.005      # Polyak rate of the target critic
-    grad_clip: float = 1.0         # global grad-norm clip over all modules (QAM); 0 disables
-    clip_per_module: bool = False  # clip critic/behavior/refinement separately instead of jointly
-    action_noise: float = 1.0      # scale of the noise PReFlow's refinement (y0) and FEdit's editor sample
-                                   # with, when acting and in the TD target's action; 1 = the papers', 0 =
-                                   # their noise-free path. Training's own samples always use full noise
+    method: str = described("preflow", "the method: preflow, qam (edit_scale > 0: QAM-E) or editor (FEdit/EXPO); "
+                                       "trainer/agents/", METHOD_NAMES)
+    hidden: tuple[int, ...] = described((512, 512, 512, 512), "every MLP's hidden layer widths (critic, both flows)")
+    activation: str = described("gelu_tanh", "gelu_tanh (Flax's, QAM's) or gelu (exact erf GELU; faster on CPU, "
+                                             "trainer/networks.py)", ACTIVATION_NAMES)
+    precision: str = described("fp32", "compute precision of the hidden layers: bf16 needs AMX/AVX512-BF16 or a GPU; "
+                                       "auto picks bf16 where supported (trainer/precision.py)", PRECISIONS)
+    num_critics: int = described(10, "critic ensemble size M")
+    flow_steps: int = described(10, "Euler steps of both the behavior and the refinement flow")
+    horizon: int = described(5, "action chunk length h")
+    discount: float = described(0.99, "gamma; a chunk's bootstrap uses gamma**h")
+    rho: float = described(0.5, "pessimism: the TD target is mean - rho * std over the target ensemble")
+    kappa: float = described(0.5, "expectile of the TD loss (0.5 = squared error)")
+    num_proposals: int = described(1, "K behavior proposals per decision, one chosen by Q (every method can use it)")
+    selection: str = described("argmax", "how a proposal is chosen: argmax of Q, softmax (w ~ exp(tau Q)) or "
+                                         "uniform", SELECTIONS)
+    lr: float = described(3e-4, "Adam learning rate of every module")
+    target_ema: float = described(0.005, "Polyak rate of the target critic")
+    grad_clip: float = described(1.0, "global grad-norm clip over all modules (QAM's); 0 = none")
+    clip_per_module: bool = described(False, "clip the critic, behavior and refinement gradients separately instead "
+                                             "of jointly")
+    action_noise: float = described(1.0, "scale of the noise PReFlow's refinement (y0) and FEdit's editor sample "
+                                         "with, when acting and in the TD target's action: 1 = the papers', 0 = "
+                                         "their noise-free path (training's own samples always use full noise)")
 
     def __post_init__(self):
         self.hidden = tuple(int(h) for h in self.hidden)
@@ -73,32 +81,45 @@ class AgentConfig(EditorKnobs, QAMKnobs, PReFlowKnobs):
 
 @dataclass
 class TrainConfig:
-    env: str = "cube-single-play-singletask-task1-v0"
-    dataset_path: str | None = None   # an OGBench .npz (its -val.npz beside it)
-    dataset_dir: str = "~/.ogbench/data"  # used when dataset_path is not given
-    out: str = "runs/preflow"         # run directory: metrics.csv, tensorboard/, checkpoints/
-    seed: int = 0
-    steps: int = 1_000_000            # offline gradient steps
-    online_steps: int = 0             # online env steps after the offline phase (QAM: 500K)
-    online_warmup: int = 5_000        # env steps before online updates start (QAM's start_training)
-    utd: float = 1.0                  # gradient updates per online env step (0.25: one update every 4 steps)
-    online_share: float | None = None  # fraction of each online batch from the online transitions (RLPD);
-                                      # None = uniform over offline + online (QAM)
-    online_delta: float | None = None  # refinement scale for the online phase (paper's delta_online)
-    batch_size: int = 256
-    eval_interval: int = 50_000
-    eval_episodes: int = 50
-    log_interval: int = 1_000
-    save_interval: int = 10_000
-    snapshot_interval: int = 0        # also keep a policy-only copy every N steps in snapshots/ (0 = never),
-                                      # so a checkpoint can be chosen afterwards on validation seeds
-    threads: int = 0                  # torch intra-op threads (0 = torch default)
-    device: str = "auto"              # auto (CUDA when present) | cpu | cuda | cuda:N; recorded as resolved
-    cuda_graph: bool = True           # on CUDA, replay the update as one captured CUDA graph (trainer/update.py)
-    eval_batch: int = 1               # evaluation episodes stepped side by side, one batched decision per tick
-    init_checkpoint: str | None = None  # start from this checkpoint's weights and agent config (fine-tune;
-                                        # from recorded episodes: `preflow finetune`, preflow_ros/bags/finetune.py)
+    env: str = described("cube-single-play-singletask-task1-v0", "OGBench single-task env (short forms like "
+                                                                  "cube-double-task1 work)")
+    dataset_path: str | None = described(None, "the training .npz (its -val.npz beside it)")
+    dataset_dir: str = described("~/.ogbench/data", "directory of <dataset>.npz files, used without dataset_path")
+    out: str = described("runs/preflow", "run directory: metrics.csv, eval.csv, tensorboard/, checkpoint/")
+    seed: int = described(0, "seeds the networks, the sampler and the training episodes")
+    steps: int = described(1_000_000, "offline gradient steps")
+    online_steps: int = described(0, "online env steps after the offline phase (QAM: 500K)")
+    online_warmup: int = described(5_000, "online env steps before online updates start (QAM's start_training)")
+    utd: float = described(1.0, "gradient updates per online env step (0.25: one update every 4 steps)")
+    online_share: float | None = described(None, "fraction of each online batch drawn from the online transitions "
+                                                 "(RLPD); null = uniform over offline + online (QAM)")
+    online_delta: float | None = described(None, "refinement scale of the online phase (the paper's delta_online); "
+                                                 "null = agent.delta")
+    batch_size: int = described(256, "transitions per gradient step")
+    eval_interval: int = described(50_000, "evaluate every N gradient steps offline, N env steps online")
+    eval_episodes: int = described(50, "episodes per training evaluation (validation seeds 10000+)")
+    log_interval: int = described(1_000, "steps between metrics.csv rows")
+    save_interval: int = described(10_000, "steps between resumable checkpoints")
+    snapshot_interval: int = described(0, "also keep a policy-only copy every N steps in snapshots/, so a checkpoint "
+                                          "can be chosen afterwards on validation seeds; 0 = never")
+    threads: int = described(0, "torch intra-op threads; 0 = torch's default (all cores)")
+    device: str = described("auto", "where to compute: auto (CUDA when present, else the CPU), cpu, cuda or cuda:N")
+    cuda_graph: bool = described(True, "on CUDA, replay the update as one captured CUDA graph (trainer/update.py)")
+    eval_batch: int = described(1, "evaluation episodes stepped side by side, one batched decision per tick (for a "
+                                   "GPU; the same episodes and noise streams as 1, decided alike to float rounding)")
+    init_checkpoint: str | None = described(None, "start from this checkpoint's weights and agent config (fine-tune; "
+                                                  "from recorded episodes: preflow finetune)")
     agent: AgentConfig = field(default_factory=AgentConfig)
+
+
+def overrides_help() -> str:
+    """Every field a training command line can set, each with its default and description."""
+    return fields_epilog([("run config (--NAME V)", TrainConfig, ""),
+                          ("agent, every method (--agent.NAME V)", AgentConfig, "agent."),
+                          ("agent, PReFlow (trainer/agents/preflow.py)", PReFlowKnobs, "agent."),
+                          ("agent, QAM (trainer/agents/qam.py)", QAMKnobs, "agent."),
+                          ("agent, the Gaussian editor: FEdit, QAM-E (trainer/agents/editor.py)", EditorKnobs,
+                           "agent.")])
 
 
 def _cast(value: str, like: Any) -> Any:

@@ -18,13 +18,14 @@ import re
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
+from trainer.config import TrainConfig
 from trainer.errors import UserError
+from trainer.field_help import add_field_argument
 
 if TYPE_CHECKING:
     import torch
 
 DEVICE_CHOICES = "auto|cpu|cuda|cuda:N"
-DEVICE_HELP = "where to compute: auto (CUDA when present, else CPU), cpu, cuda or cuda:N (default auto)"
 
 
 class DeviceError(UserError, ValueError):
@@ -61,12 +62,12 @@ def device_name(device: torch.device) -> str:
 
 
 def add_device_argument(p: argparse.ArgumentParser, default: str | None = "auto", batch: bool = False) -> None:
-    """`--device`, and with `batch` the evaluation batch `--batch` (episodes side by side, trainer/evaluation.py)."""
-    p.add_argument("--device", default=default, metavar=DEVICE_CHOICES, help=DEVICE_HELP)
+    """`--device`, and with `batch` the evaluation batch `--batch` (episodes side by side, trainer/evaluation.py);
+    their help is the run config's `device` and `eval_batch` fields'."""
+    add_field_argument(p, TrainConfig, "device", metavar=DEVICE_CHOICES, default=default,
+                       unset="default: the config's, auto unless set" if default is None else f"default {default}")
     if batch:
-        p.add_argument("--batch", type=int, default=1, metavar="B",
-                       help="episodes stepped side by side, one batched decision per tick (for a GPU; the same "
-                            "episodes and noise streams as B = 1, decided alike to float rounding)")
+        add_field_argument(p, TrainConfig, "eval_batch", "--batch", metavar="B", default=1, unset="default 1")
 
 
 def is_cuda(device: str | torch.device) -> bool:

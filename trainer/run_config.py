@@ -9,9 +9,10 @@ from __future__ import annotations
 
 from trainer.agents import METHODS
 from trainer.checkpoint import read_config
-from trainer.config import PRECISIONS, TrainConfig, build_config
+from trainer.config import AgentConfig, TrainConfig, build_config
 from trainer.device import add_device_argument
 from trainer.errors import ConfigError
+from trainer.field_help import add_field_argument
 from trainer.precision import resolve_precision
 
 
@@ -39,17 +40,13 @@ def train_config(env: str | None = None, config: str | None = None, method: str 
 
 def add_train_arguments(t) -> None:
     """The arguments `train` shares with the commands that train (preflow_ros's `finetune`)."""
-    t.add_argument("--env", default=None, help="OGBench single-task env (default cube-single task1)")
-    t.add_argument("--config", default=None, help="YAML config file (domain YAML is applied first)")
-    t.add_argument("--dataset-path", default=None, help="train .npz (its -val.npz must sit beside it)")
-    t.add_argument("--dataset-dir", default=None, help="directory with <dataset>.npz files")
-    t.add_argument("--out", default=None, help="run directory (default runs/preflow)")
-    t.add_argument("--steps", type=int, default=None, help="offline gradient steps")
-    t.add_argument("--seed", type=int, default=None)
-    t.add_argument("--precision", default=None, choices=PRECISIONS,
-                   help="compute precision of hidden layers (default: the config's, else fp32). Given here it is a "
-                        "requirement: bf16 needs AMX/AVX512-BF16 or a GPU, auto picks bf16 where supported. A "
-                        "config file's or checkpoint's bf16 runs in fp32 where bf16 cannot (one warning)")
+    add_field_argument(t, TrainConfig, "env")
+    t.add_argument("--config", default=None, help="YAML config file (the domain YAML is applied first)")
+    for name in ("dataset_path", "dataset_dir", "out", "steps", "seed"):
+        add_field_argument(t, TrainConfig, name)
+    add_field_argument(t, AgentConfig, "precision",
+                       unset="default: the config's, else fp32. Given here it is a requirement; a config file's or "
+                             "checkpoint's bf16 runs in fp32 where bf16 cannot (one warning)")
     add_device_argument(t, default=None)  # None: the config's `device`, auto unless set
     t.add_argument("--resume", action="store_true", help="continue from <out>/checkpoint (on any device)")
     t.add_argument("--no-progress", action="store_true")

@@ -14,6 +14,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from preflow_ros.policy_params import BY_NAME
 from trainer.errors import ConfigError, UserError
 from trainer.execution import STRATEGIES, execution_strategy
 
@@ -34,8 +35,7 @@ def add_arguments(p) -> None:
     p.add_argument("--seed", type=int, default=0, help="base seed: episode i uses seed + i (default 0)")
     p.add_argument("--checkpoint", default=None, help="a shipped policy's name (see preflow eval --list-policies) "
                                                       "or a checkpoint directory (default: the embedded policy)")
-    p.add_argument("--num-proposals", type=int, default=0, metavar="K",
-                   help="K behavior proposals per decision (default 0: the checkpoint's)")
+    p.add_argument("--num-proposals", type=int, default=0, metavar="K", help=BY_NAME["num_proposals"].description)
     p.add_argument("--env", default=None, help="env (default: the checkpoint's own task)")
     p.add_argument("--inference-delay", type=int, default=None, metavar="D",
                    help="run the bridge in real time with the policy answering D control periods after each "
@@ -43,9 +43,8 @@ def add_arguments(p) -> None:
     p.add_argument("--execution", default="naive", choices=STRATEGIES,
                    help="with --inference-delay: the execution strategy (docs/realtime.md; default naive)")
     p.add_argument("--observation-spec", default="flat", metavar="SPEC",
-                   help="flat (default: the observation vector, one decision per message), standard (the bridge's "
-                        "joint_states, poses and gripper state) or a spec YAML file; with a spec the node runs on "
-                        "the bridge's /clock (use_sim_time) and decides on its control clock")
+                   help=BY_NAME["observation_spec"].description + "; with a spec the node runs on the bridge's /clock "
+                                                                  "(use_sim_time). Default flat")
     p.add_argument("--command-interface", default="chunk", choices=("chunk", "twist"),
                    help="what the policy sends the bridge: action chunks (default) or a TwistStamped per tick "
                         "(needs --observation-spec)")

@@ -7,10 +7,11 @@
 """
 from __future__ import annotations
 
-from trainer.config import PRECISIONS, SELECTIONS
+from trainer.config import AgentConfig
 from trainer.device import Compute, add_device_argument
 from trainer.errors import ConfigError
 from trainer.execution import STRATEGIES, evaluate_delayed
+from trainer.field_help import add_field_argument
 
 
 def add_arguments(p) -> None:
@@ -21,15 +22,12 @@ def add_arguments(p) -> None:
     p.add_argument("--env", default=None, help="env (default: the checkpoint's own task)")
     p.add_argument("--episodes", type=int, default=100)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--num-proposals", "-K", type=int, default=None, help="override K")
-    p.add_argument("--delta", type=float, default=None,
-                   help="override the refinement scale (FEdit: the edit scale; 0 = the behavior flow alone)")
-    p.add_argument("--action-noise", type=float, default=None,
-                   help="scale of the refinement's (FEdit: the editor's) sampling noise when acting (default: the "
-                        "checkpoint's, 1 unless trained otherwise; 0 = its noise-free path)")
-    p.add_argument("--selection", default=None, choices=SELECTIONS)
-    p.add_argument("--precision", default=None, choices=PRECISIONS,
-                   help="compute precision of decisions (default fp32, whatever trained the weights)")
+    checkpoints = "default: the checkpoint's"
+    add_field_argument(p, AgentConfig, "num_proposals", "--num-proposals", "-K", metavar="K", unset=checkpoints)
+    add_field_argument(p, AgentConfig, "delta", unset=f"for FEdit it sets edit_scale; {checkpoints}")
+    add_field_argument(p, AgentConfig, "action_noise", unset=checkpoints)
+    add_field_argument(p, AgentConfig, "selection", unset=checkpoints)
+    add_field_argument(p, AgentConfig, "precision", unset="default fp32, whatever trained the weights")
     p.add_argument("--inference-delay", type=int, default=None, metavar="D",
                    help="control steps between an observation and the first tick its chunk can run "
                         "(trainer/execution.py: a virtual clock, no waiting); default: lockstep")

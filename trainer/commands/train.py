@@ -12,22 +12,23 @@ from __future__ import annotations
 import json
 
 from trainer.agents import METHODS
+from trainer.config import TrainConfig, overrides_help
+from trainer.field_help import add_field_argument
 from trainer.run_config import add_train_arguments, config_from_args
 from trainer.train import train
 
 ACCEPTS_OVERRIDES = True  # `--agent.delta 0.2`, `--eval_interval 5000`: any config field
-EPILOG = "Any config field can be overridden: --agent.delta 0.2 --eval_interval 5000."
+EPILOG = ("Any config field below can be set: --agent.delta 0.2 --eval_interval 5000. The defaults shown are the "
+          "dataclasses'\n(trainer/config.py); the domain's YAML (trainer/configs/), then --config, apply over them.\n\n"
+          + overrides_help())
 
 
 def add_arguments(p) -> None:
     add_train_arguments(p)
     p.add_argument("--method", default=None, choices=list(METHODS), help="method or ablation (default preflow)")
-    p.add_argument("--online-steps", type=int, default=None,
-                   help="online env steps after the offline phase (with --resume: fine-tune a finished run)")
-    p.add_argument("--checkpoint", default=None,
-                   help="start from this checkpoint's weights and config (fine-tuning on the dataset; on "
-                        "recorded episodes: preflow finetune)")
-
+    add_field_argument(p, TrainConfig, "online_steps",
+                       unset="default: the config's; with --resume: fine-tune a finished run")
+    add_field_argument(p, TrainConfig, "init_checkpoint", "--checkpoint", unset=None)
 
 def run(args) -> dict:
     summary = train(config_from_args(args, args.overrides), resume=args.resume, progress=not args.no_progress)
