@@ -65,16 +65,16 @@ class RecorderNode(Node):
         from preflow_ros.bags.recording import EpisodeRecording
         from preflow_ros.bags.writer import EpisodeRecorder
 
-        self.p = declare(self, PARAMS)
-        recorder = EpisodeRecorder(Path(self.p.out_dir), run_meta(self.p.checkpoint, vars(self.p)))
-        self.recording = EpisodeRecording(recorder, self.p.task, grace_ns=int(self.p.grace * 1e9))
+        self.params = declare(self, PARAMS)
+        recorder = EpisodeRecorder(Path(self.params.out_dir), run_meta(self.params.checkpoint, vars(self.params)))
+        self.recording = EpisodeRecording(recorder, self.params.task, grace_ns=int(self.params.grace * 1e9))
         # Events first: the executor serves subscriptions in creation order, so a start opens its bag
         # before the first observation of that episode is filed.
         for topic, kind in message_types().items():
             self.create_subscription(kind, topic, lambda m, t=topic: self.on_message(t, m),
                                      **topics.entity_qos(qos[topic]))
         self.create_timer(0.1, lambda: self.recording.poll(self.now_ns()))
-        self.get_logger().info(f"recording episodes to {self.p.out_dir}")
+        self.get_logger().info(f"recording episodes to {self.params.out_dir}")
 
     def now_ns(self) -> int:
         return self.get_clock().now().nanoseconds

@@ -12,8 +12,7 @@ from std_msgs.msg import Float64MultiArray
 
 from preflow_ros.control_loop import ControlClock, ControlLoop
 from preflow_ros.interface import commands as cmd
-from preflow_ros.interface import conversions as cv
-from preflow_ros.interface import topics as tp
+from preflow_ros.interface import conversions, topics
 from preflow_ros.interface.observation_spec import (
     ObservationAssembler,
     ObservationUnavailable,
@@ -32,11 +31,12 @@ DT = 50_000_000
 def standard_messages(runner, step) -> dict:
     """What the sim bridge publishes for one state (sim_bridge/node.py: publish_step)."""
     robot = step.robot
-    msgs = {tp.JOINT_STATES: cv.joint_state_msg(runner.joint_names, step.qpos, step.qvel, step.stamp_ns),
-            tp.EFFECTOR_POSE: cv.pose_msg(robot.effector_pos, robot.effector_quat, "world", step.stamp_ns),
-            tp.GRIPPER_STATE: cv.gripper_state_msg(robot.gripper_opening, robot.gripper_contact, step.stamp_ns)}
+    msgs = {topics.JOINT_STATES: conversions.joint_state_msg(runner.joint_names, step.qpos, step.qvel, step.stamp_ns),
+            topics.EFFECTOR_POSE: conversions.pose_msg(robot.effector_pos, robot.effector_quat, "world", step.stamp_ns),
+            topics.GRIPPER_STATE: conversions.gripper_state_msg(robot.gripper_opening, robot.gripper_contact,
+                                                                step.stamp_ns)}
     for i, (position, quat) in enumerate(robot.cubes):
-        msgs[tp.cube_pose(i)] = cv.pose_msg(position, quat, "world", step.stamp_ns)
+        msgs[topics.cube_pose(i)] = conversions.pose_msg(position, quat, "world", step.stamp_ns)
     return msgs
 
 
@@ -123,8 +123,8 @@ def mixed_messages(stamp_ns: int):
     from geometry_msgs.msg import TwistStamped
 
     twist = TwistStamped()
-    twist.header.stamp, twist.twist.angular.z = cv.ns_to_stamp(stamp_ns), 0.5
-    return {"js": cv.joint_state_msg(["a", "b", "c"], [0.0, 0.0, 0.0], [1.0, 2.0, 3.0], stamp_ns),
+    twist.header.stamp, twist.twist.angular.z = conversions.ns_to_stamp(stamp_ns), 0.5
+    return {"js": conversions.joint_state_msg(["a", "b", "c"], [0.0, 0.0, 0.0], [1.0, 2.0, 3.0], stamp_ns),
             "arr": Float64MultiArray(data=[9.0, 4.0, 5.0, 6.0]), "tw": twist}
 
 
@@ -159,15 +159,15 @@ def test_a_message_that_does_not_fit_is_rejected_and_the_reading_kept():
     for topic, msg in mixed_messages(100).items():
         assembler.update(topic, msg, 100)
     before = assembler.assemble(100)[1]
-    bad = {"missing_joint": ("js", cv.joint_state_msg(["a"], [0.0], [1.0], 200)),
+    bad = {"missing_joint": ("js", conversions.joint_state_msg(["a"], [0.0], [1.0], 200)),
            "wrong_size": ("arr", Float64MultiArray(data=[1.0, 2.0])),
-           "non_finite": ("js", cv.joint_state_msg(["a", "b"], [0.0, 0.0], [np.nan, 1.0], 200))}
+           "non_finite": ("js", conversions.joint_state_msg(["a", "b"], [0.0, 0.0], [np.nan, 1.0], 200))}
     for reason, (topic, msg) in bad.items():
-        with pytest.raises(cv.MessageRejected) as e:
+        with pytest.raises(conversions.MessageRejected) as e:
             assembler.update(topic, msg, 200)
         assert e.value.reason == reason
-    empty_velocity = cv.joint_state_msg(["a", "b"], [0.0, 0.0], [], 200)
-    with pytest.raises(cv.MessageRejected, match="0 velocity values for 2 joints"):
+    empty_velocity = conversions.joint_state_msg(["a", "b"], [0.0, 0.0], [], 200)
+    with pytest.raises(conversions.MessageRejected, match="0 velocity values for 2 joints"):
         assembler.update("js", empty_velocity, 200)
     assert np.array_equal(assembler.assemble(100)[1], before)
 
@@ -193,13 +193,13 @@ def test_a_twist_carries_a_float32_action_exactly_and_a_hold_is_the_zero_twist()
 def test_the_bridge_rejects_a_twist_it_cannot_apply(frame, angular_x, reason):
     msg = cmd.twist_msg(np.zeros(4), frame, 0)
     msg.twist.angular.x = angular_x
-    with pytest.raises(cv.MessageRejected) as e:
+    with pytest.raises(conversions.MessageRejected) as e:
         cmd.twist_from_msg(msg, "world")
     assert e.value.reason == reason
 
 
 def test_a_pose_target_is_the_current_pose_moved_by_the_delta():
-    current = cv.pose_msg([0.4, 0.1, 0.2], cmd.about_z(0.5), "base", 0)
+    current = conversions.pose_msg([0.4, 0.1, 0.2], cmd.about_z(0.5), "base", 0)
     pose = cmd.PoseCommands((0.05, 0.05, 0.05, 0.3, 1.0), {"effector": current}, "effector")
     (_, gripper), (_, target) = pose.tick(DT, np.array([1.0, -0.5, 0.0, 1.0, 0.5]), DT)
     p, o = target.pose.position, target.pose.orientation
@@ -215,15 +215,15 @@ def test_joint_targets_are_absolute_positions_of_named_joints():
     spec = parse_spec({"observation": [{"topic": "js", "type": "sensor_msgs/msg/JointState", "field": "position",
                                         "joints": ["j1", "j2"]}],
                        "joint_command": {"topic": "js", "joints": ["j2", "j1"], "scale": [0.1, 0.2]}}, "arm")
-    messages = {"js": cv.joint_state_msg(["j1", "j2"], [1.0, 2.0], [], 0)}
+    messages = {"js": conversions.joint_state_msg(["j1", "j2"], [1.0, 2.0], [], 0)}
     adapter = cmd.make_commands("joint_trajectory", spec, 2, "world", messages)
     from types import SimpleNamespace
 
     answer = SimpleNamespace(sent=np.array([[1.0, 1.0], [1.0, -1.0]], dtype=np.float32), stamp_ns=3 * DT)
     ((topic, traj),) = adapter.decision(answer, DT)
-    assert topic == tp.JOINT_TRAJECTORY_COMMAND and traj.joint_names == ["j2", "j1"]
+    assert topic == topics.JOINT_TRAJECTORY_COMMAND and traj.joint_names == ["j2", "j1"]
     np.testing.assert_allclose([p.positions for p in traj.points], [[2.1, 1.2], [2.2, 1.0]])  # accumulated
-    assert [cv.stamp_to_ns(p.time_from_start) for p in traj.points] == [DT, 2 * DT]
+    assert [conversions.stamp_to_ns(p.time_from_start) for p in traj.points] == [DT, 2 * DT]
     ((_, hold),) = adapter.hold(3 * DT, None, DT)
     assert [list(p.positions) for p in hold.points] == [[2.0, 1.0]]                 # the stay: where they are
     from dataclasses import replace
@@ -276,7 +276,7 @@ def test_sensor_rate_messages_give_one_decision_per_chunk_on_the_control_clock(r
     for now in range(0, 2_000_000_000, 1_000_000):           # 1 ms steps
         if now % 2_000_000 == 0:
             for topic, msg in messages.items():
-                msg.header.stamp = cv.ns_to_stamp(now)
+                msg.header.stamp = conversions.ns_to_stamp(now)
                 loop.assembler.update(topic, msg, now)
         if now % 5_000_000 == 0:
             tick = loop.tick(now, now, max_age_ns=100_000_000, wait_ns=20_000_000, deciding=True)
@@ -302,8 +302,8 @@ def test_a_stale_source_stops_decisions_but_not_the_running_chunk(runtime):
     ticks = []
     for now in range(0, 20 * DT, DT):
         for topic, msg in messages.items():
-            if topic != tp.cube_pose(0) or now <= 5 * DT:
-                msg.header.stamp = cv.ns_to_stamp(now)
+            if topic != topics.cube_pose(0) or now <= 5 * DT:
+                msg.header.stamp = conversions.ns_to_stamp(now)
                 loop.assembler.update(topic, msg, now)
         ticks.append(loop.tick(now, now, max_age_ns=2 * DT, wait_ns=0, deciding=True))
     decided = [i for i, t in enumerate(ticks) if t.answer is not None]

@@ -27,8 +27,7 @@ from test_ros_lockstep import RecordingPolicy
 
 from preflow_ros.bags.reader import episode_files, read_episode
 from preflow_ros.graph.demo import DemoOptions, serve
-from preflow_ros.interface import conversions as cv
-from preflow_ros.interface import topics as tp
+from preflow_ros.interface import conversions, topics
 from preflow_ros.interface.observation_spec import standard_spec_data
 from trainer.evaluation import evaluate
 from trainer.policy import Policy
@@ -90,10 +89,10 @@ def standard_messages(stamp_ns: int) -> dict:
     runner.start()
     step, robot = runner.initial_step(), runner.initial_step().robot
     position, quat = robot.cubes[0]
-    return {tp.JOINT_STATES: cv.joint_state_msg(runner.joint_names, step.qpos, step.qvel, stamp_ns),
-            tp.EFFECTOR_POSE: cv.pose_msg(robot.effector_pos, robot.effector_quat, "world", stamp_ns),
-            tp.GRIPPER_STATE: cv.gripper_state_msg(robot.gripper_opening, robot.gripper_contact, stamp_ns),
-            tp.cube_pose(0): cv.pose_msg(position, quat, "world", stamp_ns)}
+    return {topics.JOINT_STATES: conversions.joint_state_msg(runner.joint_names, step.qpos, step.qvel, stamp_ns),
+            topics.EFFECTOR_POSE: conversions.pose_msg(robot.effector_pos, robot.effector_quat, "world", stamp_ns),
+            topics.GRIPPER_STATE: conversions.gripper_state_msg(robot.gripper_opening, robot.gripper_contact, stamp_ns),
+            topics.cube_pose(0): conversions.pose_msg(position, quat, "world", stamp_ns)}
 
 
 def publish_like_a_driver(observer, stop, counts: dict, rate_hz: float = 500.0, pose_every: int = 10) -> None:
@@ -101,14 +100,14 @@ def publish_like_a_driver(observer, stop, counts: dict, rate_hz: float = 500.0, 
     messages, all stamped with the system time, as a robot's drivers stamp them."""
     messages = standard_messages(0)
     best_effort = QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT)
-    pubs = {t: observer.node.create_publisher(type(m), t, best_effort if t == tp.JOINT_STATES else 10)
+    pubs = {t: observer.node.create_publisher(type(m), t, best_effort if t == topics.JOINT_STATES else 10)
             for t, m in messages.items()}
     start = time.perf_counter()
     while not stop.is_set():
-        stamp = cv.ns_to_stamp(time.time_ns())
-        n = counts[tp.JOINT_STATES] = counts.get(tp.JOINT_STATES, 0) + 1
+        stamp = conversions.ns_to_stamp(time.time_ns())
+        n = counts[topics.JOINT_STATES] = counts.get(topics.JOINT_STATES, 0) + 1
         for topic, msg in messages.items():
-            if topic == tp.JOINT_STATES or n % pose_every == 0:
+            if topic == topics.JOINT_STATES or n % pose_every == 0:
                 msg.header.stamp = stamp
                 pubs[topic].publish(msg)
         time.sleep(max(0.0, start + n / rate_hz - time.perf_counter()))
@@ -124,7 +123,7 @@ def test_joint_states_at_500_hz_best_effort_give_one_decision_per_chunk(tmp_path
     bad_spec.write_text("observation:\n  - {topic: joint_states, type: sensor_msgs/msg/Imu}\n")
     with RosGraph(tmp_path) as g:
         decisions = []
-        g.observer.subscribe(tp.LATENCY, Float32, lambda m: decisions.append(time.perf_counter()))
+        g.observer.subscribe(topics.LATENCY, Float32, lambda m: decisions.append(time.perf_counter()))
         g.start("policy_node", checkpoint=str(checkpoint), observation_spec=str(bad_spec), max_observation_age=0.5)
         level = lambda: g.observer.diagnostics_level.get("policy_node: decisions", (0, ""))  # noqa: E731
         assert g.observer.spin_until(lambda: "observation entry 0" in level()[1], 60), g.log("policy_node")[-2000:]
@@ -134,8 +133,8 @@ def test_joint_states_at_500_hz_best_effort_give_one_decision_per_chunk(tmp_path
 
         counts, stop = {}, threading.Event()
         driver = threading.Thread(target=publish_like_a_driver, args=(g.observer, stop, counts), daemon=True)
-        assert g.observer.wait_for_subscriber(tp.JOINT_STATES, JointState)
-        readers = g.observer.node.get_subscriptions_info_by_topic("/" + tp.JOINT_STATES)
+        assert g.observer.wait_for_subscriber(topics.JOINT_STATES, JointState)
+        readers = g.observer.node.get_subscriptions_info_by_topic("/" + topics.JOINT_STATES)
         assert [r.qos_profile.reliability for r in readers] == [ReliabilityPolicy.BEST_EFFORT]  # the default
         driver.start()
         try:
@@ -143,18 +142,18 @@ def test_joint_states_at_500_hz_best_effort_give_one_decision_per_chunk(tmp_path
             # from half a chunk after a decision: the window's edges lie between decisions, not on one
             start = decisions[-1] + HORIZON * DT_S / 2
             g.observer.spin_until(lambda: time.perf_counter() >= start, 5)
-            sent = counts[tp.JOINT_STATES]
+            sent = counts[topics.JOINT_STATES]
             g.observer.spin_for(window_s)
             in_window = sum(start < t <= start + window_s for t in decisions)
-            rate = (counts[tp.JOINT_STATES] - sent) / window_s
+            rate = (counts[topics.JOINT_STATES] - sent) / window_s
         finally:
             stop.set()
             driver.join(5)
         assert g.observer.wait_for_diagnostics("policy_node")
         diag = g.observer.diagnostics["policy_node"]
-        nan_pose = standard_messages(time.time_ns())[tp.EFFECTOR_POSE]
+        nan_pose = standard_messages(time.time_ns())[topics.EFFECTOR_POSE]
         nan_pose.pose.position.x = float("nan")
-        g.observer.publish(tp.EFFECTOR_POSE, nan_pose)
+        g.observer.publish(topics.EFFECTOR_POSE, nan_pose)
         assert g.observer.spin_until(lambda: g.observer.diagnostics["policy_node"].get("rejected_non_finite"), 10)
         assert g.alive("policy_node")
     per_chunk = window_s / (HORIZON * DT_S)   # 20 decisions in 5 s at h = 5, 20 Hz
@@ -173,7 +172,7 @@ def test_sim_time_freshness_and_a_stale_source_bring_the_watchdog_hold(tmp_path,
     timeout = 0.3
     data = standard_spec_data(1)
     for entry in data["observation"]:
-        entry["topic"] = entry["topic"].replace(tp.cube_pose(0), "relay/" + tp.cube_pose(0))
+        entry["topic"] = entry["topic"].replace(topics.cube_pose(0), "relay/" + topics.cube_pose(0))
     spec = tmp_path / "relayed.yaml"
     spec.write_text(yaml.safe_dump(data))
     with RosGraph(tmp_path) as g:
@@ -181,21 +180,21 @@ def test_sim_time_freshness_and_a_stale_source_bring_the_watchdog_hold(tmp_path,
 
         def relay(msg) -> None:
             if relaying[0]:
-                g.observer.publish("relay/" + tp.cube_pose(0), msg)
+                g.observer.publish("relay/" + topics.cube_pose(0), msg)
 
-        g.observer.subscribe(tp.cube_pose(0), PoseStamped, relay)
-        g.observer.subscribe(tp.LATENCY, Float32, lambda m: decisions.append(time.perf_counter()))
-        g.observer.subscribe(tp.HOLD, String, lambda m: holds.append((time.perf_counter(), json.loads(m.data))))
+        g.observer.subscribe(topics.cube_pose(0), PoseStamped, relay)
+        g.observer.subscribe(topics.LATENCY, Float32, lambda m: decisions.append(time.perf_counter()))
+        g.observer.subscribe(topics.HOLD, String, lambda m: holds.append((time.perf_counter(), json.loads(m.data))))
         # QoS by parameter, on both nodes: the node reads gripper/state reliably, the bridge offers effector/pose
         # best effort (which the node's best-effort default takes)
         g.start("policy_node", checkpoint=str(checkpoint), observation_spec=str(spec), command_interface="twist",
                 use_sim_time=True, max_observation_age=0.2, observation_timeout=timeout,
-                **tp.qos_overrides([tp.GRIPPER_STATE], "subscription", reliability="reliable"))
+                **topics.qos_overrides([topics.GRIPPER_STATE], "subscription", reliability="reliable"))
         g.start("sim_bridge", episodes=1, mode="realtime", command_interface="twist",
-                **tp.qos_overrides([tp.EFFECTOR_POSE], "publisher", reliability="best_effort"))
+                **topics.qos_overrides([topics.EFFECTOR_POSE], "publisher", reliability="best_effort"))
         assert g.observer.spin_until(lambda: len(decisions) >= 8, 90), g.log("policy_node")[-3000:]
         reliability = {(t, kind): {i.qos_profile.reliability for i in info(f"/{t}")}
-                       for t in (tp.GRIPPER_STATE, tp.EFFECTOR_POSE) for kind, info in
+                       for t in (topics.GRIPPER_STATE, topics.EFFECTOR_POSE) for kind, info in
                        (("sub", g.observer.node.get_subscriptions_info_by_topic),
                         ("pub", g.observer.node.get_publishers_info_by_topic))}
         relaying[0] = False
@@ -206,10 +205,10 @@ def test_sim_time_freshness_and_a_stale_source_bring_the_watchdog_hold(tmp_path,
         policy, bridge = g.observer.diagnostics["policy_node"], g.observer.diagnostics["sim_bridge"]
     waited_ms = (holds[0][0] - last_decision) * 1e3
     print(json.dumps({"last_decision_to_hold_ms": round(waited_ms, 1), "stale_ticks": policy.get("stale_ticks")}))
-    assert reliability == {(tp.GRIPPER_STATE, "sub"): {ReliabilityPolicy.RELIABLE},
-                           (tp.GRIPPER_STATE, "pub"): {ReliabilityPolicy.RELIABLE},
-                           (tp.EFFECTOR_POSE, "sub"): {ReliabilityPolicy.BEST_EFFORT},
-                           (tp.EFFECTOR_POSE, "pub"): {ReliabilityPolicy.BEST_EFFORT}}, reliability
+    assert reliability == {(topics.GRIPPER_STATE, "sub"): {ReliabilityPolicy.RELIABLE},
+                           (topics.GRIPPER_STATE, "pub"): {ReliabilityPolicy.RELIABLE},
+                           (topics.EFFECTOR_POSE, "sub"): {ReliabilityPolicy.BEST_EFFORT},
+                           (topics.EFFECTOR_POSE, "pub"): {ReliabilityPolicy.BEST_EFFORT}}, reliability
     assert [h["reason"] for _, h in holds] == ["watchdog"]
     assert timeout * 1e3 - 10 <= waited_ms <= timeout * 1e3 + DT_S * 1e3, waited_ms
     assert int(policy["stale_ticks"]) >= 1 and int(policy["watchdog_holds"]) == 1

@@ -31,3 +31,23 @@ def test_screen_scores_the_end_of_each_curve_and_chooses_per_method(tmp_path, ca
     text = (out / "screen.md").read_text()
     assert "0.90 (running)" in text and text.count("**yes**") == 2
     assert main(["screen", str(tmp_path), "--last", "0"]) == 2
+
+
+@pytest.mark.unit
+def test_the_rerun_grid_carries_each_chosen_configuration(tmp_path):
+    """`--rerun-grid`: a sweep grid of seeds x the chosen methods, each with its chosen trial's screened knobs, which
+    the sweep's grid expansion turns into one train command per cell."""
+    from trainer.studies.sweep import expand_grid
+
+    _trial(tmp_path, "a", "preflow", 3.0, [(10, 0.1), (20, 0.1)])
+    _trial(tmp_path, "b", "preflow", 10.0, [(10, 0.2), (20, 0.45)])
+    _trial(tmp_path, "d", "editor", 3.0, [(10, 0.0), (20, 0.2)])
+    grid_file = tmp_path / "rerun" / "grid.yaml"
+    assert main(["screen", str(tmp_path), "--rerun-grid", str(grid_file), "--seeds", "0,1"]) == 0
+    spec = yaml.safe_load(grid_file.read_text())
+    assert spec["grid"] == {"seed": [0, 1], "method": ["preflow", "editor"]}
+    assert spec["per_value"]["method"]["preflow"] == {"agent.num_proposals": 8, "agent.tau": 10.0}
+    assert spec["per_value"]["method"]["editor"] == {"agent.num_proposals": 1, "agent.tau": 3.0}
+    assert spec["screened"]["preflow"]["run"] == str(tmp_path / "b")
+    cells = expand_grid(spec["grid"], {}, {k: {str(v): o for v, o in t.items()} for k, t in spec["per_value"].items()})
+    assert {"seed": "1", "method": "preflow", "agent.num_proposals": "8", "agent.tau": "10.0"} in cells

@@ -82,7 +82,22 @@ def markdown(trials: list[ScreenTrial], last: int) -> str:
     return "\n".join(lines) + "\n"
 
 
-def screen(paths: list[Path], last: int = 2, out: Path | None = None) -> dict:
+def rerun_grid(trials: list[ScreenTrial], last: int, seeds: list[int]) -> dict:
+    """A `preflow sweep` grid file for the comparison rerun: seeds x the chosen trials' methods, each method with
+    the chosen trial's values of every knob the screen varied (`per_value`), on the chosen trials' recipe. A chosen
+    trial copied in as its method's `seed=S` cell (its own seed) resumes from its offline end into the online phase."""
+    best, keys = choose(trials, last), differing(trials)
+    if not best:
+        raise ConfigError("no screening trial has finished: nothing to rerun")
+    methods = {t.knobs["agent.method"]: t for t in best.values()}
+    return {"grid": {"seed": seeds, "method": list(methods)},
+            "per_value": {"method": {m: {k: t.knobs[k] for k in keys if k in t.knobs} for m, t in methods.items()}},
+            "screened": {m: {"run": str(t.path), "score": t.score(last), "seed": t.knobs.get("seed")}
+                         for m, t in methods.items()}}
+
+
+def screen(paths: list[Path], last: int = 2, out: Path | None = None, rerun: Path | None = None,
+           seeds: tuple[int, ...] = (0, 1)) -> dict:
     if last < 1:
         raise ConfigError(f"--last must be at least 1, got {last}")
     trials = [load(d) for d in run_directories(paths)]
@@ -92,6 +107,10 @@ def screen(paths: list[Path], last: int = 2, out: Path | None = None) -> dict:
         out.mkdir(parents=True, exist_ok=True)
         (out / "screen.md").write_text(text)
     best = choose(trials, last)
+    if rerun is not None:
+        rerun.parent.mkdir(parents=True, exist_ok=True)
+        rerun.write_text("# Written by preflow screen: the comparison rerun of the chosen configurations\n"
+                         + yaml.safe_dump(rerun_grid(trials, last, list(seeds)), sort_keys=False))
     return {"last": last, "knobs": differing(trials),
             "trials": [{"run": str(t.path), "method": t.method, "curve": t.curve, "score": t.score(last),
                         "finished": t.finished, "chosen": best.get(t.method) is t} for t in trials],
@@ -102,7 +121,11 @@ def add_arguments(p) -> None:
     p.add_argument("paths", nargs="+", help="a sweep directory (one run directory per trial) or run directories")
     p.add_argument("--last", type=int, default=2, help="validation evaluations averaged into a trial's score")
     p.add_argument("--out", help="write screen.md here")
+    p.add_argument("--rerun-grid", metavar="YAML", help="write a `preflow sweep` grid file: --seeds x each method's "
+                                                        "chosen configuration (its knobs as per_value)")
+    p.add_argument("--seeds", default="0,1", help="the rerun grid's seeds (default 0,1)")
 
 
 def run(args) -> dict:
-    return screen([Path(p).expanduser() for p in args.paths], args.last, Path(args.out) if args.out else None)
+    return screen([Path(p).expanduser() for p in args.paths], args.last, Path(args.out) if args.out else None,
+                  Path(args.rerun_grid) if args.rerun_grid else None, tuple(int(s) for s in args.seeds.split(",")))

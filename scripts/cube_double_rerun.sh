@@ -1,0 +1,43 @@
+#!/usr/bin/env bash
+# Issue 32's rerun of the equal-budget comparison: each method's configuration as `preflow screen` chose it from the
+# offline screening (scripts/cube_double_screen.sh), 2 seeds each, the recipe's 50k offline steps + 50k online env
+# steps, the same data, networks and test seeds, as one resumable `preflow sweep`, then `preflow compare`.
+#   SCREEN=~/preflow-runs/cube-double-screen RUNS=~/preflow-runs/cube-double-rerun \
+#       DATA=~/preflow-data/cube-double-1000 bash scripts/cube_double_rerun.sh
+# Seed 0 of each method is its chosen screening trial itself (seed 0, the same config and 50k offline steps): it is
+# copied in and resumes from its offline end into the online phase, so the screen's offline work is not repeated.
+# Rerun the same command after an interruption: finished trials are skipped, the others resume.
+set -euo pipefail
+ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+# shellcheck disable=SC1091
+. "$ROOT/scripts/setup_env.sh"
+cd "$ROOT"
+export OMP_NUM_THREADS=1
+SCREEN="${SCREEN:-$ROOT/runs/cube-double-screen}"
+RUNS="${RUNS:-$ROOT/runs/cube-double-rerun}"
+DATA="${DATA:-$ROOT/data/cube-double-1000}"
+RECIPE=$ROOT/trainer/configs/embedded/cube-double-task1.yaml
+OUT=docs/results/cube-double
+in_netns() { unshare --net sh -c 'ip link set lo up && exec "$@"' sh "$@"; }
+
+# The screen's data (its digest is checked by scripts/cube_double_screen.sh): the rerun trains on the same file.
+SCREEN_DATA_SHA256=$(awk -F= '/^SCREEN_DATA_SHA256=/ {print $2}' scripts/cube_double_screen.sh)
+got=$(python -c "from trainer.data.generate import content_digest as d; print(d('$DATA/cube-double-play-v0.npz'))")
+if [ "$got" != "$SCREEN_DATA_SHA256" ]; then
+    echo "error: $DATA holds other data (sha256 $got) than the screen trained on ($SCREEN_DATA_SHA256)" >&2
+    exit 2
+fi
+mkdir -p "$RUNS"
+preflow screen "$SCREEN" --out $OUT/screen --json $OUT/screen/screen.json --rerun-grid "$RUNS/grid.yaml" --seeds 0,1
+for method in $(python -c "import yaml; print(' '.join(yaml.safe_load(open('$RUNS/grid.yaml'))['grid']['method']))"); do
+    src=$(python -c "import yaml; print(yaml.safe_load(open('$RUNS/grid.yaml'))['screened']['$method']['run'])")
+    dst="$RUNS/seed=0__method=$method"
+    if [ ! -d "$dst" ]; then
+        [ "$(awk '/^seed:/ {print $2; exit}' "$src/config.yaml")" = 0 ] || { echo "error: $src is not seed 0" >&2; exit 2; }
+        cp -r "$src" "$dst" && rm -f "$dst/summary.json"  # unfinished for the sweep: it resumes into online
+    fi
+done
+in_netns preflow sweep --grid-file "$RUNS/grid.yaml" --workers 2 --set config="$RECIPE" \
+    --set dataset_path="$DATA/cube-double-play-v0.npz" --out "$RUNS"
+preflow compare "$RUNS" --episodes 100 --seed 0 --out $OUT/rerun --json $OUT/rerun/comparison.json
+preflow report "$RUNS" --out $OUT/rerun/curves --json $OUT/rerun/curves/report.json
