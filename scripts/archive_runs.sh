@@ -4,8 +4,9 @@
 # Per trial: config.yaml, segments.jsonl, the logs (metrics.csv, eval.csv, the sweep's train.log tail), the
 # evaluation caches (test-eval/, select-eval/) and the offline-end snapshot (snapshots/step_<steps>, which
 # `preflow compare` evaluates). A finished trial (summary.json) keeps its final weights only (checkpoint/
-# without the optimizer and replay state); a trial in flight keeps its whole resumable checkpoint (weights,
-# Adam, RNG, online replay). The trials matching the optional third argument (a shell pattern) also keep
+# without the optimizer and replay state); a trial in flight, and a finished offline-only one (online_steps 0: a
+# screening trial, which scripts/cube_double_rerun.sh resumes into the online phase), keeps its whole resumable
+# checkpoint (weights, Adam, RNG, online replay). The trials matching the optional third argument (a shell pattern) also keep
 # their online-phase snapshots, which `preflow select` chooses among. Other snapshots are left out: they are
 # not needed to resume, and the archive must stay small (a session may submit at most 256 MiB of diffs).
 # Run it once per session with the trials paused (kill -STOP their `preflow train` processes, -CONT after): a
@@ -43,7 +44,8 @@ for run in "$SRC"/*/; do
   fi
   [ -d "$run/checkpoint" ] || continue
   mkdir -p "$out/checkpoint"
-  if [ -f "$run/summary.json" ]; then
+  online_steps=$(awk '/^online_steps:/ {print $2; exit}' "$run/config.yaml")
+  if [ -f "$run/summary.json" ] && [ "${online_steps:-0}" != 0 ]; then
     cp "$run/checkpoint/model.safetensors" "$run/checkpoint/config.json" "$out/checkpoint/"
   else
     cp "$run/checkpoint/"* "$out/checkpoint/"

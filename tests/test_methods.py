@@ -132,6 +132,18 @@ def test_online_finetuning_with_resume(tiny_dataset, tmp_path):
     assert state["meta"]["train_seconds"] > 0
 
 
+def test_a_finished_offline_only_run_resumes_into_the_online_phase(tiny_dataset, tmp_path):
+    """A screening trial (offline only, finished) goes online with --resume and more online steps: the comparison
+    rerun's seed 0 (scripts/cube_double_rerun.sh) continues it instead of training its offline phase again."""
+    common = dict(steps=10, eval_interval=40, log_interval=10, save_interval=10, online_warmup=20, eval_episodes=1)
+    first = train(tiny_config(tiny_dataset, tmp_path, online_steps=0, **common), progress=False)
+    assert (first["steps"], first["env_steps"]) == (10, 0)
+    summary = train(tiny_config(tiny_dataset, tmp_path, online_steps=40, **common), resume=True, progress=False)
+    assert (summary["steps"], summary["env_steps"]) == (10 + 20, 40)
+    segments = [json.loads(line) for line in (tmp_path / "segments.jsonl").read_text().splitlines()]
+    assert [(s["step"], s["env_steps"]) for s in segments] == [(0, 0), (10, 0)]
+
+
 def test_online_share_and_fractional_utd(tiny_dataset, tmp_path):
     """utd 0.25 takes one update every 4 env steps after the warm-up; online_share draws that fraction of
     each batch from the online rows, and no sampled chunk crosses the offline/online boundary."""
