@@ -14,13 +14,14 @@ checks each bag against the checkpoint: task, sizes, family); the trainer gets t
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
+from dataclasses import MISSING, dataclass
 from pathlib import Path
 
 from preflow_ros.bags.transitions import FAMILY_KEYS, Expectation, load_bag_transitions
 from trainer.checkpoint import read_config
 from trainer.data.episodes import DecisionBuffer, UnionSampler
 from trainer.errors import ConfigError
+from trainer.field_help import add_field_argument, described
 from trainer.run_config import add_train_arguments, config_from_args
 from trainer.train import TrainingData, dataset_training_data, train
 
@@ -29,11 +30,24 @@ ACCEPTS_OVERRIDES = True  # `--agent.x V` as for `preflow train`
 
 @dataclass
 class BagOptions:
-    paths: str                          # bag files or directories, comma-separated
-    include_incomplete: bool = False    # also crashed episodes (.incomplete.mcap, .mcap.partial)
-    skip_bad: bool = False              # skip unusable bags (listed in bags.json) instead of stopping
-    any_checkpoint: bool = False        # keep episodes recorded by a checkpoint of another family
-    share: float | None = None          # fraction of each batch from the bags (RLPD); None = uniform
+    """Which recorded episodes a fine-tune uses, and how much of each batch they make (`--bags-*`)."""
+
+    paths: str = described(MISSING, "episode bags: directories or .mcap files, comma-separated")
+    include_incomplete: bool = described(False, "also use crashed episodes (.incomplete.mcap, .mcap.partial)")
+    skip_bad: bool = described(False, "skip unusable bags (listed in bags.json) instead of stopping")
+    any_checkpoint: bool = described(False, "keep episodes recorded by a checkpoint of another family (method, "
+                                            "sizes, horizon)")
+    share: float | None = described(None, "with --dataset-path: fraction of each batch from the bags (0.5: RLPD's "
+                                          "symmetric sampling)")
+
+
+def add_bag_arguments(p) -> None:
+    """`--bags`, `--bags-incomplete`, ... for the commands that fine-tune on bags (`finetune`, `improve`)."""
+    add_field_argument(p, BagOptions, "paths", "--bags", required=True, unset=None)
+    for name, flag in (("include_incomplete", "--bags-incomplete"), ("skip_bad", "--bags-skip-bad"),
+                       ("any_checkpoint", "--bags-any-checkpoint")):
+        add_field_argument(p, BagOptions, name, flag, action="store_true", default=False, unset=None)
+    add_field_argument(p, BagOptions, "share", "--bags-share", type=float, unset="default: uniform over both")
 
 
 def bag_training_data(cfg, bags: BagOptions):
@@ -73,14 +87,7 @@ def add_arguments(p) -> None:
     add_train_arguments(p)
     p.add_argument("--checkpoint", default=None, help="the checkpoint to fine-tune (a shipped policy's name or a "
                                                       "directory); required")
-    p.add_argument("--bags", required=True, help="episode bags: directories or .mcap files, comma-separated")
-    p.add_argument("--bags-incomplete", action="store_true", help="also use crashed episodes (.incomplete.mcap)")
-    p.add_argument("--bags-skip-bad", action="store_true", help="skip unusable bags (listed in bags.json)")
-    p.add_argument("--bags-any-checkpoint", action="store_true",
-                   help="keep episodes recorded by a checkpoint of another family (method, sizes, horizon)")
-    p.add_argument("--bags-share", type=float, default=None,
-                   help="with --dataset-path: fraction of each batch from the bags (default: uniform over both)")
-
+    add_bag_arguments(p)
 
 def run(args) -> dict:
     if args.bags_share is not None and not 0 < args.bags_share < 1:

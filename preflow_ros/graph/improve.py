@@ -27,6 +27,7 @@ from preflow_ros.bags.reader import read_episode
 from preflow_ros.graph import demo
 from trainer.errors import ConfigError
 from trainer.evaluation import evaluate
+from trainer.field_help import add_field_argument
 from trainer.policy import EMBEDDED_POLICY, Policy
 from trainer.run_config import train_config
 from trainer.train import train
@@ -44,9 +45,7 @@ def add_arguments(p) -> None:
     p.add_argument("--seed", type=int, default=100_000, help="base seed of the served episodes")
     p.add_argument("--eval-episodes", type=int, default=50)
     p.add_argument("--eval-seed", type=int, default=EVAL_SEED)
-    p.add_argument("--bags-share", type=float, default=0.5,
-                   help="fraction of each batch from the recorded episodes when --dataset-path is given "
-                        "(RLPD's symmetric sampling; default 0.5)")
+    add_field_argument(p, BagOptions, "share", "--bags-share", type=float, default=0.5, unset="default 0.5")
     p.add_argument("--control", action="store_true", help="no new data: fine-tune on --dataset-path alone")
     p.add_argument("--threads", type=int, default=1, help="torch threads for fine-tuning and evaluation")
     p.add_argument("--device", default="auto", metavar="auto|cpu|cuda|cuda:N",
