@@ -5,8 +5,8 @@ bounds. The sim bridge declares them read-only and reads them at start-up (a bad
 with one clear message); the lifecycle policy node keeps them writable while unconfigured and reads
 them at configure (`read`), so a supervisor can fix a value and configure again. A row with
 `numbers=True` is a list of numbers (a YAML list, or one number): it defaults to unset (None), as ROS
-parameter files cannot hold an empty list. The YAML files under `config/` mirror these tables; a test
-keeps the two in sync.
+parameter files cannot hold an empty list. The YAML files under `config/` are written from these tables
+(`params_file`, scripts/write_param_files.py); a test keeps the two equal.
 """
 from __future__ import annotations
 
