@@ -5,9 +5,9 @@ trainer/agents/knobs.py; trainer/field_help.py) and adds only what its unset val
 No ROS here, so whatever must know what a parameter meant can read it: the node declares and reads the table
 (preflow_ros/policy_node.py through preflow_ros/managed_node.py), `config/policy_node.yaml` is generated from it
 (scripts/write_param_files.py; a test keeps the two equal), and replay reads a bag's recorded values over these
-defaults (`recorded_params`), so a bag written before a parameter existed replays with the value the node had then. What the values do to a decision
-(the policy's overrides, the runtime, the limits) is preflow_ros/policy_runtime.py's `load_policy` and
-`PolicyRuntime.from_params`, which both call.
+defaults (`recorded_params`), so a bag written before a parameter existed replays with the value the node had then.
+What the values do to a decision (the policy's overrides, the runtime, the limits) is
+preflow_ros/policy_runtime.py's `load_policy` and `PolicyRuntime.from_params`, which both call.
 
 Durations share one rule: 0 is off (no timeout, no minimum, no wait, no age bound) and a negative value, where a
 parameter allows one, is derived from the policy or the node's own measurements (`observation_timeout`: two chunk
