@@ -2,8 +2,8 @@
 # Copy a grid's trials into runs-archive/ so the next session (on any machine) resumes them.
 #   bash scripts/archive_runs.sh ~/preflow-runs/cube-double runs-archive/cube-double ['seed=0__method=preflow']
 # Per trial: config.yaml, segments.jsonl, the logs (metrics.csv, eval.csv, the sweep's train.log tail), the
-# evaluation caches (test-eval/, select-eval/) and the offline-end snapshot (snapshots/step_<steps>, which
-# `preflow compare` evaluates). A finished trial (summary.json) keeps its final weights only (checkpoint/
+# evaluation caches (test-eval/, select-eval/, screen-eval/) and the offline-end snapshot
+# (snapshots/step_<steps>, which `preflow compare` evaluates). A finished trial (summary.json) keeps its final weights only (checkpoint/
 # without the optimizer and replay state); a trial in flight, and a finished offline-only one (online_steps 0: a
 # screening trial, which scripts/cube_double_rerun.sh resumes into the online phase), keeps its whole resumable
 # checkpoint (weights, Adam, RNG, online replay). The trials matching the optional third argument (a shell pattern) also keep
@@ -27,7 +27,7 @@ for run in "$SRC"/*/; do
     [ -f "$run/$f" ] && cp "$run/$f" "$out/"
   done
   [ -f "$run/train.log" ] && tail -c 20000 "$run/train.log" > "$out/train.log.tail"
-  for d in test-eval select-eval; do
+  for d in test-eval select-eval screen-eval; do
     [ -d "$run/$d" ] && cp -r "$run/$d" "$out/"
   done
   steps=$(awk '/^steps:/ {print $2; exit}' "$run/config.yaml")

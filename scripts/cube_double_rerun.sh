@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Issue 32's rerun of the equal-budget comparison: each method's configuration as `preflow screen` chose it from the
-# offline screening (scripts/cube_double_screen.sh), 2 seeds each, the recipe's 50k offline steps + 50k online env
+# offline screening (scripts/cube_double_screen.sh; each finished trial scored on the same 100 validation episodes
+# from its offline end, about 10 min of a core each), 2 seeds each, the recipe's 50k offline steps + 50k online env
 # steps, the same data, networks and test seeds, as one resumable `preflow sweep`, then `preflow compare`.
 #   SCREEN=~/preflow-runs/cube-double-screen RUNS=~/preflow-runs/cube-double-rerun \
 #       DATA=~/preflow-data/cube-double-1000 bash scripts/cube_double_rerun.sh
@@ -28,7 +29,8 @@ if [ "$got" != "$SCREEN_DATA_SHA256" ]; then
     exit 2
 fi
 mkdir -p "$RUNS"
-preflow screen "$SCREEN" --out $OUT/screen --json $OUT/screen/screen.json --rerun-grid "$RUNS/grid.yaml" --seeds 0,1
+preflow screen "$SCREEN" --episodes 100 --seed 10000 --out $OUT/screen --json $OUT/screen/screen.json \
+    --rerun-grid "$RUNS/grid.yaml" --seeds 0,1
 for method in $(python -c "import yaml; print(' '.join(yaml.safe_load(open('$RUNS/grid.yaml'))['grid']['method']))"); do
     src=$(python -c "import yaml; print(yaml.safe_load(open('$RUNS/grid.yaml'))['screened']['$method']['run'])")
     dst="$RUNS/seed=0__method=$method"

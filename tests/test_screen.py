@@ -51,3 +51,35 @@ def test_the_rerun_grid_carries_each_chosen_configuration(tmp_path):
     assert spec["screened"]["preflow"]["run"] == str(tmp_path / "b")
     cells = expand_grid(spec["grid"], {}, {k: {str(v): o for v, o in t.items()} for k, t in spec["per_value"].items()})
     assert {"seed": "1", "method": "preflow", "agent.num_proposals": "8", "agent.tau": "10.0"} in cells
+
+
+def test_screen_scores_finished_trials_on_their_own_validation_episodes(tiny_checkpoint, tmp_path, capsys):
+    """`--episodes N`: each finished trial's offline end plays N validation episodes (the same for all), that
+    score decides, and the evaluations are cached beside the run: a second screen plays nothing."""
+    import shutil
+
+    from trainer.checkpoint import read_config
+
+    steps = int(read_config(tiny_checkpoint)["step"])
+    for name, curve in (("lucky", [(steps, 0.9)]), ("plain", [(steps, 0.0)])):
+        run = tmp_path / "screen" / name
+        shutil.copytree(tiny_checkpoint, run / "checkpoint")
+        (run / "config.yaml").write_text(yaml.safe_dump({"env": read_config(tiny_checkpoint)["env"], "steps": steps,
+                                                         "online_steps": 0, "seed": 0,
+                                                         "agent": {"method": "preflow", "refinement": "flow",
+                                                                   "num_proposals": 1, "tau": float(len(name))}}))
+        (run / "eval.csv").write_text("step,phase,env_steps,success\n" + "".join(f"{s},offline,0,{v}\n"
+                                                                                 for s, v in curve))
+        (run / "summary.json").write_text("{}")
+    args = ["screen", str(tmp_path / "screen"), "--episodes", "2", "--seed", "10000",
+            "--json", str(tmp_path / "s.json")]
+    assert main(args) == 0
+    result = json.loads((tmp_path / "s.json").read_text())
+    assert all(t["evaluated"]["episodes"] == 2 and t["evaluated"]["seed"] == 10000 for t in result["trials"])
+    # the same weights on the same episodes: equal scores, whatever the curves said
+    assert len({t["score"] for t in result["trials"]}) == 1
+    records = sorted((tmp_path / "screen").glob("*/screen-eval/*.json"))
+    assert len(records) == 2
+    written = [(r.stat().st_ino, r.stat().st_mtime_ns) for r in records]
+    assert main(args) == 0
+    assert [(r.stat().st_ino, r.stat().st_mtime_ns) for r in records] == written  # read back, not played again

@@ -9,6 +9,11 @@ what the run has learned, not a lucky draw), and the best-scoring trial of each 
 training is listed with its curve so far and is not chosen until it reaches its last offline step. The knobs that
 differ between trials are read from their resolved config.yaml, so the table says what each trial changed.
 
+With `--episodes N` each finished trial is scored instead on N validation episodes of its own, played from its
+offline end (the same episodes for every trial, so the scores are paired): the decision that sends one
+configuration online then rests on N episodes, not on the 2 x 20 at the end of a curve. Those evaluations are
+cached in `RUN/screen-eval/` (trainer/studies/eval_cache.py), so a rerun plays only what is new.
+
 Writes `<out>/screen.md`: one row per trial (its differing knobs, the curve, the score, chosen or not).
 """
 from __future__ import annotations
@@ -34,12 +39,15 @@ class ScreenTrial:
     steps: int
     knobs: dict          # flattened config
     curve: list[tuple[int, float]]  # (step, validation success), offline evaluations only
+    evaluated: dict | None = None   # `--episodes`: its offline end on that many validation episodes
 
     @property
     def finished(self) -> bool:
         return bool(self.curve) and self.curve[-1][0] >= self.steps
 
     def score(self, last: int) -> float | None:
+        if self.evaluated is not None:
+            return self.evaluated["success"]
         return sum(s for _, s in self.curve[-last:]) / len(self.curve[-last:]) if self.curve else None
 
 
@@ -48,6 +56,20 @@ def load(run: Path) -> ScreenTrial:
     rows = read_csv(run / "eval.csv") if (run / "eval.csv").exists() else []
     curve = [(int(float(r["step"])), float(r["success"])) for r in rows if r["phase"] == "offline"]
     return ScreenTrial(run, method_label(cfg), int(cfg["steps"]), flatten(cfg), curve)
+
+
+def evaluate_finished(trials: list[ScreenTrial], episodes: int, seed: int, progress: bool = False) -> None:
+    """Score each finished trial on `episodes` validation episodes from `seed`, played from its offline end."""
+    from trainer.policy import Policy
+    from trainer.studies.compare import load_trial, offline_end
+    from trainer.studies.eval_cache import cached_evaluation
+
+    for t in trials:
+        path = offline_end(load_trial(t.path)) if t.finished else None
+        if path is not None:
+            t.evaluated = cached_evaluation(t.path / "screen-eval", path, episodes, seed,
+                                            lambda p=path: Policy.load(p), progress=progress)
+            print(f"{t.path.name}: {t.evaluated['success']:.2f} on {episodes} validation episodes", flush=True)
 
 
 def differing(trials: list[ScreenTrial]) -> list[str]:
@@ -64,11 +86,24 @@ def choose(trials: list[ScreenTrial], last: int) -> dict[str, ScreenTrial]:
     return best
 
 
+def _score_text(t: ScreenTrial, score: float | None) -> str:
+    if score is None:
+        return ""
+    if t.evaluated is not None:
+        lo, hi = t.evaluated["ci95"]
+        return f"{score:.2f} [{lo:.2f}, {hi:.2f}]"
+    return f"{score:.2f}" + ("" if t.finished else " (running)")
+
+
 def markdown(trials: list[ScreenTrial], last: int) -> str:
     keys, best = differing(trials), choose(trials, last)
     steps = sorted({s for t in trials for s, _ in t.curve})
+    evaluated = [t.evaluated for t in trials if t.evaluated is not None]
+    rule = (f"score = success on {evaluated[0]['episodes']} validation episodes from seed {evaluated[0]['seed']}, "
+            "played from each finished trial's offline end (the same episodes for every trial)" if evaluated
+            else f"score = mean of the last {last}")
     lines = [f"Offline screening: validation success (20 episodes per evaluation, seeds 10000+) every evaluation; "
-             f"score = mean of the last {last}; the best finished trial of each method is chosen.", "",
+             f"{rule}; the best finished trial of each method is chosen.", "",
              "| trial | method | " + " | ".join(k.removeprefix("agent.") for k in keys) + " | "
              + " | ".join(f"{s // 1000}k" for s in steps) + " | score | chosen |",
              "|---" * (4 + len(keys) + len(steps)) + "|"]
@@ -77,7 +112,7 @@ def markdown(trials: list[ScreenTrial], last: int) -> str:
         score = t.score(last)
         lines.append(f"| {t.path.name} | {t.method} | " + " | ".join(str(t.knobs.get(k, "")) for k in keys) + " | "
                      + " | ".join(f"{at[s]:.2f}" if s in at else "" for s in steps) + " | "
-                     + ("" if score is None else f"{score:.2f}" + ("" if t.finished else " (running)")) + " | "
+                     + _score_text(t, score) + " | "
                      + ("**yes**" if best.get(t.method) is t else "") + " |")
     return "\n".join(lines) + "\n"
 
@@ -97,10 +132,12 @@ def rerun_grid(trials: list[ScreenTrial], last: int, seeds: list[int]) -> dict:
 
 
 def screen(paths: list[Path], last: int = 2, out: Path | None = None, rerun: Path | None = None,
-           seeds: tuple[int, ...] = (0, 1)) -> dict:
+           seeds: tuple[int, ...] = (0, 1), episodes: int = 0, seed: int = 10000) -> dict:
     if last < 1:
         raise ConfigError(f"--last must be at least 1, got {last}")
     trials = [load(d) for d in run_directories(paths)]
+    if episodes > 0:
+        evaluate_finished(trials, episodes, seed)
     text = markdown(trials, last)
     print(text)
     if out is not None:
@@ -113,7 +150,8 @@ def screen(paths: list[Path], last: int = 2, out: Path | None = None, rerun: Pat
                          + yaml.safe_dump(rerun_grid(trials, last, list(seeds)), sort_keys=False))
     return {"last": last, "knobs": differing(trials),
             "trials": [{"run": str(t.path), "method": t.method, "curve": t.curve, "score": t.score(last),
-                        "finished": t.finished, "chosen": best.get(t.method) is t} for t in trials],
+                        "evaluated": t.evaluated, "finished": t.finished, "chosen": best.get(t.method) is t}
+                       for t in trials],
             "chosen": {m: str(t.path) for m, t in best.items()}}
 
 
@@ -124,8 +162,12 @@ def add_arguments(p) -> None:
     p.add_argument("--rerun-grid", metavar="YAML", help="write a `preflow sweep` grid file: --seeds x each method's "
                                                         "chosen configuration (its knobs as per_value)")
     p.add_argument("--seeds", default="0,1", help="the rerun grid's seeds (default 0,1)")
+    p.add_argument("--episodes", type=int, default=0, help="score each finished trial on this many validation "
+                                                           "episodes from its offline end (default 0: the curve)")
+    p.add_argument("--seed", type=int, default=10000, help="first seed of those episodes (validation: 10000+)")
 
 
 def run(args) -> dict:
     return screen([Path(p).expanduser() for p in args.paths], args.last, Path(args.out) if args.out else None,
-                  Path(args.rerun_grid) if args.rerun_grid else None, tuple(int(s) for s in args.seeds.split(",")))
+                  Path(args.rerun_grid) if args.rerun_grid else None, tuple(int(s) for s in args.seeds.split(",")),
+                  args.episodes, args.seed)
