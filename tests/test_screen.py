@@ -83,3 +83,17 @@ def test_screen_scores_finished_trials_on_their_own_validation_episodes(tiny_che
     written = [(r.stat().st_ino, r.stat().st_mtime_ns) for r in records]
     assert main(args) == 0
     assert [(r.stat().st_ino, r.stat().st_mtime_ns) for r in records] == written  # read back, not played again
+
+
+@pytest.mark.unit
+def test_equal_successes_are_decided_by_the_mean_return_of_the_same_episodes(tmp_path):
+    from trainer.studies.screen import choose, load
+
+    for name in ("a", "b"):
+        _trial(tmp_path, name, "preflow", 3.0, [(10, 0.0), (20, 0.0)])
+    a, b = load(tmp_path / "a"), load(tmp_path / "b")
+    a.evaluated = {"success": 0.0, "mean_return": -900.0, "ci95": [0.0, 0.04]}
+    b.evaluated = {"success": 0.0, "mean_return": -700.0, "ci95": [0.0, 0.04]}   # one cube placed for longer
+    assert choose([a, b], last=2)["PReFlow (K=8)"] is b
+    b.evaluated = {"success": 0.0, "ci95": [0.0, 0.04]}                          # an older record: no return
+    assert choose([a, b], last=2)["PReFlow (K=8)"] is a

@@ -66,7 +66,8 @@ def cached_evaluation(cache_dir: str | Path | None, checkpoint: str | Path, epis
     result = evaluate(load(), episodes=episodes, seed=seed, progress=progress, batch=batch)
     record = {"step": step, "seed": seed, "episodes": episodes, "K": k, "delta": delta,
               "success": result.success_rate, "ci95": list(result.success_ci95),
-              "mean_length": result.mean_episode_length, "successes": result.successes,
+              "mean_length": result.mean_episode_length, "mean_return": result.mean_return,
+              "successes": result.successes,
               "checkpoint": str(checkpoint), "fingerprint": prints, "simulator": sim}
     if path is not None:
         with atomic_file(path) as f:

@@ -11,7 +11,8 @@ differ between trials are read from their resolved config.yaml, so the table say
 
 With `--episodes N` each finished trial is scored instead on N validation episodes of its own, played from its
 offline end (the same episodes for every trial, so the scores are paired): the decision that sends one
-configuration online then rests on N episodes, not on the 2 x 20 at the end of a curve. Those evaluations are
+configuration online then rests on N episodes, not on the 2 x 20 at the end of a curve. Equal successes (none,
+on a hard task early on) are decided by those episodes' mean return (`rank`). Those evaluations are
 cached in `RUN/screen-eval/` (trainer/studies/eval_cache.py), so a rerun plays only what is new.
 
 Writes `<out>/screen.md`: one row per trial (its differing knobs, the curve, the score, chosen or not).
@@ -78,10 +79,17 @@ def differing(trials: list[ScreenTrial]) -> list[str]:
     return [k for k in keys if len({repr(t.knobs.get(k)) for t in trials}) > 1]
 
 
+def rank(t: ScreenTrial, last: int) -> tuple[float, float]:
+    """A trial's score, then, on its own evaluated episodes, their mean return: where no episode or the same number
+    succeed (a hard task early on), the return still tells more time spent with part of the task done."""
+    tie = t.evaluated.get("mean_return", float("-inf")) if t.evaluated is not None else float("-inf")
+    return t.score(last), tie
+
+
 def choose(trials: list[ScreenTrial], last: int) -> dict[str, ScreenTrial]:
     best: dict[str, ScreenTrial] = {}
     for t in trials:
-        if t.finished and (t.method not in best or t.score(last) > best[t.method].score(last)):
+        if t.finished and (t.method not in best or rank(t, last) > rank(best[t.method], last)):
             best[t.method] = t
     return best
 
@@ -91,7 +99,8 @@ def _score_text(t: ScreenTrial, score: float | None) -> str:
         return ""
     if t.evaluated is not None:
         lo, hi = t.evaluated["ci95"]
-        return f"{score:.2f} [{lo:.2f}, {hi:.2f}]"
+        ret = t.evaluated.get("mean_return")
+        return f"{score:.2f} [{lo:.2f}, {hi:.2f}]" + ("" if ret is None else f", return {ret:.0f}")
     return f"{score:.2f}" + ("" if t.finished else " (running)")
 
 
