@@ -140,3 +140,12 @@ def test_grid_values_carry_their_own_settings_and_the_comparison_grid_parses(tmp
     assert "agent.kappa" not in by_method["preflow"]  # the recipe's kappa 0.7 and K = 8
     recipe = yaml.safe_load((root / spec["base"]["config"].split("/")[-1]).read_text())
     assert recipe["agent"]["kappa"] == 0.7 and recipe["agent"]["num_proposals"] == 8
+
+
+@pytest.mark.unit
+def test_a_set_value_keeps_its_commas_while_a_grid_value_splits_on_them():
+    """`--set agent.hidden=32,32` is one value for every trial (it used to keep only the `32` before the comma)."""
+    from trainer.studies.sweep import parse_assignments
+
+    assert parse_assignments(["agent.hidden=32,32"], split=False) == {"agent.hidden": ["32,32"]}
+    assert parse_assignments(["seed=0,1"]) == {"seed": ["0", "1"]}

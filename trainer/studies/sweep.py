@@ -36,13 +36,15 @@ import yaml
 from trainer.errors import ConfigError
 
 
-def parse_assignments(items: list[str] | None) -> dict[str, list[str]]:
+def parse_assignments(items: list[str] | None, split: bool = True) -> dict[str, list[str]]:
+    """`--grid key=v1,v2` -> {key: [v1, v2]}; with `split` False (`--set`) the value is one value, commas and all
+    (`--set agent.hidden=256,256`)."""
     out = {}
     for item in items or []:
         key, eq, values = item.partition("=")
         if not eq or not values:
             raise ConfigError(f"expected key=v1,v2,..., got {item!r}")
-        out[key.strip()] = [v.strip() for v in values.split(",")]
+        out[key.strip()] = [v.strip() for v in values.split(",")] if split else [values.strip()]
     return out
 
 
@@ -177,7 +179,7 @@ def run(args) -> dict:
         per_value = {k: {str(v): o for v, o in (table or {}).items()}
                      for k, table in (spec.get("per_value") or {}).items()}
     grid.update(parse_assignments(args.grid))
-    base.update({k: v[0] for k, v in parse_assignments(args.set).items()})
+    base.update({k: v[0] for k, v in parse_assignments(args.set, split=False).items()})
     if not grid:
         raise ConfigError("nothing to sweep: give --grid key=v1,v2 or --grid-file")
     results = sweep(expand_grid(grid, base, per_value), list(grid), Path(args.out), args.workers, args.address,
