@@ -13,6 +13,10 @@ RECIPE=$ROOT/trainer/configs/embedded/cube-double-task1.yaml
 # name | method and overrides on top of the recipe (the recipe is PReFlow's c2 settings: tau 3, delta 0.1, K 8,
 # kappa 0.7; FEdit runs as in the grid: K 1, kappa 0.5, edit scale 0.2 unless changed here)
 TRIALS=(
+  # each method's recipe itself, on this data: the configuration every other trial must beat (the grid's own runs
+  # trained on another CPU's generation of the data, so they are not the baseline here)
+  "preflow-recipe|--method preflow"
+  "fedit-recipe|--method editor --agent.num_proposals 1 --agent.kappa 0.5"
   "preflow-kappa0.5|--method preflow --agent.kappa 0.5"
   "preflow-tau10|--method preflow --agent.tau 10"
   "preflow-auto5|--method preflow --agent.auto_tau true --agent.tau 10 --agent.dispersion_target 5"
