@@ -19,7 +19,9 @@ TRIALS=(
   "fedit-recipe|--method editor --agent.num_proposals 1 --agent.kappa 0.5"
   "preflow-kappa0.5|--method preflow --agent.kappa 0.5"
   "preflow-tau10|--method preflow --agent.tau 10"
-  "preflow-auto5|--method preflow --agent.auto_tau true --agent.tau 10 --agent.dispersion_target 5"
+  # the refinement's y0 at 0 in the TD targets (and when acting): the diagnosis ruled out its noise at action time
+  # only, and found the gap in the critic, so this replaced an auto-tau trial (tau is tested by preflow-tau10)
+  "preflow-noise0|--method preflow --agent.action_noise 0"
   "fedit-edit0.1|--method editor --agent.num_proposals 1 --agent.kappa 0.5 --agent.edit_scale 0.1"
   "fedit-kappa0.7|--method editor --agent.num_proposals 1 --agent.kappa 0.7"
   "fedit-edit0.4|--method editor --agent.num_proposals 1 --agent.kappa 0.5 --agent.edit_scale 0.4"
