@@ -179,6 +179,29 @@ def test_batched_update_samples_equal_separate_draws(refinement):
     assert torch.isfinite(loss)
 
 
+
+def test_action_noise_zero_makes_only_the_td_targets_refinement_noiseless():
+    """`agent.action_noise 0` (the screen's preflow-noise0): the TD target's next action is refined from y0 = 0,
+    while the refinement's own training endpoints at s keep y0 ~ N(0, I)."""
+    cfg = AgentConfig(hidden=(32, 32), num_critics=2, flow_steps=3, horizon=2, action_noise=0.0)
+    torch.manual_seed(5)
+    agent = make_agent(6, 3, cfg)
+    for p in agent.refiner.parameters():
+        p.data.normal_(0, 0.2)
+    batch = synthetic_batch(6, 6, 24)
+    B, D = 24, 6
+    torch.manual_seed(6)
+    samples = agent.update_samples(batch)
+    torch.manual_seed(6)
+    noise_a, noise_y = torch.randn(2 * B, D), torch.randn(2 * B, D)
+    with torch.no_grad():
+        proposal = agent.propose(batch["next_observations"], noise_a[:B])
+        y1 = agent.refiner.sample(batch["next_observations"], proposal, torch.zeros(B, D))
+        endpoints = agent.refiner.sample(batch["observations"], agent.propose(batch["observations"], noise_a[B:]),
+                                         noise_y[B:])
+    assert torch.allclose(samples["next_actions"], agent.clip(proposal + agent.delta * y1), atol=1e-6)
+    assert torch.allclose(samples["endpoints"], endpoints, atol=1e-6)
+
 def test_activation_option_builds_and_differs_only_slightly():
     torch.manual_seed(7)
     tanh_net = MLP(4, (16,), 2)
