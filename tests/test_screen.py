@@ -33,6 +33,20 @@ def test_screen_scores_the_end_of_each_curve_and_chooses_per_method(tmp_path, ca
     assert main(["screen", str(tmp_path), "--last", "0"]) == 2
 
 
+
+@pytest.mark.unit
+@pytest.mark.parametrize("names", [["a"], ["a", "b"]])
+def test_every_row_of_the_screen_table_has_the_headers_cells(tmp_path, names):
+    """One trial (no knob differs) or several: the markdown table's rows line up with its header."""
+    for name, tau in zip(names, (3.0, 10.0)):
+        _trial(tmp_path, name, "preflow", tau, [(10, 0.2), (20, 0.4)])
+    out = tmp_path / "md"
+    assert main(["screen", str(tmp_path), "--out", str(out)]) == 0
+    rows = [line for line in (out / "screen.md").read_text().splitlines() if line.startswith("|")]
+    assert len(rows) == 2 + len(names)
+    assert {line.count("|") for line in rows} == {rows[0].count("|")}
+    assert ("| tau |" in rows[0]) == (len(names) > 1)
+
 @pytest.mark.unit
 def test_the_rerun_grid_carries_each_chosen_configuration(tmp_path):
     """`--rerun-grid`: a sweep grid of seeds x the chosen methods, each with its chosen trial's screened knobs, which

@@ -104,6 +104,10 @@ def _score_text(t: ScreenTrial, score: float | None) -> str:
     return f"{score:.2f}" + ("" if t.finished else " (running)")
 
 
+def _row(cells: list[str]) -> str:
+    return "| " + " | ".join(cells) + " |"
+
+
 def markdown(trials: list[ScreenTrial], last: int) -> str:
     keys, best = differing(trials), choose(trials, last)
     steps = sorted({s for t in trials for s, _ in t.curve})
@@ -111,18 +115,16 @@ def markdown(trials: list[ScreenTrial], last: int) -> str:
     rule = (f"score = success on {evaluated[0]['episodes']} validation episodes from seed {evaluated[0]['seed']}, "
             "played from each finished trial's offline end (the same episodes for every trial)" if evaluated
             else f"score = mean of the last {last}")
-    lines = [f"Offline screening: validation success (20 episodes per evaluation, seeds 10000+) every evaluation; "
+    header = ["trial", "method", *(k.removeprefix("agent.") for k in keys), *(f"{s // 1000}k" for s in steps),
+              "score", "chosen"]
+    lines = ["Offline screening: validation success (seeds 10000+) at every evaluation; "
              f"{rule}; the best finished trial of each method is chosen.", "",
-             "| trial | method | " + " | ".join(k.removeprefix("agent.") for k in keys) + " | "
-             + " | ".join(f"{s // 1000}k" for s in steps) + " | score | chosen |",
-             "|---" * (4 + len(keys) + len(steps)) + "|"]
+             _row(header), "|---" * len(header) + "|"]
     for t in trials:
         at = dict(t.curve)
-        score = t.score(last)
-        lines.append(f"| {t.path.name} | {t.method} | " + " | ".join(str(t.knobs.get(k, "")) for k in keys) + " | "
-                     + " | ".join(f"{at[s]:.2f}" if s in at else "" for s in steps) + " | "
-                     + _score_text(t, score) + " | "
-                     + ("**yes**" if best.get(t.method) is t else "") + " |")
+        lines.append(_row([t.path.name, t.method, *(str(t.knobs.get(k, "")) for k in keys),
+                           *(f"{at[s]:.2f}" if s in at else "" for s in steps), _score_text(t, t.score(last)),
+                           "**yes**" if best.get(t.method) is t else ""]))
     return "\n".join(lines) + "\n"
 
 
