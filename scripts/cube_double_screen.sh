@@ -3,6 +3,7 @@
 # validation every 5k on seeds 10000+), the best of each method chosen with `preflow screen`, and only those go
 # online in the rerun comparison. Equal tuning: FEdit gets as many tried configurations on its own knobs as PReFlow.
 #   SCREEN=~/preflow-runs/cube-double-screen DATA=~/preflow-data/cube-double-1000 bash scripts/cube_double_screen.sh TRIAL
+#   ... bash scripts/cube_double_screen.sh TRIAL1 TRIAL2 ...   # one core's queue: each in turn, finished ones skipped
 #   bash scripts/cube_double_screen.sh --list      # the trials and their departures from the recipe
 # A trial resumes from its checkpoint when it has one, so the same command continues it after a stop (copy a trial
 # from runs-archive/cube-double-screen/ into SCREEN first on a new machine). One thread per trial.
@@ -48,14 +49,23 @@ if [ "$got" != "$SCREEN_DATA_SHA256" ] && compgen -G "$SCREEN/*/checkpoint/train
        "restart the screen on this data (a new SCREEN folder) and record its digest here" >&2
   exit 2
 fi
-for entry in "${TRIALS[@]}"; do
-  name=${entry%%|*}
-  [ "$name" = "$1" ] || continue
-  resume=()
-  [ -f "$SCREEN/$name/checkpoint/train_state.json" ] && resume=(--resume)
-  # shellcheck disable=SC2086
-  exec preflow train --config "$RECIPE" ${entry#*|} --online-steps 0 --dataset-path "$DATA/cube-double-play-v0.npz" \
-      --out "$SCREEN/$name" --no-progress "${resume[@]}"
-done
-echo "no trial named $1; bash $0 --list" >&2
-exit 2
+# Several trials run one after another (one core's queue); a finished trial (summary.json) is skipped.
+run_trial() {
+  local entry name resume
+  for entry in "${TRIALS[@]}"; do
+    name=${entry%%|*}
+    [ "$name" = "$1" ] || continue
+    if [ -f "$SCREEN/$name/summary.json" ]; then echo "$name: finished"; return 0; fi
+    resume=()
+    [ -f "$SCREEN/$name/checkpoint/train_state.json" ] && resume=(--resume)
+    # shellcheck disable=SC2086
+    preflow train --config "$RECIPE" ${entry#*|} --online-steps 0 --dataset-path "$DATA/cube-double-play-v0.npz" \
+        --out "$SCREEN/$name" --no-progress "${resume[@]}"
+    return
+  done
+  echo "no trial named $1; bash $0 --list" >&2
+  return 2
+}
+failed=0
+for trial in "$@"; do run_trial "$trial" || { echo "$trial exited $?" >&2; failed=1; }; done
+exit $failed
