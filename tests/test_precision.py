@@ -150,21 +150,29 @@ def test_bf16_keeps_the_critic_ranking_of_proposals():
     assert (q32.argmax(1) == q16.argmax(1)).float().mean() >= 0.9
 
 
+B, D = 24, 6  # the batch and the chunk size (horizon 2 x action 3) of `_update_samples`
+
+
+def _update_samples(**agent_knobs):
+    """A small PReFlow agent whose refiner does something (its last layer starts at zero), a batch, its
+    `update_samples`, and the noise those samples were drawn from."""
+    cfg = AgentConfig(hidden=(32, 32), num_critics=2, flow_steps=3, horizon=2, **agent_knobs)
+    torch.manual_seed(5)
+    agent = make_agent(6, 3, cfg)
+    for p in agent.refiner.parameters():
+        p.data.normal_(0, 0.2)
+    batch = synthetic_batch(6, 6, B)
+    torch.manual_seed(6)
+    samples = agent.update_samples(batch)
+    torch.manual_seed(6)  # the same draws again: the proposals' noise, then the refinement's, both at 2B rows
+    return agent, batch, samples, torch.randn(2 * B, D), torch.randn(2 * B, D)
+
+
 @pytest.mark.parametrize("refinement", ["flow", "gaussian", "none"])
 def test_batched_update_samples_equal_separate_draws(refinement):
     """PReFlow draws the TD target's action at s' and the refinement's proposal/endpoint at s in one
     rollout at twice the batch; it must equal the two separate computations on the same noise."""
-    cfg = AgentConfig(hidden=(32, 32), num_critics=2, flow_steps=3, horizon=2, refinement=refinement)
-    torch.manual_seed(5)
-    agent = make_agent(6, 3, cfg)
-    for p in agent.refiner.parameters():  # a refiner that does something (its last layer starts at zero)
-        p.data.normal_(0, 0.2)
-    batch = synthetic_batch(6, 6, 24)
-    B, D = 24, 6
-    torch.manual_seed(6)
-    samples = agent.update_samples(batch)
-    torch.manual_seed(6)
-    noise_a, noise_y = torch.randn(2 * B, D), torch.randn(2 * B, D)
+    agent, batch, samples, noise_a, noise_y = _update_samples(refinement=refinement)
     with torch.no_grad():
         for rows, states in ((slice(0, B), batch["next_observations"]), (slice(B, 2 * B), batch["observations"])):
             proposal = agent.propose(states, noise_a[rows])
@@ -179,21 +187,10 @@ def test_batched_update_samples_equal_separate_draws(refinement):
     assert torch.isfinite(loss)
 
 
-
 def test_action_noise_zero_makes_only_the_td_targets_refinement_noiseless():
     """`agent.action_noise 0` (the screen's preflow-noise0): the TD target's next action is refined from y0 = 0,
     while the refinement's own training endpoints at s keep y0 ~ N(0, I)."""
-    cfg = AgentConfig(hidden=(32, 32), num_critics=2, flow_steps=3, horizon=2, action_noise=0.0)
-    torch.manual_seed(5)
-    agent = make_agent(6, 3, cfg)
-    for p in agent.refiner.parameters():
-        p.data.normal_(0, 0.2)
-    batch = synthetic_batch(6, 6, 24)
-    B, D = 24, 6
-    torch.manual_seed(6)
-    samples = agent.update_samples(batch)
-    torch.manual_seed(6)
-    noise_a, noise_y = torch.randn(2 * B, D), torch.randn(2 * B, D)
+    agent, batch, samples, noise_a, noise_y = _update_samples(action_noise=0.0)
     with torch.no_grad():
         proposal = agent.propose(batch["next_observations"], noise_a[:B])
         y1 = agent.refiner.sample(batch["next_observations"], proposal, torch.zeros(B, D))
