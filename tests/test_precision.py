@@ -199,6 +199,7 @@ def test_action_noise_zero_makes_only_the_td_targets_refinement_noiseless():
     assert torch.allclose(samples["next_actions"], agent.clip(proposal + agent.delta * y1), atol=1e-6)
     assert torch.allclose(samples["endpoints"], endpoints, atol=1e-6)
 
+
 def test_activation_option_builds_and_differs_only_slightly():
     torch.manual_seed(7)
     tanh_net = MLP(4, (16,), 2)

@@ -33,7 +33,6 @@ def test_screen_scores_the_end_of_each_curve_and_chooses_per_method(tmp_path, ca
     assert main(["screen", str(tmp_path), "--last", "0"]) == 2
 
 
-
 @pytest.mark.unit
 @pytest.mark.parametrize("names", [["a"], ["a", "b"]])
 def test_every_row_of_the_screen_table_has_the_headers_cells(tmp_path, names):
@@ -46,6 +45,7 @@ def test_every_row_of_the_screen_table_has_the_headers_cells(tmp_path, names):
     assert len(rows) == 2 + len(names)
     assert {line.count("|") for line in rows} == {rows[0].count("|")}
     assert ("| tau |" in rows[0]) == (len(names) > 1)
+
 
 @pytest.mark.unit
 def test_the_rerun_grid_carries_each_chosen_configuration(tmp_path):
