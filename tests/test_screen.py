@@ -48,6 +48,29 @@ def test_every_row_of_the_screen_table_has_the_headers_cells(tmp_path, names):
 
 
 @pytest.mark.unit
+def test_a_knob_a_method_does_not_read_is_neither_varied_nor_shown_for_it(tmp_path):
+    """FEdit has no tau and PReFlow no edit scale: their defaults are not a difference between the trials."""
+    from trainer.agents import METHOD_NAMES
+    from trainer.agents.knobs import OWN_KNOBS
+
+    assert set(OWN_KNOBS) == set(METHOD_NAMES)
+    _trial(tmp_path, "a", "preflow", 3.0, [(10, 0.1), (20, 0.1)])
+    _trial(tmp_path, "b", "preflow", 10.0, [(10, 0.2), (20, 0.45)])
+    _trial(tmp_path, "d", "editor", 7.0, [(10, 0.0), (20, 0.2)])   # its tau differs and is still no knob of FEdit
+    for name, scale in (("a", 0.0), ("b", 0.0), ("d", 0.2)):
+        cfg = yaml.safe_load((tmp_path / name / "config.yaml").read_text())
+        cfg["agent"]["edit_scale"] = scale
+        (tmp_path / name / "config.yaml").write_text(yaml.safe_dump(cfg))
+    out = tmp_path / "md"
+    assert main(["screen", str(tmp_path), "--out", str(out), "--json", str(tmp_path / "s.json")]) == 0
+    assert json.loads((tmp_path / "s.json").read_text())["knobs"] == ["agent.num_proposals", "agent.tau"]
+    rows = {line.split(" | ")[0].removeprefix("| "): line.split(" | ")
+            for line in (out / "screen.md").read_text().splitlines() if line.startswith("| ")}
+    tau = rows["trial"].index("tau")
+    assert (rows["a"][tau], rows["b"][tau], rows["d"][tau]) == ("3.0", "10.0", "–")
+
+
+@pytest.mark.unit
 def test_the_rerun_grid_carries_each_chosen_configuration(tmp_path):
     """`--rerun-grid`: a sweep grid of seeds x the chosen methods, each with its chosen trial's screened knobs, which
     the sweep's grid expansion turns into one train command per cell."""
@@ -61,7 +84,7 @@ def test_the_rerun_grid_carries_each_chosen_configuration(tmp_path):
     spec = yaml.safe_load(grid_file.read_text())
     assert spec["grid"] == {"seed": [0, 1], "method": ["preflow", "editor"]}
     assert spec["per_value"]["method"]["preflow"] == {"agent.num_proposals": 8, "agent.tau": 10.0}
-    assert spec["per_value"]["method"]["editor"] == {"agent.num_proposals": 1, "agent.tau": 3.0}
+    assert spec["per_value"]["method"]["editor"] == {"agent.num_proposals": 1}  # FEdit reads no tau
     assert spec["screened"]["preflow"]["run"] == str(tmp_path / "b")
     cells = expand_grid(spec["grid"], {}, {k: {str(v): o for v, o in t.items()} for k, t in spec["per_value"].items()})
     assert {"seed": "1", "method": "preflow", "agent.num_proposals": "8", "agent.tau": "10.0"} in cells

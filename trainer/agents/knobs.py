@@ -8,7 +8,7 @@ node's parameter descriptions are made from it.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 from trainer.errors import ConfigError
 from trainer.field_help import described
@@ -65,3 +65,14 @@ class EditorKnobs:
             raise ConfigError(f"the editor method needs edit_scale > 0, got {self.edit_scale}")
         if self.editor_selection not in EDITOR_SELECTIONS:
             raise ConfigError(f"editor_selection must be one of {EDITOR_SELECTIONS}, got {self.editor_selection!r}")
+
+
+# Each method's own knob groups: what it reads beside the shared knobs (QAM-E is QAM with the editor on top).
+OWN_KNOBS = {"preflow": (PReFlowKnobs,), "qam": (QAMKnobs, EditorKnobs), "editor": (EditorKnobs,)}
+
+
+def reads(method: str, knob: str) -> bool:
+    """Whether `method` reads the agent knob `knob` (a field name): every shared knob, and its own groups' knobs.
+    A study comparing methods shows a knob only where it acts (FEdit has no tau, PReFlow no edit scale)."""
+    owners = [group for groups in OWN_KNOBS.values() for group in groups if knob in {f.name for f in fields(group)}]
+    return not owners or any(group in OWN_KNOBS[method] for group in owners)

@@ -24,6 +24,7 @@ from pathlib import Path
 
 import yaml
 
+from trainer.agents.knobs import reads
 from trainer.config import flatten
 from trainer.errors import ConfigError
 from trainer.studies.compare import run_directories
@@ -45,6 +46,10 @@ class ScreenTrial:
     @property
     def finished(self) -> bool:
         return bool(self.curve) and self.curve[-1][0] >= self.steps
+
+    def reads(self, key: str) -> bool:
+        """Whether this trial's method reads the flattened config key (`agent.tau`: not FEdit)."""
+        return not key.startswith("agent.") or reads(self.knobs["agent.method"], key.removeprefix("agent."))
 
     def score(self, last: int) -> float | None:
         if self.evaluated is not None:
@@ -74,9 +79,10 @@ def evaluate_finished(trials: list[ScreenTrial], episodes: int, seed: int, progr
 
 
 def differing(trials: list[ScreenTrial]) -> list[str]:
-    """The config keys whose values are not the same in every trial (what the screen varies)."""
+    """The config keys whose values are not the same in every trial that reads them (what the screen varies): a
+    knob one method ignores (PReFlow's edit_scale, FEdit's tau) does not count as varied by its default."""
     keys = sorted({k for t in trials for k in t.knobs} - IGNORED_KNOBS)
-    return [k for k in keys if len({repr(t.knobs.get(k)) for t in trials}) > 1]
+    return [k for k in keys if len({repr(t.knobs.get(k)) for t in trials if t.reads(k)}) > 1]
 
 
 def rank(t: ScreenTrial, last: int) -> tuple[float, float]:
@@ -122,7 +128,7 @@ def markdown(trials: list[ScreenTrial], last: int) -> str:
              _row(header), "|---" * len(header) + "|"]
     for t in trials:
         at = dict(t.curve)
-        lines.append(_row([t.path.name, t.method, *(str(t.knobs.get(k, "")) for k in keys),
+        lines.append(_row([t.path.name, t.method, *(str(t.knobs.get(k, "")) if t.reads(k) else "–" for k in keys),
                            *(f"{at[s]:.2f}" if s in at else "" for s in steps), _score_text(t, t.score(last)),
                            "**yes**" if best.get(t.method) is t else ""]))
     return "\n".join(lines) + "\n"
@@ -137,7 +143,7 @@ def rerun_grid(trials: list[ScreenTrial], last: int, seeds: list[int]) -> dict:
         raise ConfigError("no screening trial has finished: nothing to rerun")
     methods = {t.knobs["agent.method"]: t for t in best.values()}
     return {"grid": {"seed": seeds, "method": list(methods)},
-            "per_value": {"method": {m: {k: t.knobs[k] for k in keys if k in t.knobs} for m, t in methods.items()}},
+            "per_value": {"method": {m: {k: t.knobs[k] for k in keys if k in t.knobs and t.reads(k)} for m, t in methods.items()}},
             "screened": {m: {"run": str(t.path), "score": t.score(last), "seed": t.knobs.get("seed")}
                          for m, t in methods.items()}}
 
