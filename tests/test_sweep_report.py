@@ -145,7 +145,10 @@ def test_grid_values_carry_their_own_settings_and_the_comparison_grid_parses(tmp
 @pytest.mark.unit
 def test_a_set_value_keeps_its_commas_while_a_grid_value_splits_on_them():
     """`--set agent.hidden=32,32` is one value for every trial (it used to keep only the `32` before the comma)."""
-    from trainer.studies.sweep import parse_assignments
+    from trainer.errors import ConfigError
+    from trainer.studies.sweep import parse_grid, parse_settings
 
-    assert parse_assignments(["agent.hidden=32,32"], split=False) == {"agent.hidden": ["32,32"]}
-    assert parse_assignments(["seed=0,1"]) == {"seed": ["0", "1"]}
+    assert parse_settings(["agent.hidden=32,32"]) == {"agent.hidden": "32,32"}
+    assert parse_grid(["seed=0,1"]) == {"seed": ["0", "1"]}
+    with pytest.raises(ConfigError, match="expected key=value"):
+        parse_settings(["agent.hidden"])

@@ -36,16 +36,24 @@ import yaml
 from trainer.errors import ConfigError
 
 
-def parse_assignments(items: list[str] | None, split: bool = True) -> dict[str, list[str]]:
-    """`--grid key=v1,v2` -> {key: [v1, v2]}; with `split` False (`--set`) the value is one value, commas and all
-    (`--set agent.hidden=256,256`)."""
-    out = {}
+def _assignments(items: list[str] | None) -> list[tuple[str, str]]:
+    pairs = []
     for item in items or []:
-        key, eq, values = item.partition("=")
-        if not eq or not values:
-            raise ConfigError(f"expected key=v1,v2,..., got {item!r}")
-        out[key.strip()] = [v.strip() for v in values.split(",")] if split else [values.strip()]
-    return out
+        key, eq, value = item.partition("=")
+        if not eq or not value:
+            raise ConfigError(f"expected key=value, got {item!r}")
+        pairs.append((key.strip(), value.strip()))
+    return pairs
+
+
+def parse_grid(items: list[str] | None) -> dict[str, list[str]]:
+    """`--grid key=v1,v2` -> {key: [v1, v2]}."""
+    return {key: [v.strip() for v in values.split(",")] for key, values in _assignments(items)}
+
+
+def parse_settings(items: list[str] | None) -> dict[str, str]:
+    """`--set key=value` -> {key: value}: one value, commas and all (`--set agent.hidden=256,256`)."""
+    return dict(_assignments(items))
 
 
 def expand_grid(grid: dict[str, list], base: dict[str, object],
@@ -178,8 +186,8 @@ def run(args) -> dict:
         base.update(spec.get("base") or {})
         per_value = {k: {str(v): o for v, o in (table or {}).items()}
                      for k, table in (spec.get("per_value") or {}).items()}
-    grid.update(parse_assignments(args.grid))
-    base.update({k: v[0] for k, v in parse_assignments(args.set, split=False).items()})
+    grid.update(parse_grid(args.grid))
+    base.update(parse_settings(args.set))
     if not grid:
         raise ConfigError("nothing to sweep: give --grid key=v1,v2 or --grid-file")
     results = sweep(expand_grid(grid, base, per_value), list(grid), Path(args.out), args.workers, args.address,
