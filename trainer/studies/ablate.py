@@ -24,6 +24,7 @@ from trainer.errors import ConfigError
 from trainer.evaluation import evaluate
 from trainer.intervals import paired_difference
 from trainer.policy import Policy
+from trainer.studies.markdown import table
 
 EMBEDDED_POLICY_NAME = next(iter(SHIPPED_POLICIES))
 
@@ -63,12 +64,12 @@ def markdown_table(result: dict) -> str:
     lines = [f"`preflow ablate --checkpoint {result['checkpoint']} --num-proposals {result['K']} --delta "
              f"{result['delta']:g} --episodes {result['episodes']} --seed {result['seed']}"
              f"{f' --also {also}' if also else ''}` ({result['env']})", "",
-             "| K | δ | success | 95% CI | what it isolates |", "|---|---|---|---|---|"]
-    lines += [f"| {r['K']} | {r['delta']:g} | {r['success']:.2f} | {r['ci95'][0]:.2f}–{r['ci95'][1]:.2f} | "
-              f"{r['isolates']} |" for r in result["rows"]]
-    lines += ["", "| paired difference | mean | 95% CI |", "|---|---|---|"]
-    lines += [f"| {name} | {d['mean']:+.2f} | {d['low']:+.2f} to {d['high']:+.2f} |"
-              for name, d in result["paired_differences"].items()]
+             *table(["K", "δ", "success", "95% CI", "what it isolates"],
+                    ([r["K"], f"{r['delta']:g}", f"{r['success']:.2f}", f"{r['ci95'][0]:.2f}–{r['ci95'][1]:.2f}",
+                      r["isolates"]] for r in result["rows"])), ""]
+    lines += table(["paired difference", "mean", "95% CI"],
+                   ([name, f"{d['mean']:+.2f}", f"{d['low']:+.2f} to {d['high']:+.2f}"]
+                    for name, d in result["paired_differences"].items()))
     return "\n".join(lines) + "\n"
 
 

@@ -38,6 +38,7 @@ from trainer.networks import MLP, EnsembleMLP
 from trainer.policy import EMBEDDED_POLICY, Policy
 from trainer.precision import compute_precision, fastest_kernels, gradient_cosines, resolve_precision
 from trainer.studies.bench_step import synthetic_batch
+from trainer.studies.markdown import table
 from trainer.update import CapturedUpdate, make_optimizer, update_step
 
 SIZES = {"paper": {"hidden": (512, 512, 512, 512), "critics": 10, "batch": 256, "obs_dim": 37},
@@ -376,6 +377,24 @@ def measure_equivalence(checkpoint: str | None, dataset_path: str, states: int =
             "q_spread_mean": float((q["fp32"].max(1).values - q["fp32"].min(1).values).mean())}
 
 
+def _update_row(r: dict, captured: bool) -> list[str]:
+    name = r["method"] + (" (compiled)" if r.get("compiled") else "") + (" **reference**" if r["reference"] else "")
+    graph = ([f"{r['captured_update_ms']:.2f}", f"{r['captured_pipelined_ms']:.2f}", f"{r['updates_per_s']:.0f}"]
+             if "captured_update_ms" in r else ["", "", ""] if captured else [])
+    return [name, r["size"], r["threads"], r["precision"], r["activation"], r["flow_steps"],
+            f"{r['critic_grad_ms']:.1f}", f"{r['actor_grad_ms']:.1f}", f"{r['full_update_ms']:.2f}", *graph,
+            f"{100 * r['peak_share']:.1f}" if "peak_share" in r else "",
+            f"{r['speedup_vs_reference']:.2f}x" if "speedup_vs_reference" in r else "",
+            f"{r['full_update_gflop']:.2f}",
+            f"{r['contended_full_update_ms']:.1f} ({r['contention_slowdown']:.1f}x)" if "contention_slowdown" in r
+            else ""]
+
+
+def _profile_share(profile_ms: dict, kind: str) -> str:
+    ms = profile_ms.get(kind, 0.0)
+    return f"{ms:.1f} ({100 * ms / profile_ms['wall_ms']:.0f}%)"
+
+
 def markdown(result: dict) -> str:
     peaks = result.get("matmul_peaks_gflops") or {"fp32": result["matmul_peak_gflops"]}
     gpu = result.get("gpu")
@@ -383,53 +402,38 @@ def markdown(result: dict) -> str:
              f"Device: {describe_gpu(gpu) if gpu else result['device']}; measured matmul peak "
              + ", ".join(f"{v:,.0f} GFLOP/s ({p})" for p, v in peaks.items()) + ".", ""]
     captured = any("captured_update_ms" in r for r in result["updates"])
-    extra = " captured graph (ms) | back to back (ms) | updates/s |" if captured else ""
-    lines += ["| method | size | threads | precision | activation | flow steps | critic grad (ms) | actor grad (ms) "
-              "| full update (ms) |" + extra
-              + " % of matmul peak | speed-up | GFLOP/update | under load (ms, slowdown) |",
-              "|---" * (13 + 3 * captured) + "|"]
-    for r in result["updates"]:
-        name = r["method"] + (" (compiled)" if r.get("compiled") else "") + (" **reference**" if r["reference"] else "")
-        load = (f"{r['contended_full_update_ms']:.1f} ({r['contention_slowdown']:.1f}x)"
-                if "contention_slowdown" in r else "")
-        speedup = f"{r['speedup_vs_reference']:.2f}x" if "speedup_vs_reference" in r else ""
-        cells = (f" {r['captured_update_ms']:.2f} | {r['captured_pipelined_ms']:.2f} | {r['updates_per_s']:.0f} |"
-                 if "captured_update_ms" in r else (" | | |" if captured else ""))
-        share = f"{100 * r['peak_share']:.1f}" if "peak_share" in r else ""
-        lines.append(f"| {name} | {r['size']} | {r['threads']} | {r['precision']} | {r['activation']} | "
-                     f"{r['flow_steps']} | {r['critic_grad_ms']:.1f} | {r['actor_grad_ms']:.1f} | "
-                     f"{r['full_update_ms']:.2f} |{cells} {share} | {speedup} | {r['full_update_gflop']:.2f} "
-                     f"| {load} |")
+    header = ["method", "size", "threads", "precision", "activation", "flow steps", "critic grad (ms)",
+              "actor grad (ms)", "full update (ms)",
+              *(["captured graph (ms)", "back to back (ms)", "updates/s"] if captured else []),
+              "% of matmul peak", "speed-up", "GFLOP/update", "under load (ms, slowdown)"]
+    lines += table(header, (_update_row(r, captured) for r in result["updates"]))
     profiled = [r for r in result["updates"] if "profile_ms" in r]
     if profiled:
         kinds = list(dict.fromkeys(k for r in profiled for k in r["profile_ms"] if k != "wall_ms"))
         lines += ["", "Full update under torch.profiler, ms per update (share of the profiled wall time):", "",
-                  "| " + " | ".join(["kind of work"] + [_row_label(r) for r in profiled]) + " |",
-                  "|---" * (len(profiled) + 1) + "|"]
-        for kind in ["wall_ms", *kinds]:
-            cells = []
-            for r in profiled:
-                ms = r["profile_ms"].get(kind, 0.0)
-                cells.append(f"{ms:.1f} ({100 * ms / r['profile_ms']['wall_ms']:.0f}%)")
-            lines.append(f"| {'profiled wall time' if kind == 'wall_ms' else kind} | " + " | ".join(cells) + " |")
+                  *table(["kind of work", *(_row_label(r) for r in profiled)],
+                         ([("profiled wall time" if kind == "wall_ms" else kind),
+                           *(_profile_share(r["profile_ms"], kind) for r in profiled)]
+                          for kind in ["wall_ms", *kinds]))]
     if result.get("train_loop"):
-        lines += ["", "| `preflow train` (embedded config) | activation | steps | wall (s) | steps per hour |",
-                  "|---|---|---|---|---|"]
-        lines += [f"| {r['precision']} | {r['activation']} | {r['steps']} | {r['wall_s']:.0f} | "
-                  f"{r['steps_per_hour']:.0f} |" for r in result["train_loop"]]
+        lines += ["", *table(["`preflow train` (embedded config)", "activation", "steps", "wall (s)", "steps per hour"],
+                             ([r["precision"], r["activation"], r["steps"], f"{r['wall_s']:.0f}",
+                               f"{r['steps_per_hour']:.0f}"] for r in result["train_loop"]))]
     eq = result.get("equivalence")
     if eq:
         lines += ["", f"fp32 vs bf16 on {eq['checkpoint']} ({eq['states']} dataset states, K = {eq['proposals']}):",
-                  "", "| measure | value |", "|---|---|"]
-        lines += [f"| gradient cosine, {name} | {v:.4f} |" for name, v in eq["grad_cosine"].items()]
-        lines += [f"| Spearman of Q ranking (mean / min over states) | {eq['spearman_mean']:.4f} / "
-                  f"{eq['spearman_min']:.4f} |", f"| argmax agreement | {eq['argmax_agreement']:.3f} |",
-                  f"| mean abs Q difference / mean Q spread over proposals | {eq['q_abs_diff_mean']:.4f} / "
-                  f"{eq['q_spread_mean']:.4f} |"]
-    lines += ["", "| K | size | precision | activation | execution | threads | p50 (ms) | p99 (ms) | calls |",
-              "|---|---|---|---|---|---|---|---|---|"]
-    lines += [f"| {r['K']} | {r['size']} | {r['precision']} | {r['activation']} | {r.get('execution', 'plain')} | "
-              f"{r['threads']} | {r['p50_ms']:.2f} | {r['p99_ms']:.2f} | {r['calls']} |" for r in result["latency"]]
+                  "", *table(["measure", "value"], [
+                      *([f"gradient cosine, {name}", f"{v:.4f}"] for name, v in eq["grad_cosine"].items()),
+                      ["Spearman of Q ranking (mean / min over states)",
+                       f"{eq['spearman_mean']:.4f} / {eq['spearman_min']:.4f}"],
+                      ["argmax agreement", f"{eq['argmax_agreement']:.3f}"],
+                      ["mean abs Q difference / mean Q spread over proposals",
+                       f"{eq['q_abs_diff_mean']:.4f} / {eq['q_spread_mean']:.4f}"]])]
+    lines += ["", *table(["K", "size", "precision", "activation", "execution", "threads", "p50 (ms)", "p99 (ms)",
+                          "calls"],
+                         ([r["K"], r["size"], r["precision"], r["activation"], r.get("execution", "plain"),
+                           r["threads"], f"{r['p50_ms']:.2f}", f"{r['p99_ms']:.2f}", r["calls"]]
+                          for r in result["latency"]))]
     return "\n".join(lines)
 
 

@@ -38,6 +38,7 @@ from trainer.intervals import mean_ci95, paired_difference
 from trainer.policy import Policy
 from trainer.studies.compare_runs import read_csv
 from trainer.studies.eval_cache import cached_evaluation
+from trainer.studies.markdown import table
 from trainer.studies.report import method_label
 
 REFERENCE = "PReFlow"  # the method every other one is compared with, by the start of its label
@@ -164,25 +165,28 @@ def markdown(trials: list[Trial], episodes: int, seed: int) -> str:
     seeds = f"test seeds {seed}–{seed + episodes - 1}"
     lines = [f"Success % on {episodes} test episodes ({seeds}), [95% Wilson CI]; several seeds: mean ± 95% "
              "t-interval over seeds.", "",
-             "| method | trials | offline | → online | env steps to 0.9 validation (per seed) |",
-             "|---|---|---|---|---|"]
-    for m in methods(trials):
-        group = [t for t in trials if t.method == m]
-        reach = ", ".join(_reach(t) for t in group)
-        lines.append(f"| {m} | {len(group)} | {_method_mean([t.offline for t in group if t.offline])} | "
-                     f"{_method_mean([t.online for t in group if t.online])} | {reach} |")
-    lines += ["", "| trial | status | offline (step) | online (step) | env steps to 0.9 |", "|---|---|---|---|---|"]
-    for t in sorted(trials, key=lambda t: (methods(trials).index(t.method), t.seed)):
-        off = f"{_rate(t.offline)} ({t.offline['step']:,})" if t.offline else "–"
-        on = f"{_rate(t.online)} ({t.online['step']:,})" if t.online else "–"
-        lines.append(f"| {t.name} | {_trial_status(t)} | {off} | {on} | {_reach(t)} |")
+             *table(["method", "trials", "offline", "→ online", "env steps to 0.9 validation (per seed)"],
+                    (_method_row(m, [t for t in trials if t.method == m]) for m in methods(trials))), ""]
+    lines += table(["trial", "status", "offline (step)", "online (step)", "env steps to 0.9"],
+                   ([t.name, _trial_status(t), _end_text(t.offline), _end_text(t.online), _reach(t)]
+                    for t in sorted(trials, key=lambda t: (methods(trials).index(t.method), t.seed))))
     diffs = paired_differences(trials, "offline") + paired_differences(trials, "online")
     if diffs:
         lines += ["", "Paired by test episode (each method averaged over its seeds first):", "",
-                  "| end | difference | seeds | points | 95% CI |", "|---|---|---|---|---|"]
-        lines += [f"| {d['phase']} | {d['reference']} − {d['other']} | {d['seeds'][0]} vs {d['seeds'][1]} | "
-                  f"{100 * d['mean']:+.0f} | [{100 * d['low']:+.0f}, {100 * d['high']:+.0f}] |" for d in diffs]
+                  *table(["end", "difference", "seeds", "points", "95% CI"],
+                         ([d["phase"], f"{d['reference']} − {d['other']}", f"{d['seeds'][0]} vs {d['seeds'][1]}",
+                           f"{100 * d['mean']:+.0f}", f"[{100 * d['low']:+.0f}, {100 * d['high']:+.0f}]"]
+                          for d in diffs))]
     return "\n".join(lines) + "\n"
+
+
+def _method_row(method: str, group: list[Trial]) -> list[str]:
+    return [method, str(len(group)), _method_mean([t.offline for t in group if t.offline]),
+            _method_mean([t.online for t in group if t.online]), ", ".join(_reach(t) for t in group)]
+
+
+def _end_text(end: dict | None) -> str:
+    return f"{_rate(end)} ({end['step']:,})" if end else "–"
 
 
 def _reach(trial: Trial) -> str:

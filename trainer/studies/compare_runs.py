@@ -17,6 +17,7 @@ import yaml
 
 from trainer.command_runner import standalone
 from trainer.intervals import wilson_interval
+from trainer.studies import markdown
 
 CURVES = ("critic/loss", "val/critic_loss", "behavior/loss", "refine/loss", "critic/q_mean", "refine/tau")
 
@@ -59,17 +60,17 @@ def plot_losses(runs: list[dict], out: Path) -> Path:
 
 
 def table(runs: list[dict]) -> str:
-    lines = ["| run | steps | final success (95% CI) | episodes | gradient steps per hour | wall time (min) |",
-             "|---|---|---|---|---|---|"]
+    rows = []
     for run in runs:
         last = run["evals"][-1]
         episodes = int(run["config"]["eval_episodes"])
         successes = round(float(last["success"]) * episodes)
         lo, hi = wilson_interval(successes, episodes)
         wall = run["summary"].get("wall_time_s", float("nan")) / 60
-        lines.append(f"| {run['name']} | {last['step']} | {float(last['success']):.2f} ({lo:.2f}-{hi:.2f}) | "
-                     f"{episodes} | {run['steps_per_hour']:.0f} | {wall:.1f} |")
-    return "\n".join(lines)
+        rows.append([run["name"], last["step"], f"{float(last['success']):.2f} ({lo:.2f}-{hi:.2f})", episodes,
+                     f"{run['steps_per_hour']:.0f}", f"{wall:.1f}"])
+    header = ["run", "steps", "final success (95% CI)", "episodes", "gradient steps per hour", "wall time (min)"]
+    return "\n".join(markdown.table(header, rows))
 
 
 def add_arguments(p) -> None:

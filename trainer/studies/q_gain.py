@@ -39,6 +39,7 @@ from trainer.envs import parse_env_name
 from trainer.errors import ConfigError
 from trainer.policy import Policy
 from trainer.studies.compare import Trial, find_trials, offline_end, online_end
+from trainer.studies.markdown import table
 
 BLOCK = 128  # states per batched forward: M behavior chunks each, so BLOCK * M rows
 METRICS = ("q_policy", "gain", "spread", "rank", "grad", "target_rank")  # per state; target_rank for QAM only
@@ -129,12 +130,11 @@ def _pm(s: dict | None, fmt: str = "+.2f") -> str:
 def markdown(rows: list[dict], states: int, behavior_samples: int, seed: int) -> str:
     lines = [f"{states} validation states (seed {seed}), each policy's chunk against {behavior_samples} chunks of "
              "its behavior flow, scored by its own critic mean; mean ± standard error over states.", "",
-             "| trial | end (step) | Q(s, a_pi) | gain over behavior | spread of behavior Q | z | rank | "
-             "\\|grad_a Q\\| | target rank |", "|---|---|---|---|---|---|---|---|---|"]
-    for r in rows:
-        lines.append(f"| {r['method']}, seed {r['seed']} | {r['end']} ({r['step']:,}) | {_pm(r['q_policy'], '.1f')} "
-                     f"| {_pm(r['gain'])} | {_pm(r['spread'], '.2f')} | {_pm(r['z'])} | {_pm(r['rank'], '.2f')} "
-                     f"| {_pm(r['grad'], '.2f')} | {_pm(r['target_rank'], '.2f')} |")
+             *table(["trial", "end (step)", "Q(s, a_pi)", "gain over behavior", "spread of behavior Q", "z", "rank",
+                     "\\|grad_a Q\\|", "target rank"],
+                    ([f"{r['method']}, seed {r['seed']}", f"{r['end']} ({r['step']:,})", _pm(r["q_policy"], ".1f"),
+                      _pm(r["gain"]), _pm(r["spread"], ".2f"), _pm(r["z"]), _pm(r["rank"], ".2f"),
+                      _pm(r["grad"], ".2f"), _pm(r["target_rank"], ".2f")] for r in rows))]
     return "\n".join(lines) + "\n"
 
 

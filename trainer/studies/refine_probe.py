@@ -43,6 +43,7 @@ from trainer.errors import ConfigError
 from trainer.evaluation import evaluate
 from trainer.intervals import paired_difference
 from trainer.policy import Policy
+from trainer.studies.markdown import table
 from trainer.studies.q_gain import states_from
 
 BLOCK = 256  # states per batched forward in the mean-field probe
@@ -193,31 +194,30 @@ def markdown(result: dict) -> str:
     if result.get("trace"):
         lines += ["**Training trace** (metrics.csv): tilt shift = tau delta^2 |grad_a Q|, the mean move in action "
                   "space the tilt asks for; the noise's is delta sqrt(d) sqrt(dispersion).", "",
-                  "| step | phase | tau | dispersion | \\|grad_a Q\\| | tilt shift |", "|---|---|---|---|---|---|"]
-        lines += [f"| {r['step']:,} | {r['phase']} | {r['tau']:.2f} | {r['dispersion']:.2f} | {r['grad_q_norm']:.2f} "
-                  f"| {r['tilt_shift']:.3f} |" for r in result["trace"]]
-        lines.append("")
+                  *table(["step", "phase", "tau", "dispersion", "\\|grad_a Q\\|", "tilt shift"],
+                         ([f"{r['step']:,}", r["phase"], f"{r['tau']:.2f}", f"{r['dispersion']:.2f}",
+                           f"{r['grad_q_norm']:.2f}", f"{r['tilt_shift']:.3f}"] for r in result["trace"])), ""]
     mf = result["mean_field"]
     title = ("**Learned mean against the tilt's**" if result["method"] == "preflow" else "**The edit as it acts**")
     each = f", {result['samples']} refinement samples each" if result["method"] == "preflow" else ", one chunk each"
-    lines += [f"{title} at {result['states']} validation states{each} (mean ± standard error over states):", "",
-              "| quantity | value |", "|---|---|"]
+    lines.append(f"{title} at {result['states']} validation states{each} (mean ± standard error over states):")
     names = {"m_norm": "\\|E[y1 \\| s, a]\\| (learned)", "target_norm": "\\|tau delta grad Q\\| (the tilt's mean)",
              "cosine": "cosine(learned, tilt)", "ratio": "\\|learned\\| / \\|tilt\\|",
              "noise_std": "std of y1 per dimension", "grad_norm": "\\|grad_a Q\\| (online critic)",
              "gain_directed": "Q(a + delta E[y1]) - Q(a)", "gain_target": "Q(a + delta tau delta grad Q) - Q(a)",
              "gain_acting": "Q(chunk as it acts) - Q(a)", "move_acting": "\\|chunk as it acts - a\\|"}
-    lines += [f"| {names[k]} | {v['mean']:.3f} ± {v['se']:.3f} |" for k, v in mf.items()]
+    quantities = [[names[k], f"{v['mean']:.3f} ± {v['se']:.3f}"] for k, v in mf.items()]
     if result.get("edit_move") is not None:
-        lines += [f"| \\|FEdit's edit\\| ({result['match_move']}) | {result['edit_move']:.3f} |",
-                  f"| eta matching it, \\|edit\\| / \\|grad_a Q\\| | {result['matched_eta']:.4g} |"]
+        quantities += [[f"\\|FEdit's edit\\| ({result['match_move']})", f"{result['edit_move']:.3f}"],
+                       ["eta matching it, \\|edit\\| / \\|grad_a Q\\|", f"{result['matched_eta']:.4g}"]]
+    lines += ["", *table(["quantity", "value"], quantities)]
     if result.get("acting"):
         lines += ["", f"**Acting**, K = 1, {result['episodes']} episodes from seed {result['seed']} (paired):", "",
-                  f"| variant | success | 95% CI | mean length | − {result['acting'][1]['variant']} (paired) |",
-                  "|---|---|---|---|---|"]
-        lines += [f"| {r['variant']} | {r['success']:.2f} | {r['ci95'][0]:.2f}–{r['ci95'][1]:.2f} | "
-                  f"{r['mean_length']:.0f} | {r['vs_trained']['mean']:+.2f} [{r['vs_trained']['low']:+.2f}, "
-                  f"{r['vs_trained']['high']:+.2f}] |" for r in result["acting"]]
+                  *table(["variant", "success", "95% CI", "mean length",
+                          f"− {result['acting'][1]['variant']} (paired)"],
+                         ([r["variant"], f"{r['success']:.2f}", f"{r['ci95'][0]:.2f}–{r['ci95'][1]:.2f}",
+                           f"{r['mean_length']:.0f}", f"{r['vs_trained']['mean']:+.2f} [{r['vs_trained']['low']:+.2f}, "
+                           f"{r['vs_trained']['high']:+.2f}]"] for r in result["acting"]))]
     return "\n".join(lines) + "\n"
 
 

@@ -22,6 +22,7 @@ import yaml
 from trainer.envs import parse_env_name
 from trainer.errors import ConfigError
 from trainer.intervals import mean_ci95
+from trainer.studies.markdown import table
 
 
 @dataclass
@@ -105,20 +106,21 @@ def tables(runs: list[RunResult]) -> tuple[str, dict]:
                 per_seed_domain[(r.domain, r.label)][r.seed][phase].append(v)
         if r.wall_time_s is not None:
             by_task[(r.domain, r.task, r.label)]["wall_time_s"].append(r.wall_time_s)
-    lines = ["## Per task (success %, mean ± 95% CI over seeds)", "",
-             "| domain | task | method | offline | online | wall time per run (min) |", "|---|---|---|---|---|---|"]
     data = {"tasks": [], "domains": []}
+    task_rows, domain_rows = [], []
     for (domain, task, label), v in sorted(by_task.items()):
         walls = v["wall_time_s"]
         wall = f"{sum(walls) / len(walls) / 60:.1f}" if walls else "–"
-        lines.append(f"| {domain} | task{task} | {label} | {_cell(v['offline'])} | {_cell(v['online'])} | {wall} |")
+        task_rows.append([domain, f"task{task}", label, _cell(v["offline"]), _cell(v["online"]), wall])
         data["tasks"].append({"domain": domain, "task": task, "method": label, **v})
-    lines += ["", "## Per domain (per-seed mean over tasks, then 95% CI over seeds)", "",
-              "| domain | method | offline | online |", "|---|---|---|---|"]
     for (domain, label), seeds in sorted(per_seed_domain.items()):
         agg = {ph: [sum(s[ph]) / len(s[ph]) for s in seeds.values() if s[ph]] for ph in ("offline", "online")}
-        lines.append(f"| {domain} | {label} | {_cell(agg['offline'])} | {_cell(agg['online'])} |")
+        domain_rows.append([domain, label, _cell(agg["offline"]), _cell(agg["online"])])
         data["domains"].append({"domain": domain, "method": label, **agg})
+    lines = ["## Per task (success %, mean ± 95% CI over seeds)", "",
+             *table(["domain", "task", "method", "offline", "online", "wall time per run (min)"], task_rows), "",
+             "## Per domain (per-seed mean over tasks, then 95% CI over seeds)", "",
+             *table(["domain", "method", "offline", "online"], domain_rows)]
     return "\n".join(lines) + "\n", data
 
 

@@ -29,6 +29,7 @@ from trainer.config import flatten
 from trainer.errors import ConfigError
 from trainer.studies.compare import run_directories
 from trainer.studies.compare_runs import read_csv
+from trainer.studies.markdown import table
 from trainer.studies.report import method_label
 
 IGNORED_KNOBS = {"out", "seed", "dataset_path", "dataset_dir", "device", "threads", "agent.method", "agent.precision"}
@@ -110,10 +111,6 @@ def _score_text(t: ScreenTrial, score: float | None) -> str:
     return f"{score:.2f}" + ("" if t.finished else " (running)")
 
 
-def _row(cells: list[str]) -> str:
-    return "| " + " | ".join(cells) + " |"
-
-
 def markdown(trials: list[ScreenTrial], last: int) -> str:
     keys, best = differing(trials), choose(trials, last)
     steps = sorted({s for t in trials for s, _ in t.curve})
@@ -123,14 +120,14 @@ def markdown(trials: list[ScreenTrial], last: int) -> str:
             else f"score = mean of the last {last}")
     header = ["trial", "method", *(k.removeprefix("agent.") for k in keys), *(f"{s // 1000}k" for s in steps),
               "score", "chosen"]
-    lines = ["Offline screening: validation success (seeds 10000+) at every evaluation; "
-             f"{rule}; the best finished trial of each method is chosen.", "",
-             _row(header), "|---" * len(header) + "|"]
+    rows = []
     for t in trials:
         at = dict(t.curve)
-        lines.append(_row([t.path.name, t.method, *(str(t.knobs.get(k, "")) if t.reads(k) else "–" for k in keys),
-                           *(f"{at[s]:.2f}" if s in at else "" for s in steps), _score_text(t, t.score(last)),
-                           "**yes**" if best.get(t.method) is t else ""]))
+        rows.append([t.path.name, t.method, *(t.knobs.get(k, "") if t.reads(k) else "–" for k in keys),
+                     *(f"{at[s]:.2f}" if s in at else "" for s in steps), _score_text(t, t.score(last)),
+                     "**yes**" if best.get(t.method) is t else ""])
+    lines = ["Offline screening: validation success (seeds 10000+) at every evaluation; "
+             f"{rule}; the best finished trial of each method is chosen.", "", *table(header, rows)]
     return "\n".join(lines) + "\n"
 
 
@@ -142,8 +139,8 @@ def rerun_grid(trials: list[ScreenTrial], last: int, seeds: list[int]) -> dict:
     if not best:
         raise ConfigError("no screening trial has finished: nothing to rerun")
     methods = {t.knobs["agent.method"]: t for t in best.values()}
-    return {"grid": {"seed": seeds, "method": list(methods)},
-            "per_value": {"method": {m: {k: t.knobs[k] for k in keys if k in t.knobs and t.reads(k)} for m, t in methods.items()}},
+    screened = {m: {k: t.knobs[k] for k in keys if k in t.knobs and t.reads(k)} for m, t in methods.items()}
+    return {"grid": {"seed": seeds, "method": list(methods)}, "per_value": {"method": screened},
             "screened": {m: {"run": str(t.path), "score": t.score(last), "seed": t.knobs.get("seed")}
                          for m, t in methods.items()}}
 

@@ -27,6 +27,7 @@ from trainer.errors import ConfigError
 from trainer.policy import Policy
 from trainer.studies.ablate import print_table, settings
 from trainer.studies.eval_cache import cached_evaluation
+from trainer.studies.markdown import table
 
 
 def _row(path, episodes: int, seed: int, progress: bool, load, k: int | None = None,
@@ -99,16 +100,16 @@ def export(chosen: dict, out: str, seed: int, episodes: int, run: str) -> Path:
 
 def markdown(result: dict) -> str:
     lines = [f"Validation seeds {result['seed']}–{result['seed'] + result['episodes'] - 1} "
-             f"({result['episodes']} episodes per row).", "", "| step | K | δ | success | 95% CI |",
-             "|---|---|---|---|---|"]
-    lines += [f"| {r['step']} | {r['K']} | {r['delta']:g} | {r['success']:.2f} | {r['ci95'][0]:.2f}–"
-              f"{r['ci95'][1]:.2f} |" for r in result["checkpoints"]]
+             f"({result['episodes']} episodes per row).", "",
+             *table(["step", "K", "δ", "success", "95% CI"],
+                    ([r["step"], r["K"], f"{r['delta']:g}", f"{r['success']:.2f}",
+                      f"{r['ci95'][0]:.2f}–{r['ci95'][1]:.2f}"] for r in result["checkpoints"]))]
     ks = sorted({r["K"] for r in result["grid"]})
     deltas = sorted({r["delta"] for r in result["grid"]})
     at = {(r["K"], r["delta"]): r["success"] for r in result["grid"]}
     lines += ["", f"K × δ at step {result['chosen']['step']}:", "",
-              "| K \\ δ | " + " | ".join(f"{d:g}" for d in deltas) + " |", "|---" * (len(deltas) + 1) + "|"]
-    lines += [f"| {k} | " + " | ".join(f"{at[(k, d)]:.2f}" for d in deltas) + " |" for k in ks]
+              *table(["K \\ δ", *(f"{d:g}" for d in deltas)],
+                     ([k, *(f"{at[(k, d)]:.2f}" for d in deltas)] for k in ks))]
     chosen = result["chosen"]
     lines += ["", f"Chosen: step {chosen['step']}, K = {chosen['K']}, δ = {chosen['delta']:g} "
                   f"(validation success {chosen['success']:.2f})."]

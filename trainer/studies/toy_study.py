@@ -31,6 +31,7 @@ from torch import nn
 from trainer.errors import ConfigError
 from trainer.flows import euler_rollout, reference_bridge, reference_velocity, refinement_velocity_target
 from trainer.networks import VelocityField
+from trainer.studies.markdown import table
 from trainer.studies.toy import (
     ACT_DIM,
     DELTA,
@@ -334,15 +335,13 @@ def write_outputs(rows: list[dict], out: Path) -> dict:
 
 def markdown_table(summary: dict) -> str:
     """One row per variant: final near-mode fractions (mean ± sd over seeds), the largest gap, kl_euler."""
-    lines = ["| variant | hypothesis | near μ₁ | near μ₂ | near μ₃ | target | largest gap (per seed) | kl_euler |",
-             "|---|---|---|---|---|---|---|---|"]
-    for name, s in summary.items():
-        cells = [f"{m:.3f} ± {sd:.3f}" for m, sd in zip(s["fractions_mean"], s["fractions_sd"])]
-        gaps = " / ".join(f"{g:.2f}" for g in s["max_gap_per_seed"])
-        lines.append(f"| `{name}` | {s['hypothesis']} | {' | '.join(cells)} | "
-                     f"{' / '.join(f'{f:.3f}' for f in s['target_fractions'])} | {gaps} | "
-                     f"{s['kl_euler_mean']:.2f} ± {s['kl_euler_sd']:.2f} |")
-    return "\n".join(lines) + "\n"
+    rows = [[f"`{name}`", s["hypothesis"],
+             *(f"{m:.3f} ± {sd:.3f}" for m, sd in zip(s["fractions_mean"], s["fractions_sd"])),
+             " / ".join(f"{f:.3f}" for f in s["target_fractions"]),
+             " / ".join(f"{g:.2f}" for g in s["max_gap_per_seed"]),
+             f"{s['kl_euler_mean']:.2f} ± {s['kl_euler_sd']:.2f}"] for name, s in summary.items()]
+    header = ["variant", "hypothesis", "near μ₁", "near μ₂", "near μ₃", "target", "largest gap (per seed)", "kl_euler"]
+    return "\n".join(table(header, rows)) + "\n"
 
 
 def add_arguments(p) -> None:
