@@ -134,3 +134,24 @@ def test_equal_successes_are_decided_by_the_mean_return_of_the_same_episodes(tmp
     assert choose([a, b], last=2)["PReFlow (K=8)"] is b
     b.evaluated = {"success": 0.0, "ci95": [0.0, 0.04]}                          # an older record: no return
     assert choose([a, b], last=2)["PReFlow (K=8)"] is a
+
+
+@pytest.mark.unit
+def test_each_finished_trial_is_set_against_its_methods_choice_on_the_same_episodes(tmp_path):
+    """The table says how clear the choice is: each other trial's success minus the chosen one's, paired by episode."""
+    from trainer.studies.screen import choose, load, markdown, versus_chosen
+
+    for name in ("a", "b", "c"):
+        _trial(tmp_path, name, "preflow", {"a": 3.0, "b": 10.0, "c": 30.0}[name], [(10, 0.0), (20, 0.0)])
+    a, b, c = (load(tmp_path / n) for n in "abc")
+    for t, successes in ((a, [1, 1, 0, 0]), (b, [1, 0, 0, 0]), (c, [1, 1, 1, 1])):
+        t.evaluated = {"success": sum(successes) / 4, "successes": successes, "ci95": [0.0, 1.0], "episodes": 4,
+                       "seed": 10000}
+    c.curve = c.curve[:1]                          # still training: it is neither chosen nor set against the choice
+    best = choose([a, b, c], last=2)
+    assert best["PReFlow (K=8)"] is a and versus_chosen(a, best) is None and versus_chosen(c, best) is None
+    assert versus_chosen(b, best)["mean"] == -0.25
+    rows = {line.split(" | ")[0].removeprefix("| "): line.split(" | ")
+            for line in markdown([a, b, c], last=2).splitlines() if line.startswith("| ")}
+    column = rows["trial"].index("− chosen (paired)")
+    assert rows["b"][column].startswith("-0.25 [") and rows["a"][column] == ""

@@ -14,6 +14,9 @@ offline end (the same episodes for every trial, so the scores are paired): the d
 configuration online then rests on N episodes, not on the 2 x 20 at the end of a curve. Equal successes (none,
 on a hard task early on) are decided by those episodes' mean return (`rank`). Those evaluations are
 cached in `RUN/screen-eval/` (trainer/studies/eval_cache.py), so a rerun plays only what is new.
+Each other finished trial is set against its method's choice on those same episodes (`− chosen (paired)`):
+where that interval holds 0, the choice is within the noise of the screen's episodes, and the rerun's seeds
+decide.
 
 Writes `<out>/screen.md`: one row per trial (its differing knobs, the curve, the score, chosen or not).
 """
@@ -27,6 +30,7 @@ import yaml
 from trainer.agents.knobs import reads
 from trainer.config import flatten
 from trainer.errors import ConfigError
+from trainer.intervals import paired_difference
 from trainer.studies.compare import run_directories
 from trainer.studies.compare_runs import read_csv
 from trainer.studies.markdown import table
@@ -101,6 +105,20 @@ def choose(trials: list[ScreenTrial], last: int) -> dict[str, ScreenTrial]:
     return best
 
 
+def versus_chosen(t: ScreenTrial, best: dict[str, ScreenTrial]) -> dict | None:
+    """A finished trial's success minus its method's chosen trial's, paired over the same validation episodes: how
+    clear the choice is. An interval that holds 0 says the screen chose within the noise of its episodes."""
+    chosen = best.get(t.method)
+    if chosen is None or chosen is t or not t.finished or t.evaluated is None or chosen.evaluated is None:
+        return None
+    mean, low, high = paired_difference(t.evaluated["successes"], chosen.evaluated["successes"])
+    return {"mean": mean, "low": low, "high": high}
+
+
+def _versus_text(d: dict | None) -> str:
+    return "" if d is None else f"{d['mean']:+.2f} [{d['low']:+.2f}, {d['high']:+.2f}]"
+
+
 def _score_text(t: ScreenTrial, score: float | None) -> str:
     if score is None:
         return ""
@@ -119,12 +137,13 @@ def markdown(trials: list[ScreenTrial], last: int) -> str:
             "played from each finished trial's offline end (the same episodes for every trial)" if evaluated
             else f"score = mean of the last {last}")
     header = ["trial", "method", *(k.removeprefix("agent.") for k in keys), *(f"{s // 1000}k" for s in steps),
-              "score", "chosen"]
+              "score", *(["− chosen (paired)"] if evaluated else []), "chosen"]
     rows = []
     for t in trials:
         at = dict(t.curve)
         rows.append([t.path.name, t.method, *(t.knobs.get(k, "") if t.reads(k) else "–" for k in keys),
                      *(f"{at[s]:.2f}" if s in at else "" for s in steps), _score_text(t, t.score(last)),
+                     *([_versus_text(versus_chosen(t, best))] if evaluated else []),
                      "**yes**" if best.get(t.method) is t else ""])
     lines = ["Offline screening: validation success (seeds 10000+) at every evaluation; "
              f"{rule}; the best finished trial of each method is chosen.", "", *table(header, rows)]
@@ -164,7 +183,8 @@ def screen(paths: list[Path], last: int = 2, out: Path | None = None, rerun: Pat
                          + yaml.safe_dump(rerun_grid(trials, last, list(seeds)), sort_keys=False))
     return {"last": last, "knobs": differing(trials),
             "trials": [{"run": str(t.path), "method": t.method, "curve": t.curve, "score": t.score(last),
-                        "evaluated": t.evaluated, "finished": t.finished, "chosen": best.get(t.method) is t}
+                        "evaluated": t.evaluated, "finished": t.finished, "chosen": best.get(t.method) is t,
+                        "versus_chosen": versus_chosen(t, best)}
                        for t in trials],
             "chosen": {m: str(t.path) for m, t in best.items()}}
 
