@@ -18,7 +18,7 @@ SCREEN="${SCREEN:-$ROOT/runs/cube-double-screen}"
 RUNS="${RUNS:-$ROOT/runs/cube-double-rerun}"
 DATA="${DATA:-$ROOT/data/cube-double-1000}"
 RECIPE=$ROOT/trainer/configs/embedded/cube-double-task1.yaml
-OUT=docs/results/cube-double
+OUT="${OUT:-$ROOT/docs/results/cube-double}"   # the tables and curves (scripts/cube_double_continue.sh: its checkout's)
 in_netns() { unshare --net sh -c 'ip link set lo up && exec "$@"' sh "$@"; }
 
 # The screen's data (its digest is checked by scripts/cube_double_screen.sh): the rerun trains on the same file.

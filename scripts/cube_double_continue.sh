@@ -1,0 +1,119 @@
+#!/usr/bin/env bash
+# Issue 32's cube-double runs, continued from wherever they stand, on this machine or a fresh one:
+#   bash scripts/cube_double_continue.sh             # restore, then run the screen and the rerun in the background
+#   bash scripts/cube_double_continue.sh --plan      # say what it would restore and queue; start nothing
+#   bash scripts/cube_double_continue.sh --archive   # end of a session: the runs' state into runs-archive/
+# What it does, in order:
+# 1. a frozen work tree for the runs (TREE, default ~/run-tree, at this checkout's commit, with its own .venv), so
+#    editing this checkout never changes a run half-way;
+# 2. every trial in runs-archive/cube-double-{screen,rerun}/ into RUNS (default ~/preflow-runs), unless the copy
+#    there is as far or further (a machine that kept its disk holds newer state than the archive);
+# 3. the data, generated if missing (35 min of one core), while the other core scores the finished screening trials
+#    on their 100 validation episodes (no data needed);
+# 4. two queues, one per core (1 thread, niced): the unfinished screening trials, shared so the queues end close
+#    together; when both are done, the comparison rerun (scripts/cube_double_rerun.sh) on both cores, its tables
+#    written into this checkout's docs/results/cube-double/.
+# Logs: RUNS/*.log. It refuses to start while a run of RUNS is going.
+set -euo pipefail
+ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+RUNS="${RUNS:-$HOME/preflow-runs}"
+DATA="${DATA:-$HOME/preflow-data/cube-double-1000}"
+TREE="${TREE:-$HOME/run-tree}"
+SCREEN=$RUNS/cube-double-screen
+FOLDERS=(cube-double-screen cube-double-rerun)
+going() { pgrep -f -- "$RUNS/cube-double-" >/dev/null; }
+
+if [ "${1:-}" = "--archive" ]; then
+  # Paused while copied, so no checkpoint is half-written; a save caught mid-way is retried after a few seconds.
+  pids=$(pgrep -f -- "train .*--out[= ]$RUNS/cube-double-" || true)
+  for folder in "${FOLDERS[@]}"; do
+    [ -d "$RUNS/$folder" ] || continue
+    for try in 1 2 3 4 5; do
+      # shellcheck disable=SC2086
+      [ -n "$pids" ] && kill -STOP $pids
+      ok=0; bash "$ROOT/scripts/archive_runs.sh" "$RUNS/$folder" "$ROOT/runs-archive/$folder" && ok=1
+      # shellcheck disable=SC2086
+      [ -n "$pids" ] && kill -CONT $pids
+      [ $ok = 1 ] && break
+      [ "$try" = 5 ] && { echo "error: $folder could not be archived" >&2; exit 2; }
+      sleep 20
+    done
+  done
+  exit 0
+fi
+
+# A trial's progress: its checkpoint's step, a finished trial above any step, -1 where there is none.
+progress() {
+  if [ -f "$1/summary.json" ]; then echo 999999999; return; fi
+  python3 -c 'import json, sys; print(json.load(open(sys.argv[1]))["step"])' "$1/checkpoint/train_state.json" \
+      2>/dev/null || echo -1
+}
+describe() { case $(progress "$1") in 999999999) echo finished;; -1) echo none;; *) echo "step $(progress "$1")";; esac; }
+plan=0; [ "${1:-}" = "--plan" ] && plan=1
+if [ $plan = 0 ] && going; then
+  echo "error: runs of $RUNS are going (pgrep -af -- $RUNS/cube-double-): stop them first" >&2
+  exit 2
+fi
+for folder in "${FOLDERS[@]}"; do
+  for archived in "$ROOT/runs-archive/$folder"/*/; do
+    [ -d "$archived" ] || continue
+    name=$(basename "$archived")
+    here="$RUNS/$folder/$name"
+    if [ "$(progress "$archived")" -gt "$(progress "$here")" ]; then
+      echo "$folder/$name: from the archive ($(describe "$archived"); here: $(describe "$here"))"
+      [ $plan = 1 ] || { rm -rf "$here"; mkdir -p "$RUNS/$folder"; cp -r "$archived" "$here"; }
+    fi
+  done
+done
+
+# The unfinished screening trials, each to the queue with less work left (50k steps a trial, the longest placed
+# first), then each queue in order of work left: a trial half-way through finishes first.
+read -r -d '' split <<'EOF' || true
+import json, sys
+from pathlib import Path
+def left(name):  # the least left of the trial here and its archived copy (a --plan has copied nothing yet)
+    steps = [0]
+    for root in sys.argv[1:3]:
+        run = Path(root) / name
+        state = run / "checkpoint" / "train_state.json"
+        steps.append(50000 if (run / "summary.json").exists() else
+                     json.loads(state.read_text())["step"] if state.exists() else 0)
+    return 50000 - max(steps)
+queues, work = ([], []), [0, 0]
+for name in sorted((n for n in sys.argv[3:] if left(n) > 0), key=left, reverse=True):
+    i = work.index(min(work))
+    queues[i].append(name)
+    work[i] += left(name)
+print("|".join(" ".join(sorted(q, key=left)) for q in queues))
+EOF
+names=$(bash "$ROOT/scripts/cube_double_screen.sh" --list | awk '{print $1}')
+# shellcheck disable=SC2086
+queues=$(python3 -c "$split" "$SCREEN" "$ROOT/runs-archive/cube-double-screen" $names)
+QUEUE_A=${queues%%|*}
+QUEUE_B=${queues#*|}
+echo "queue A: ${QUEUE_A:-(none)}"
+echo "queue B: ${QUEUE_B:-(none)}"
+echo "then: scripts/cube_double_rerun.sh into $RUNS/cube-double-rerun"
+[ $plan = 1 ] && exit 0
+
+commit=$(git -C "$ROOT" rev-parse HEAD)
+if [ -d "$TREE" ]; then git -C "$TREE" checkout -q --detach "$commit"; else git -C "$ROOT" worktree add -q --detach "$TREE" "$commit"; fi
+(cd "$TREE" && bash -c '. scripts/setup_env.sh' > "$RUNS/setup.log" 2>&1)
+mkdir -p "$RUNS" "$(dirname "$DATA")"
+cd "$TREE"
+export OMP_NUM_THREADS=1 ROOT RUNS DATA SCREEN QUEUE_A QUEUE_B
+pipeline() {
+  if [ ! -f "$DATA/cube-double-play-v0-val.npz" ]; then
+    .venv/bin/preflow data generate --domain cube-double --episodes 1000 --seed 0 --out "$DATA" &
+    nice -n 10 .venv/bin/preflow screen "$SCREEN" --episodes 100 --seed 10000 || true
+    wait
+  fi
+  # shellcheck disable=SC2086
+  [ -z "$QUEUE_A" ] || nice -n 10 bash scripts/cube_double_screen.sh $QUEUE_A > "$RUNS/queue-a.log" 2>&1 &
+  # shellcheck disable=SC2086
+  [ -z "$QUEUE_B" ] || nice -n 10 bash scripts/cube_double_screen.sh $QUEUE_B > "$RUNS/queue-b.log" 2>&1 &
+  wait
+  RUNS="$RUNS/cube-double-rerun" OUT="$ROOT/docs/results/cube-double" nice -n 10 bash scripts/cube_double_rerun.sh
+}
+nohup bash -c "$(declare -f pipeline); pipeline" > "$RUNS/continue.log" 2>&1 &
+echo "started (pid $!): tail -f $RUNS/continue.log $RUNS/queue-*.log"
