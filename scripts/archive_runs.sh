@@ -16,6 +16,8 @@ set -euo pipefail
 SRC="${1:?usage: archive_runs.sh SWEEP_DIR ARCHIVE_DIR}"
 DST="${2:?usage: archive_runs.sh SWEEP_DIR ARCHIVE_DIR}"
 SELECTING="${3:-}"
+# shellcheck source=scripts/run_state.sh
+. "$(dirname "${BASH_SOURCE[0]}")/run_state.sh"
 rm -rf "$DST.new"
 mkdir -p "$DST.new"
 for run in "$SRC"/*/; do
@@ -30,7 +32,7 @@ for run in "$SRC"/*/; do
   for d in test-eval select-eval screen-eval; do
     [ -d "$run/$d" ] && cp -r "$run/$d" "$out/"
   done
-  steps=$(awk '/^steps:/ {print $2; exit}' "$run/config.yaml")
+  steps=$(offline_steps "$run")
   snap=$(printf "snapshots/step_%07d" "$steps")
   if [ -d "$run/$snap" ]; then
     mkdir -p "$out/snapshots" && cp -r "$run/$snap" "$out/snapshots/"
@@ -49,7 +51,6 @@ for run in "$SRC"/*/; do
     cp "$run/checkpoint/model.safetensors" "$run/checkpoint/config.json" "$out/checkpoint/"
   else
     cp "$run/checkpoint/"* "$out/checkpoint/"
-    step_of() { python3 -c "import json, sys; print(json.load(open(sys.argv[1]))['step'])" "$1"; }
     if [ "$(step_of "$out/checkpoint/config.json")" != "$(step_of "$out/checkpoint/train_state.json")" ]; then
       echo "error: $run/checkpoint changed while it was copied (pause the trial and run this again)" >&2
       exit 2

@@ -12,7 +12,8 @@
 #    on their 100 validation episodes (no data needed);
 # 4. two queues, one per core (1 thread, niced): the unfinished screening trials, shared so the queues end close
 #    together; when both are done, the comparison rerun (scripts/cube_double_rerun.sh) on both cores, its tables
-#    written into this checkout's docs/results/cube-double/.
+#    written into this checkout's docs/results/cube-double/; then the ship step (scripts/cube_double_ship.sh), which
+#    replaces this checkout's trainer/policies/cube-double-task1 only if a rerun PReFlow policy does better.
 # Logs: RUNS/*.log. It refuses to start while a run of RUNS is going.
 set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
@@ -22,6 +23,11 @@ TREE="${TREE:-$HOME/run-tree}"
 SCREEN=$RUNS/cube-double-screen
 FOLDERS=(cube-double-screen cube-double-rerun)
 going() { pgrep -f -- "$RUNS/cube-double-" >/dev/null; }
+# shellcheck source=scripts/run_state.sh
+. "$ROOT/scripts/run_state.sh"
+# The rerun's PReFlow trials keep their online snapshots in the archive: the ship step chooses among them
+# (scripts/cube_double_ship.sh), so it can run on another machine than trained them (about 13 MB a snapshot).
+selecting() { [ "$1" = cube-double-rerun ] && echo 'seed=*__method=preflow' || true; }
 
 if [ "${1:-}" = "--archive" ]; then
   # Paused while copied, so no checkpoint is half-written; a save caught mid-way is retried after a few seconds.
@@ -31,7 +37,8 @@ if [ "${1:-}" = "--archive" ]; then
     for try in 1 2 3 4 5; do
       # shellcheck disable=SC2086
       [ -n "$pids" ] && kill -STOP $pids
-      ok=0; bash "$ROOT/scripts/archive_runs.sh" "$RUNS/$folder" "$ROOT/runs-archive/$folder" && ok=1
+      ok=0; bash "$ROOT/scripts/archive_runs.sh" "$RUNS/$folder" "$ROOT/runs-archive/$folder" "$(selecting "$folder")" \
+          && ok=1
       # shellcheck disable=SC2086
       [ -n "$pids" ] && kill -CONT $pids
       [ $ok = 1 ] && break
@@ -45,8 +52,7 @@ fi
 # A trial's progress: its checkpoint's step, a finished trial above any step, -1 where there is none.
 progress() {
   if [ -f "$1/summary.json" ]; then echo 999999999; return; fi
-  python3 -c 'import json, sys; print(json.load(open(sys.argv[1]))["step"])' "$1/checkpoint/train_state.json" \
-      2>/dev/null || echo -1
+  step_of "$1/checkpoint/train_state.json" 2>/dev/null || echo -1
 }
 describe() { case $(progress "$1") in 999999999) echo finished;; -1) echo none;; *) echo "step $(progress "$1")";; esac; }
 plan=0; [ "${1:-}" = "--plan" ] && plan=1
@@ -66,21 +72,25 @@ for folder in "${FOLDERS[@]}"; do
   done
 done
 
-# The unfinished screening trials, each to the queue with less work left (50k steps a trial, the longest placed
-# first), then each queue in order of work left: a trial half-way through finishes first.
+# The unfinished screening trials, each to the queue with less work left (its config's steps less its checkpoint's
+# step), the longest placed first; then each queue in order of work left: a trial half-way through finishes first.
 read -r -d '' split <<'EOF' || true
-import json, sys
+import json, re, sys
 from pathlib import Path
+def steps(config):
+    return int(re.search(r"^steps:\s*(\d+)", config.read_text(), re.M)[1])
 def left(name):  # the least left of the trial here and its archived copy (a --plan has copied nothing yet)
-    steps = [0]
-    for root in sys.argv[1:3]:
-        run = Path(root) / name
+    runs = [Path(root) / name for root in sys.argv[1:3]]
+    configs = [r / "config.yaml" for r in runs if (r / "config.yaml").exists()]
+    total = steps(configs[0] if configs else Path(sys.argv[3]))  # a trial not started: the recipe's steps
+    done = [0]
+    for run in runs:
         state = run / "checkpoint" / "train_state.json"
-        steps.append(50000 if (run / "summary.json").exists() else
-                     json.loads(state.read_text())["step"] if state.exists() else 0)
-    return 50000 - max(steps)
+        done.append(total if (run / "summary.json").exists() else
+                    json.loads(state.read_text())["step"] if state.exists() else 0)
+    return total - max(done)
 queues, work = ([], []), [0, 0]
-for name in sorted((n for n in sys.argv[3:] if left(n) > 0), key=left, reverse=True):
+for name in sorted((n for n in sys.argv[4:] if left(n) > 0), key=left, reverse=True):
     i = work.index(min(work))
     queues[i].append(name)
     work[i] += left(name)
@@ -88,12 +98,13 @@ print("|".join(" ".join(sorted(q, key=left)) for q in queues))
 EOF
 names=$(bash "$ROOT/scripts/cube_double_screen.sh" --list | awk '{print $1}')
 # shellcheck disable=SC2086
-queues=$(python3 -c "$split" "$SCREEN" "$ROOT/runs-archive/cube-double-screen" $names)
+queues=$(python3 -c "$split" "$SCREEN" "$ROOT/runs-archive/cube-double-screen" \
+    "$ROOT/trainer/configs/embedded/cube-double-task1.yaml" $names)
 QUEUE_A=${queues%%|*}
 QUEUE_B=${queues#*|}
 echo "queue A: ${QUEUE_A:-(none)}"
 echo "queue B: ${QUEUE_B:-(none)}"
-echo "then: scripts/cube_double_rerun.sh into $RUNS/cube-double-rerun"
+echo "then: scripts/cube_double_rerun.sh into $RUNS/cube-double-rerun, then scripts/cube_double_ship.sh"
 [ $plan = 1 ] && exit 0
 
 commit=$(git -C "$ROOT" rev-parse HEAD)
@@ -114,6 +125,8 @@ pipeline() {
   [ -z "$QUEUE_B" ] || nice -n 10 bash scripts/cube_double_screen.sh $QUEUE_B > "$RUNS/queue-b.log" 2>&1 &
   wait
   RUNS="$RUNS/cube-double-rerun" OUT="$ROOT/docs/results/cube-double" nice -n 10 bash scripts/cube_double_rerun.sh
+  RUNS="$RUNS/cube-double-rerun" DOCS="$ROOT/docs/results/cube-double" POLICY="$ROOT/trainer/policies/cube-double-task1" \
+      nice -n 10 bash scripts/cube_double_ship.sh
 }
 nohup bash -c "$(declare -f pipeline); pipeline" > "$RUNS/continue.log" 2>&1 &
 echo "started (pid $!): tail -f $RUNS/continue.log $RUNS/queue-*.log"
