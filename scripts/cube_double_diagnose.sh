@@ -2,6 +2,7 @@
 # Issue 32's diagnosis, cheapest first: why is PReFlow's refinement timid offline on cube-double, where FEdit's
 # editor adds 20 points? Every number lands in docs/results/cube-double/diagnosis/.
 #   RUNS=~/preflow-runs/grid-old DATA=~/preflow-data/cube-double-1000 bash scripts/cube_double_diagnose.sh
+#   SCREEN=~/preflow-runs/cube-double-screen DATA=... bash scripts/cube_double_diagnose.sh --screen
 # RUNS holds the equal-budget grid's trials (their end-of-offline snapshots and metrics.csv: commit 9a590f2's
 # runs-archive/cube-double, `git archive 9a590f2 runs-archive/cube-double | tar -x -C "$RUNS"`); DATA the
 # 1000-episode play data (scripts/cube_double.sh step 1; its -val.npz gives the held-out states).
@@ -11,10 +12,28 @@ ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 . "$ROOT/scripts/setup_env.sh"
 cd "$ROOT"
 export OMP_NUM_THREADS=1
-RUNS="${RUNS:?the grid's trials}"
 DATA="${DATA:-$ROOT/data/cube-double-1000}"
-GRID="$RUNS/runs-archive/cube-double"
 OUT=docs/results/cube-double/diagnosis
+
+# --screen: does the critic finding (4. below) hold on the screen's data? The same gradient step, at FEdit's move
+# size, on the end-of-offline checkpoints of the two recipes as the screen trained them (scripts/cube_double_screen.sh,
+# this CPU's generation of the data; the grid's trials trained on another), 100 validation episodes each row.
+if [ "${1:-}" = --screen ]; then
+  SCREEN="${SCREEN:?the screening trials (SCREEN=...)}"
+  mkdir -p "$OUT/screen-data"
+  preflow refine-probe --checkpoint "$SCREEN/preflow-recipe/snapshots/step_0050000" \
+      --dataset-path "$DATA/cube-double-play-v0.npz" --metrics "$SCREEN/preflow-recipe/metrics.csv" \
+      --match-move "$SCREEN/fedit-recipe/snapshots/step_0050000" --episodes 100 --seed 10000 \
+      --out "$OUT/screen-data/preflow" --json "$OUT/screen-data/preflow-offline.json" --no-progress
+  preflow refine-probe --checkpoint "$SCREEN/fedit-recipe/snapshots/step_0050000" \
+      --dataset-path "$DATA/cube-double-play-v0.npz" --match-move "$SCREEN/fedit-recipe/snapshots/step_0050000" \
+      --action-noise 0 --episodes 100 --seed 10000 \
+      --out "$OUT/screen-data/fedit" --json "$OUT/screen-data/fedit-offline.json" --no-progress
+  exit 0
+fi
+
+RUNS="${RUNS:?the grid trials (RUNS=...)}"
+GRID="$RUNS/runs-archive/cube-double"
 mkdir -p "$OUT"
 
 # 1 + 2 + 3. The refinement's trace over training, its learned mean against the tilt's at 1024 validation states,
