@@ -29,6 +29,13 @@ if [ "${1:-}" = --screen ]; then
       --dataset-path "$DATA/cube-double-play-v0.npz" --match-move "$SCREEN/fedit-recipe/snapshots/step_0050000" \
       --action-noise 0 --episodes 100 --seed 10000 \
       --out "$OUT/screen-data/fedit" --json "$OUT/screen-data/fedit-offline.json" --no-progress
+  # Does FEdit's edit act like the steepest step in its box? a + s sign(grad Q) on each critic, s = 0.2 (the box's
+  # corner, FEdit's edit scale) and s = 0.1476 (FEdit's measured move 0.738 over sqrt(25) entries, above).
+  for method in preflow fedit; do
+    preflow refine-probe --checkpoint "$SCREEN/$method-recipe/snapshots/step_0050000" \
+        --dataset-path "$DATA/cube-double-play-v0.npz" --sign-step 0.1476,0.2 --episodes 100 --seed 10000 \
+        --out "$OUT/screen-data/$method-sign" --json "$OUT/screen-data/$method-sign.json" --no-progress
+  done
   exit 0
 fi
 

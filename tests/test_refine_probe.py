@@ -66,12 +66,33 @@ def test_gradient_step_climbs_the_critic_and_eta_zero_is_the_proposal(tiny_datas
 
 
 @pytest.mark.slow
+def test_sign_step_moves_every_entry_by_s_up_the_critic(tiny_dataset, tiny_checkpoint):
+    from trainer.policy import Policy
+    from trainer.studies.refine_probe import GradientStepPolicy
+
+    base = Policy.load(tiny_checkpoint)
+    states = torch.from_numpy(_states(tiny_dataset))
+    agent, s = base.agent, 1e-3
+    d = GradientStepPolicy(base, s, sign=True).agent.act(states, num_proposals=1,
+                                                         generator=torch.Generator().manual_seed(0))
+    a = d.proposals[:, 0]
+    moved = (d.action - a).abs()
+    inside = (a.abs() < 1 - 2 * s)               # entries the clip to the action box cannot touch
+    assert torch.allclose(moved[inside], torch.full_like(moved[inside], s), atol=1e-6)
+    gradient = agent.q_gradient(agent.critic, states, a)
+    assert torch.equal(torch.sign(d.action - a)[inside], gradient.sign()[inside])
+    with torch.no_grad():
+        gain = agent.q_mean(states, d.action) - agent.q_mean(states, a)
+    assert (gain > 0).float().mean() > 0.9
+
+
+@pytest.mark.slow
 def test_refine_probe_reports_trace_mean_field_and_paired_acting_rows(tiny_dataset, tiny_checkpoint, tmp_path):
     out, result = tmp_path / "probe", tmp_path / "probe.json"
     metrics = tiny_checkpoint.parent / "metrics.csv"
     assert main(["refine-probe", "--checkpoint", str(tiny_checkpoint), "--dataset-path", str(tiny_dataset),
-                 "--metrics", str(metrics), "--every", "10", "--eta", "0.001", "--action-noise", "0",
-                 "--states", "16", "--samples", "4", "--episodes", "1", "--seed", "10000", "--no-progress",
+                 "--metrics", str(metrics), "--every", "10", "--eta", "0.001", "--sign-step", "0.002",
+                 "--action-noise", "0", "--states", "16", "--samples", "4", "--episodes", "1", "--seed", "10000", "--no-progress",
                  "--out", str(out), "--json", str(result)]) == 0
     r = json.loads(result.read_text())
     assert [t["step"] for t in r["trace"]] == [10, 20, 30]
@@ -79,7 +100,8 @@ def test_refine_probe_reports_trace_mean_field_and_paired_acting_rows(tiny_datas
     mf = r["mean_field"]
     assert -1 <= mf["cosine"]["mean"] <= 1 and mf["target_norm"]["mean"] > 0 and mf["noise_std"]["mean"] > 0
     assert [a["variant"] for a in r["acting"]] == ["behavior flow alone", "refinement as trained",
-                                                   "refinement, noise x0", "a + 0.001 grad Q"]
+                                                   "refinement, noise x0", "a + 0.001 grad Q",
+                                                   "a + 0.002 sign(grad Q)"]
     assert r["acting"][1]["vs_trained"]["mean"] == 0
     assert "Learned mean against the tilt's" in (out / "refine_probe.md").read_text()
     # a bad argument is one line and exit 2

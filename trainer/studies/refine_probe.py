@@ -17,7 +17,9 @@
 3. **Acting** (K = 1, `--episodes` seeded episodes, validation seeds by default): the behavior flow alone; the
    refinement as trained; the refinement with its noise y0 scaled by each `--action-noise` (0: the noise-free path);
    and a + eta * grad_a Q (online critic mean, clipped) for each `--eta`, plus the eta whose mean move equals the
-   FEdit checkpoint's (`--match-move`). Is the critic good enough to act on, and is the noise what costs?
+   FEdit checkpoint's (`--match-move`); and a + s * sign(grad_a Q) for each `--sign-step` s, the steepest move in
+   a box of half-width s per entry, where FEdit's tanh-bounded edit lives. Is the critic good enough to act on, is
+   the noise what costs, and does FEdit's edit act like a box-bounded step along the critic's gradient?
 
 A FEdit checkpoint is probed the same way from its side: its edit's move and its critic's gain at the states, and
 the acting rows with the edit in place of the refinement (delta = its edit scale; `--action-noise` scales the
@@ -131,10 +133,12 @@ def edit_move(policy: Policy, obs: np.ndarray, seed: int) -> float:
 # ---- 3. acting ----
 class GradientStep:
     """Acts with the behavior flow's proposal moved eta along the online critic's gradient, a + eta grad_a Q,
-    clipped: FEdit's direction of travel without its learned editor. Everything else is the wrapped agent's."""
+    clipped: FEdit's direction of travel without its learned editor. With `sign` the move is eta sign(grad_a Q),
+    the steepest step in a box of half-width eta per entry, the set FEdit's bounded edit lives in (tanh * edit
+    scale). Everything else is the wrapped agent's."""
 
-    def __init__(self, agent, eta: float):
-        self.agent, self.eta = agent, eta
+    def __init__(self, agent, eta: float, sign: bool = False):
+        self.agent, self.eta, self.sign = agent, eta, sign
 
     def __getattr__(self, name):
         return getattr(self.agent, name)
@@ -143,15 +147,16 @@ class GradientStep:
     def act(self, obs, num_proposals=None, selection=None, generator=None, with_q=True) -> ChunkDecision:
         agent = self.agent
         proposals, q, selected, a = agent.choose(agent.propose, obs, num_proposals, selection, generator, with_q)
-        step = self.eta * agent.q_gradient(agent.critic, obs, a)
+        gradient = agent.q_gradient(agent.critic, obs, a)
+        step = self.eta * (gradient.sign() if self.sign else gradient)
         return ChunkDecision(agent.clip(a + step), proposals, q, selected, step)
 
 
 class GradientStepPolicy(Policy):
     """`Policy` over `GradientStep`; decides outside inference mode, since grad_a Q needs autograd."""
 
-    def __init__(self, base: Policy, eta: float):
-        super().__init__(GradientStep(base.agent, eta), base.config, base.device, num_proposals=1)
+    def __init__(self, base: Policy, eta: float, sign: bool = False):
+        super().__init__(GradientStep(base.agent, eta, sign), base.config, base.device, num_proposals=1)
 
     def decide(self, obs, committed=None, guidance: float = 0.0):
         with torch.no_grad():   # q_gradient enables autograd for its own step
@@ -159,15 +164,16 @@ class GradientStepPolicy(Policy):
 
 
 def acting_rows(base: Policy, etas: list[float], noises: list[float], episodes: int, seed: int,
-                progress: bool, batch: int = 1) -> list[dict]:
+                progress: bool, batch: int = 1, sign_steps: list[float] = ()) -> list[dict]:
     delta, noise0, what = base.delta, base.agent.action_noise, base.agent.delta_bounds  # refinement | edit
     variants = [("behavior flow alone", dict(delta=0.0)), (f"{what} as trained", dict(delta=delta))]
     variants += [(f"{what}, noise x{s:g}", dict(delta=delta, action_noise=s)) for s in noises]
     variants += [(f"a + {eta:.4g} grad Q", dict(eta=eta)) for eta in etas]
+    variants += [(f"a + {eta:.4g} sign(grad Q)", dict(eta=eta, sign=True)) for eta in sign_steps]
     rows = []
     for label, v in variants:
         if "eta" in v:
-            policy = GradientStepPolicy(base, v["eta"])
+            policy = GradientStepPolicy(base, v["eta"], v.get("sign", False))
         else:
             policy = Policy(base.agent, base.config, base.device, num_proposals=1, delta=v["delta"],
                             action_noise=v.get("action_noise", noise0))
@@ -224,7 +230,8 @@ def markdown(result: dict) -> str:
 def refine_probe(checkpoint: str, dataset_path: str, metrics: str | None = None, match_move: str | None = None,
                  etas: tuple[float, ...] = (), noises: tuple[float, ...] = (), states: int = 1024, samples: int = 32,
                  episodes: int = 100, seed: int = 10000, every: int = 5000, out: Path | None = None,
-                 progress: bool = True, compute: Compute = CPU, match_multiples: tuple[float, ...] = (1.0,)) -> dict:
+                 progress: bool = True, compute: Compute = CPU, match_multiples: tuple[float, ...] = (1.0,),
+                 sign_steps: tuple[float, ...] = ()) -> dict:
     if states < 2 or samples < 2:
         raise ConfigError(f"--states and --samples must be at least 2, got {states} and {samples}")
     torch.manual_seed(seed)
@@ -245,7 +252,8 @@ def refine_probe(checkpoint: str, dataset_path: str, metrics: str | None = None,
         result["matched_eta"] = result["edit_move"] / result["mean_field"]["grad_norm"]["mean"]
         etas += [round(m * result["matched_eta"], 4) for m in match_multiples]
     if episodes > 0:
-        result["acting"] = acting_rows(base, etas, list(noises), episodes, seed, progress, compute.batch)
+        result["acting"] = acting_rows(base, etas, list(noises), episodes, seed, progress, compute.batch,
+                                       list(sign_steps))
     text = markdown(result)
     print(text)
     if out is not None:
@@ -268,6 +276,8 @@ def add_arguments(p) -> None:
     p.add_argument("--match-multiples", type=_floats, default=(1.0,),
                    help="with --match-move: act with these multiples of the matching eta (default 1)")
     p.add_argument("--eta", type=_floats, default=(), help="comma-separated step sizes for a + eta grad_a Q")
+    p.add_argument("--sign-step", type=_floats, default=(),
+                   help="comma-separated per-entry sizes s for a + s sign(grad_a Q): the steepest step in FEdit's box")
     p.add_argument("--action-noise", type=_floats, default=(), help="comma-separated scales of y0 when acting")
     p.add_argument("--states", type=int, default=1024, help="validation states for the mean-field probe")
     p.add_argument("--samples", type=int, default=32, help="refinement samples per state")
@@ -282,4 +292,4 @@ def run(args) -> dict:
     return refine_probe(args.checkpoint, args.dataset_path, args.metrics, args.match_move, args.eta,
                         args.action_noise, args.states, args.samples, args.episodes, args.seed, args.every,
                         Path(args.out) if args.out else None, not args.no_progress, Compute.from_args(args),
-                        args.match_multiples)
+                        args.match_multiples, args.sign_step)
