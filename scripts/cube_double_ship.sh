@@ -29,15 +29,16 @@ mkdir -p "$OUT"
 
 shopt -s nullglob
 seeds=()
-for run in "$RUNS"/seed=*__method=preflow; do
+for run in "$RUNS"/seed=*__method=preflow; do   # one selection per core, side by side
   [ -f "$run/summary.json" ] || { echo "error: $run has not finished: ship after the rerun" >&2; exit 2; }
   seed=${run##*/seed=}; seed=${seed%%__*}
   preflow select --run "$run" --episodes "$EPISODES" --seed 10000 --min-step $(($(offline_steps "$run") + 1)) \
       -K 1,4,8,16 --delta 0,0.05,0.1,0.2 --markdown "$OUT/selection-seed$seed.md" --json "$OUT/selection-seed$seed.json" \
-      --export "$RUNS/candidate-seed$seed" --no-progress
+      --export "$RUNS/candidate-seed$seed" --no-progress > "$OUT/selection-seed$seed.log" 2>&1 &
   seeds+=("$seed")
 done
 [ ${#seeds[@]} -gt 0 ] || { echo "error: no PReFlow run in $RUNS" >&2; exit 2; }
+for _ in "${seeds[@]}"; do wait -n || { echo "error: a selection failed (its log: $OUT/selection-seed*.log)" >&2; exit 2; }; done
 
 verdict() {  # the candidate seed, its score, the shipped policy's, and whether it beats it
   python3 - "$OUT" "$DOCS/selection.json" "${seeds[@]}" <<'EOF'
