@@ -92,8 +92,8 @@ def test_refine_probe_reports_trace_mean_field_and_paired_acting_rows(tiny_datas
     metrics = tiny_checkpoint.parent / "metrics.csv"
     assert main(["refine-probe", "--checkpoint", str(tiny_checkpoint), "--dataset-path", str(tiny_dataset),
                  "--metrics", str(metrics), "--every", "10", "--eta", "0.001", "--sign-step", "0.002",
-                 "--action-noise", "0", "--states", "16", "--samples", "4", "--episodes", "1", "--seed", "10000", "--no-progress",
-                 "--out", str(out), "--json", str(result)]) == 0
+                 "--action-noise", "0", "--states", "16", "--samples", "4", "--episodes", "1", "--seed", "10000",
+                 "--no-progress", "--out", str(out), "--json", str(result)]) == 0
     r = json.loads(result.read_text())
     assert [t["step"] for t in r["trace"]] == [10, 20, 30]
     assert all(t["tau"] > 0 and t["dispersion"] > 0 for t in r["trace"])
