@@ -218,7 +218,7 @@ class PolicyRuntime:
         if not all(np.isfinite(a).all() for a in (decision.chunk, decision.proposals, decision.refinement)):
             raise NonFiniteDecision(f"the policy returned NaN/inf for the observation at stamp {stamp}; "
                                     "no chunk is published (the bridge holds, as for a late chunk)")
-        sent, limited = self.limits.apply(decision.chunk, self.action_before(stamp))
+        sent, limited = self.limits.apply(decision.chunk, self.action_before(stamp), committed)
         self.count_limits(limited)
         chunk = conversions.chunk_msg(sent, stamp, self.dt_ns, self.joint_names)
         self.last = Answer(stamp, obs, chunk, trace_messages(decision, sent, committed), decision, sent=sent,

@@ -78,15 +78,23 @@ class MotionLimits:
         return {"action_lower": self.lower.tolist(), "action_upper": self.upper.tolist(),
                 "max_action_change": [None if math.isinf(v) else v for v in self.max_change.tolist()]}
 
-    def apply(self, chunk: np.ndarray, previous: np.ndarray) -> tuple[np.ndarray, LimitCounts]:
-        """(h, A) chunk, (A,) the action before its first point -> the limited chunk (float32) and counts."""
+    def apply(self, chunk: np.ndarray, previous: np.ndarray,
+              committed: np.ndarray | None = None) -> tuple[np.ndarray, LimitCounts]:
+        """(h, A) chunk, (A,) the action before its first point -> the limited chunk (float32) and counts.
+        `committed` (d, A), for a strategy that commits: the chunk's first d points are what runs then whatever
+        this chunk says (the last sent chunk's points, or the hold's zero where it ran out), so they are kept
+        as they are and the rate bound starts from the last of them, the action the robot really has there."""
         chunk = np.asarray(chunk, dtype=np.float64)
+        d = 0 if committed is None else len(committed)
         bounded = np.clip(chunk, self.lower, self.upper)
+        bounded[:d] = chunk[:d]
         counts = LimitCounts(bound=int(np.count_nonzero(bounded != chunk)))
         if np.isinf(self.max_change).all():
             return bounded.astype(np.float32), counts
-        out, prev = np.empty_like(bounded), np.asarray(previous, dtype=np.float64)
-        for k in range(len(bounded)):  # h points: each is bounded against the one sent before it
+        out = np.empty_like(bounded)
+        out[:d] = bounded[:d]
+        prev = np.asarray(committed[-1] if d else previous, dtype=np.float64)
+        for k in range(d, len(bounded)):  # each new point is bounded against the one that runs before it
             out[k] = np.clip(bounded[k], prev - self.max_change, prev + self.max_change)
             prev = out[k]
         counts.rate = int(np.count_nonzero(out != bounded))

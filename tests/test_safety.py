@@ -21,6 +21,20 @@ def test_limits_bound_each_dimension_then_the_change_between_consecutive_actions
     assert counts.bound == 3 and counts.rate == 5 and counts.clipped
 
 
+def test_a_committed_prefix_is_kept_and_the_rate_bound_starts_from_its_last_point():
+    """The running chunk ran out one tick into the prefix: the hold's zero runs there, not the action before."""
+    limits = MotionLimits.build(1, -1.0, 1.0, max_change=[0.2])
+    committed = np.array([[0.8], [0.0]], dtype=np.float32)      # the last sent chunk's last point, then the hold
+    chunk = np.array([[0.8], [0.0], [0.5], [0.5]], dtype=np.float32)   # rtc: the chunk starts with the prefix
+    sent, counts = limits.apply(chunk, previous=np.array([0.8]), committed=committed)
+    assert np.array_equal(sent[:2], committed)                # what runs is what the chunk says
+    np.testing.assert_allclose(sent[2:, 0], [0.2, 0.4], atol=1e-6)   # from the hold's 0, not from 0.8
+    assert counts.rate == 2
+    # without the prefix the bound chains from the action before, and rewrites the committed points
+    plain, _ = limits.apply(chunk, previous=np.array([0.8]))
+    assert not np.array_equal(plain[:2], committed)
+
+
 def test_default_limits_leave_a_chunk_inside_the_env_bounds_bit_for_bit():
     limits = MotionLimits.build(5, -1.0, 1.0)
     chunk = np.random.default_rng(0).uniform(-1, 1, (5, 5)).astype(np.float32)
