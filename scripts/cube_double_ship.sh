@@ -58,13 +58,13 @@ if [ "$BEATS" = 1 ]; then
   preflow eval --checkpoint "$CANDIDATE" --episodes "$TEST_EPISODES" --seed 0 --json "$OUT/eval-test.json"
   TEST=$(python3 -c "import json; print(json.load(open('$OUT/eval-test.json'))['success_rate'])")
 fi
-SHIP=$(python3 - "$OUT/verdict.json" "$SEED" "$SCORE" "$SHIPPED" "$TEST" "$BAR" "$TEST_EPISODES" <<'EOF'
+SHIP=$(python3 - "$OUT/verdict.json" "$SEED" "$SCORE" "$SHIPPED" "$BEATS" "$TEST" "$BAR" "$TEST_EPISODES" <<'EOF'
 import json, sys
-path, seed, score, shipped, test, bar = sys.argv[1:7]
+path, seed, score, shipped, beats, test, bar = sys.argv[1:8]
 test = None if test == "null" else float(test)
-ships = float(score) > float(shipped) and test is not None and test >= float(bar)
+ships = beats == "1" and test is not None and test >= float(bar)   # beats: verdict() above
 json.dump({"candidate_seed": int(seed), "validation": float(score), "shipped_validation": float(shipped),
-           "test": test, "test_episodes": int(sys.argv[7]), "ships": ships,
+           "test": test, "test_episodes": int(sys.argv[8]), "ships": ships,
            "rule": f"ships if validation > shipped_validation and test >= {bar}"}, open(path, "w"), indent=2)
 print(int(ships))
 EOF
@@ -73,8 +73,7 @@ cat "$OUT/verdict.json"
 [ "$SHIP" = 1 ] || exit 0
 
 rm -rf "$POLICY" && cp -r "$CANDIDATE" "$POLICY"
-K=$(python3 -c "import json; print(json.load(open('$OUT/selection-seed$SEED.json'))['chosen']['K'])")
-D=$(python3 -c "import json; print(json.load(open('$OUT/selection-seed$SEED.json'))['chosen']['delta'])")
+read -r K D < <(python3 -c "import json; c = json.load(open('$OUT/selection-seed$SEED.json'))['chosen']; print(c['K'], c['delta'])")
 RUN="$RUNS/seed=${SEED}__method=preflow"
 preflow ablate --checkpoint "$RUN/snapshots/$(printf 'step_%07d' "$(offline_steps "$RUN")")" \
     -K "$K" --delta "$D" --episodes "$EPISODES" --seed 0 --markdown "$OUT/ablation_offline.md" --json "$OUT/ablation_offline.json"
