@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import sys
 import time
-from collections import Counter
+from collections import Counter, deque
 
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray
@@ -75,6 +75,7 @@ class SimBridge(Node):
         self.policy_seen_at: float | None = None  # when policy_present() first held
         self.rejected_since_obs = 0
         self.episode_holds = 0  # hold ticks of the current episode (realtime), reported in its end event
+        self.ends: deque[dict] = deque(maxlen=conversions.MAX_ENDS)  # repeated by the finished event
         def publisher(kind, topic, profile=None):
             return self.create_publisher(kind, topic, **topics.entity_qos(qos[profile or topic]))
 
@@ -262,13 +263,15 @@ class SimBridge(Node):
         if self.params.mode == "realtime":
             end["hold_ticks"] = self.episode_holds
         self.publish_event(end)
+        self.ends.append(end)
         self.get_logger().info(f"episode {outcome.episode} ended: success={outcome.success} "
                                f"return={outcome.ret:.1f} length={outcome.length}")
         budget_left = self.params.episodes == 0 or self.runner.episode + 1 < self.params.episodes
         if auto_continue and self.params.auto_reset and budget_left:
             self.start_episode()
         elif auto_continue and not budget_left:
-            self.publish_event({"event": "finished", "episodes": self.runner.episode + 1, "task": self.runner.task})
+            self.publish_event({"event": "finished", "episodes": self.runner.episode + 1, "task": self.runner.task,
+                                "ends": list(self.ends)})
 
     # ---- publishing ----
     def publish_observation(self) -> None:

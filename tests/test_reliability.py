@@ -20,6 +20,7 @@ import pytest
 import torch
 from std_msgs.msg import String
 
+from preflow_ros.graph.private_graph import ends_of
 from preflow_ros.interface import conversions
 from preflow_ros.interface.labels import observation_labels
 from preflow_ros.policy_runtime import NonFiniteDecision, PolicyRuntime
@@ -57,6 +58,11 @@ BAD_START_EVENTS = {  # each of these raised ValueError/OverflowError/RuntimeErr
     "success is a string": '{"event": "end", "success": "yes"}',
     "return is NaN": '{"event": "end", "return": NaN}',
     "task is a dict": '{"event": "start", "seed": 1, "task": {}}',
+    "ends is not a list": '{"event": "finished", "ends": {"event": "end"}}',
+    "ends holds a start": '{"event": "finished", "ends": [{"event": "start", "seed": 1}]}',
+    "ends holds a bad end": '{"event": "finished", "ends": [{"event": "end", "success": "yes"}]}',
+    "ends nests ends": '{"event": "finished", "ends": [{"event": "end", "ends": []}]}',
+    "ends is too long": '{"event": "finished", "ends": [%s]}' % ", ".join(['{"event": "end"}'] * 10_001),
 }
 
 
@@ -103,6 +109,15 @@ def test_fuzzed_events_never_raise_anything_but_a_rejection(runtime):
     assert accepted > 0
     runtime.on_event(event(event="start", seed=1, stamp_ns=0))
     assert np.isfinite(cv_chunk(runtime.answer(obs_msg(np.zeros(28), 0)))).all()
+
+
+def test_a_monitor_learns_the_ends_it_missed_from_the_finished_event():
+    ends = [{"event": "end", "episode": i, "success": i == 1} for i in range(3)]
+    late = [conversions.event_from_msg(conversions.event_msg({"event": "finished", "episodes": 3, "ends": ends}))]
+    assert ends_of(late) == ends
+    # one end received directly and repeated by the finished event counts once
+    assert ends_of([ends[2], *late]) == ends
+    assert ends_of([ends[0]]) == [ends[0]]
 
 
 def test_observations_near_the_float32_limit_are_rejected_not_answered_with_nan(runtime):

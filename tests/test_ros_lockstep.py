@@ -5,8 +5,11 @@ import numpy as np
 import pytest
 import torch
 from ros_helpers import ENV, RosGraph, tiny_checkpoint
+from std_msgs.msg import String
 
 from preflow_ros.bags.reader import episode_files, read_episode
+from preflow_ros.graph.private_graph import ends_of
+from preflow_ros.interface import conversions, topics
 from trainer.evaluation import evaluate
 from trainer.policy import Policy
 
@@ -56,6 +59,15 @@ def test_ros_lockstep_matches_in_process_evaluation(tmp_path, checkpoint):
         # The counters are final once the last episode ended: take the reports published after that.
         assert g.observer.wait_for_diagnostics("policy_node", "sim_bridge"), g.log("policy_node")[-2000:]
         policy_diag, bridge_diag = g.observer.diagnostics["policy_node"], g.observer.diagnostics["sim_bridge"]
+        # A monitor that joins after the run gets only the latest event (TRANSIENT_LOCAL, depth 1): the finished
+        # event, which repeats every end, so it still learns all outcomes.
+        late = []
+        g.observer.subscribe(topics.EPISODE_EVENT, String, late.append)
+        assert g.observer.spin_until(lambda: late, timeout=30)
+        late_events = [conversions.event_from_msg(m) for m in late]
+        assert [e["event"] for e in late_events] == ["finished"]
+        assert ends_of(late_events) == g.observer.ends()
+        assert [e["episode"] for e in ends_of(late_events)] == list(range(EPISODES))
         assert g.stop("policy_node") == 0 and g.stop("sim_bridge") == 0
 
     expected, recorded = in_process(checkpoint)

@@ -28,6 +28,16 @@ OWN_ENV_KEYS = ("ROS_AUTOMATIC_DISCOVERY_RANGE", "FASTRTPS_DEFAULT_PROFILES_FILE
                 "ROS_LOCALHOST_ONLY")
 
 
+def ends_of(events: list[dict]) -> list[dict]:
+    """Every end event among `events`, in episode order: those received, and those a finished event repeats
+    that were not (a monitor that matched the bridge late misses early ends: the topic keeps only the latest)."""
+    received = [e for e in events if e["event"] == "end"]
+    have = {e.get("episode") for e in received}
+    repeated = [end for f in events if f["event"] == "finished" for end in f.get("ends", [])
+                if end.get("episode") not in have]
+    return sorted(received + repeated, key=lambda e: e.get("episode", -1))
+
+
 class Observer:
     """The graph's own rclpy node: subscriptions, publishers and service calls on request.
 
@@ -94,7 +104,7 @@ class Observer:
         return any(e["event"] == "finished" for e in self.events)
 
     def ends(self) -> list[dict]:
-        return [e for e in self.events if e["event"] == "end"]
+        return ends_of(self.events)
 
     # ---- publishing and services ----
     def publisher(self, topic: str, msg_type):

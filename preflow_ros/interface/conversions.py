@@ -180,6 +180,10 @@ DT_NS_RANGE = (1_000_000, 10 * NS)  # a control period between 1 ms and 10 s
 # The control period assumed until an episode's start event (or a bag's chunks) gives the env's own: OGBench
 # manipulation runs at 20 Hz.
 DEFAULT_DT_NS = 50_000_000
+# The `finished` event repeats the run's end events (`ends`), because the event topic keeps only the latest event:
+# a monitor that matched the bridge late still learns every outcome. Bounded so the message stays small (about
+# 200 bytes an end); a longer run repeats its last MAX_ENDS ends.
+MAX_ENDS = 10_000
 
 
 def _is_int(value) -> bool:
@@ -217,7 +221,18 @@ def validate_event(event) -> dict:
         raise MessageRejected("bad_event", "event field 'return' must be a finite number")
     if event["event"] == "start" and "seed" not in event:
         raise MessageRejected("bad_event", "start event without an integer seed")
+    if "ends" in event:
+        event = {**event, "ends": _validate_ends(event["ends"])}
     return event
+
+
+def _validate_ends(ends) -> list[dict]:
+    if not (isinstance(ends, list) and len(ends) <= MAX_ENDS):
+        raise MessageRejected("bad_event", f"event field 'ends' must be a list of at most {MAX_ENDS} end events")
+    for end in ends:
+        if not (isinstance(end, dict) and end.get("event") == "end" and "ends" not in end):
+            raise MessageRejected("bad_event", "event field 'ends' holds something other than an end event")
+    return [validate_event(end) for end in ends]
 
 
 def event_from_msg(msg) -> dict:
