@@ -116,7 +116,7 @@ export OMP_NUM_THREADS=1 ROOT RUNS DATA SCREEN QUEUE_A QUEUE_B
 pipeline() {
   if [ ! -f "$DATA/cube-double-play-v0-val.npz" ]; then
     .venv/bin/preflow data generate --domain cube-double --episodes 1000 --seed 0 --out "$DATA" &
-    nice -n 10 .venv/bin/preflow screen "$SCREEN" --episodes 100 --seed 10000 || true
+    nice -n 10 .venv/bin/preflow screen "$SCREEN" --episodes 100 --seed 10000 --proposals 1,8 || true
     wait
   fi
   # shellcheck disable=SC2086

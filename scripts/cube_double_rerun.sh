@@ -29,7 +29,7 @@ if [ "$got" != "$SCREEN_DATA_SHA256" ]; then
     exit 2
 fi
 mkdir -p "$RUNS"
-preflow screen "$SCREEN" --episodes 100 --seed 10000 --out $OUT/screen --json $OUT/screen/screen.json \
+preflow screen "$SCREEN" --episodes 100 --seed 10000 --proposals 1,8 --out $OUT/screen --json $OUT/screen/screen.json \
     --rerun-grid "$RUNS/grid.yaml" --seeds 0,1
 for method in $(python -c "import yaml; print(' '.join(yaml.safe_load(open('$RUNS/grid.yaml'))['grid']['method']))"); do
     src=$(python -c "import yaml; print(yaml.safe_load(open('$RUNS/grid.yaml'))['screened']['$method']['run'])")

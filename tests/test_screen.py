@@ -155,3 +155,51 @@ def test_each_finished_trial_is_set_against_its_methods_choice_on_the_same_episo
             for line in markdown([a, b, c], last=2).splitlines() if line.startswith("| ")}
     column = rows["trial"].index("− chosen (paired)")
     assert rows["b"][column].startswith("-0.25 [") and rows["a"][column] == ""
+
+
+@pytest.mark.unit
+def test_a_trial_acts_at_its_best_k_and_the_rerun_grid_acts_there_too(tmp_path):
+    """`--proposals`: a trial is scored at its best K (the shared record rule: success, then mean return), the table
+    shows every K, and the rerun grid sets the chosen trial's K, which its resumed online phase then acts at."""
+    from trainer.studies.screen import best_record, choose, load, markdown, rerun_grid
+
+    _trial(tmp_path, "a", "preflow", 3.0, [(10, 0.0), (20, 0.0)])
+    _trial(tmp_path, "b", "preflow", 10.0, [(10, 0.0), (20, 0.0)])
+    a, b = load(tmp_path / "a"), load(tmp_path / "b")
+    record = {"ci95": [0.0, 1.0], "episodes": 4, "seed": 10000, "successes": [0, 1, 0, 0]}
+    a.by_k = {1: {**record, "K": 1, "success": 0.25, "mean_return": -500.0},
+              8: {**record, "K": 8, "success": 0.25, "mean_return": -400.0}}
+    b.by_k = {1: {**record, "K": 1, "success": 0.5, "mean_return": -600.0},
+              8: {**record, "K": 8, "success": 0.0, "mean_return": -300.0}}
+    for t in (a, b):
+        t.evaluated = best_record(t.by_k.values())
+    assert a.evaluated["K"] == 8 and b.evaluated["K"] == 1  # a tie on success goes to the return
+    assert choose([a, b], last=2)["PReFlow (K=8)"] is b
+    grid = rerun_grid([a, b], last=2, seeds=[0, 1])
+    assert grid["per_value"]["method"]["preflow"] == {"agent.tau": 10.0, "agent.num_proposals": 1}
+    rows = {line.split(" | ")[0].removeprefix("| "): line.split(" | ")
+            for line in markdown([a, b], last=2).splitlines() if line.startswith("| ")}
+    assert rows["b"][rows["trial"].index("by K")] == "K 1: 0.50 · K 8: 0.00"
+    assert rows["b"][rows["trial"].index("acting K")] == "1"
+
+
+def test_screen_plays_each_k_of_the_list_once_and_caches_each(tiny_checkpoint, tmp_path):
+    import shutil
+
+    from trainer.checkpoint import read_config
+
+    steps = int(read_config(tiny_checkpoint)["step"])
+    run = tmp_path / "screen" / "only"
+    shutil.copytree(tiny_checkpoint, run / "checkpoint")
+    (run / "config.yaml").write_text(yaml.safe_dump({"env": read_config(tiny_checkpoint)["env"], "steps": steps,
+                                                     "online_steps": 0, "seed": 0,
+                                                     "agent": {"method": "preflow", "refinement": "flow",
+                                                               "num_proposals": 4}}))
+    (run / "eval.csv").write_text(f"step,phase,env_steps,success\n{steps},offline,0,0.0\n")
+    (run / "summary.json").write_text("{}")
+    out = tmp_path / "s.json"
+    assert main(["screen", str(tmp_path / "screen"), "--episodes", "1", "--proposals", "1,2", "--json", str(out)]) == 0
+    (trial,) = json.loads(out.read_text())["trials"]
+    assert sorted(trial["by_k"]) == ["1", "2"] and trial["acting_k"] in (1, 2)
+    assert sorted(p.name.split("_K")[1].split("_")[0] for p in (run / "screen-eval").glob("*.json")) == ["1", "2"]
+    assert main(["screen", str(tmp_path / "screen"), "--proposals", "1,2"]) == 2  # K needs episodes to play

@@ -12,8 +12,13 @@ differ between trials are read from their resolved config.yaml, so the table say
 With `--episodes N` each finished trial is scored instead on N validation episodes of its own, played from its
 offline end (the same episodes for every trial, so the scores are paired): the decision that sends one
 configuration online then rests on N episodes, not on the 2 x 20 at the end of a curve. Equal successes (none,
-on a hard task early on) are decided by those episodes' mean return (`rank`). Those evaluations are
+on a hard task early on) are decided by those episodes' mean return (`record_rank`). Those evaluations are
 cached in `RUN/screen-eval/` (trainer/studies/eval_cache.py), so a rerun plays only what is new.
+
+With `--proposals 1,8` each finished trial also plays those episodes at each K (how many proposals the critic
+chooses among when acting; both methods' TD targets use one, so K changes acting only) and is scored at its best
+K, which the rerun grid then acts at, online collection included. Every method gets the same K list. The best of
+several tries is optimistic by the extra tries; the rerun's test seeds are the check.
 Each other finished trial is set against its method's choice on those same episodes (`− chosen (paired)`):
 where that interval holds 0, the choice is within the noise of the screen's episodes, and the rerun's seeds
 decide.
@@ -46,7 +51,8 @@ class ScreenTrial:
     steps: int
     knobs: dict          # flattened config
     curve: list[tuple[int, float]]  # (step, validation success), offline evaluations only
-    evaluated: dict | None = None   # `--episodes`: its offline end on that many validation episodes
+    evaluated: dict | None = None   # `--episodes`: its offline end on that many validation episodes, at its best K
+    by_k: dict = dataclasses.field(default_factory=dict)  # K -> that evaluation at K (`--proposals`)
 
     @property
     def finished(self) -> bool:
@@ -69,18 +75,35 @@ def load(run: Path) -> ScreenTrial:
     return ScreenTrial(run, method_label(cfg), int(cfg["steps"]), flatten(cfg), curve)
 
 
-def evaluate_finished(trials: list[ScreenTrial], episodes: int, seed: int, progress: bool = False) -> None:
-    """Score each finished trial on `episodes` validation episodes from `seed`, played from its offline end."""
+def record_rank(record: dict) -> tuple[float, float]:
+    """An evaluation's success, then its episodes' mean return: where no episode or the same number succeed (a hard
+    task early on), the return still tells more time spent with part of the task done."""
+    return record["success"], record.get("mean_return", float("-inf"))
+
+
+def best_record(records) -> dict:
+    return max(records, key=record_rank)
+
+
+def evaluate_finished(trials: list[ScreenTrial], episodes: int, seed: int, proposals: tuple[int, ...] = (),
+                      progress: bool = False) -> None:
+    """Score each finished trial on `episodes` validation episodes from `seed`, played from its offline end, at
+    each K of `proposals` (none: its own K); it acts at the best."""
     from trainer.policy import Policy
     from trainer.studies.compare import load_trial, offline_end
     from trainer.studies.eval_cache import cached_evaluation
 
     for t in trials:
         path = offline_end(load_trial(t.path)) if t.finished else None
-        if path is not None:
-            t.evaluated = cached_evaluation(t.path / "screen-eval", path, episodes, seed,
-                                            lambda p=path: Policy.load(p), progress=progress)
-            print(f"{t.path.name}: {t.evaluated['success']:.2f} on {episodes} validation episodes", flush=True)
+        if path is None:
+            continue
+        for k in proposals or (None,):
+            record = cached_evaluation(t.path / "screen-eval", path, episodes, seed,
+                                       lambda p=path, k=k: Policy.load(p, num_proposals=k), k=k, progress=progress)
+            t.by_k[record["K"]] = record
+            print(f"{t.path.name}: {record['success']:.2f} on {episodes} validation episodes at K {record['K']}",
+                  flush=True)
+        t.evaluated = best_record(t.by_k.values())
 
 
 def differing(trials: list[ScreenTrial]) -> list[str]:
@@ -91,10 +114,8 @@ def differing(trials: list[ScreenTrial]) -> list[str]:
 
 
 def rank(t: ScreenTrial, last: int) -> tuple[float, float]:
-    """A trial's score, then, on its own evaluated episodes, their mean return: where no episode or the same number
-    succeed (a hard task early on), the return still tells more time spent with part of the task done."""
-    tie = t.evaluated.get("mean_return", float("-inf")) if t.evaluated is not None else float("-inf")
-    return t.score(last), tie
+    """A trial's evaluation as `record_rank` orders it; a curve's score alone where it has none."""
+    return record_rank(t.evaluated) if t.evaluated is not None else (t.score(last), float("-inf"))
 
 
 def choose(trials: list[ScreenTrial], last: int) -> dict[str, ScreenTrial]:
@@ -129,20 +150,32 @@ def _score_text(t: ScreenTrial, score: float | None) -> str:
     return f"{score:.2f}" + ("" if t.finished else " (running)")
 
 
+def _by_k_text(t: ScreenTrial) -> str:
+    return " · ".join(f"K {k}: {r['success']:.2f}" for k, r in sorted(t.by_k.items()))
+
+
+def acting_k(t: ScreenTrial) -> int | None:
+    """The K a trial was chosen to act at, where the screen tried more than one."""
+    return t.evaluated["K"] if t.evaluated is not None and len(t.by_k) > 1 else None
+
+
 def markdown(trials: list[ScreenTrial], last: int) -> str:
     keys, best = differing(trials), choose(trials, last)
+    several_k = any(len(t.by_k) > 1 for t in trials)
     steps = sorted({s for t in trials for s, _ in t.curve})
     evaluated = [t.evaluated for t in trials if t.evaluated is not None]
     rule = (f"score = success on {evaluated[0]['episodes']} validation episodes from seed {evaluated[0]['seed']}, "
             "played from each finished trial's offline end (the same episodes for every trial)" if evaluated
             else f"score = mean of the last {last}")
     header = ["trial", "method", *(k.removeprefix("agent.") for k in keys), *(f"{s // 1000}k" for s in steps),
-              "score", *(["− chosen (paired)"] if evaluated else []), "chosen"]
+              "score", *(["by K", "acting K"] if several_k else []), *(["− chosen (paired)"] if evaluated else []),
+              "chosen"]
     rows = []
     for t in trials:
         at = dict(t.curve)
         rows.append([t.path.name, t.method, *(t.knobs.get(k, "") if t.reads(k) else "–" for k in keys),
                      *(f"{at[s]:.2f}" if s in at else "" for s in steps), _score_text(t, t.score(last)),
+                     *([_by_k_text(t), str(acting_k(t) or "")] if several_k else []),
                      *([_versus_text(versus_chosen(t, best))] if evaluated else []),
                      "**yes**" if best.get(t.method) is t else ""])
     lines = ["Offline screening: validation success (seeds 10000+) at every evaluation; "
@@ -159,18 +192,26 @@ def rerun_grid(trials: list[ScreenTrial], last: int, seeds: list[int]) -> dict:
         raise ConfigError("no screening trial has finished: nothing to rerun")
     methods = {t.knobs["agent.method"]: t for t in best.values()}
     screened = {m: {k: t.knobs[k] for k in keys if k in t.knobs and t.reads(k)} for m, t in methods.items()}
+    for m, t in methods.items():
+        if acting_k(t) is not None:
+            screened[m]["agent.num_proposals"] = acting_k(t)
     return {"grid": {"seed": seeds, "method": list(methods)}, "per_value": {"method": screened},
             "screened": {m: {"run": str(t.path), "score": t.score(last), "seed": t.knobs.get("seed")}
                          for m, t in methods.items()}}
 
 
 def screen(paths: list[Path], last: int = 2, out: Path | None = None, rerun: Path | None = None,
-           seeds: tuple[int, ...] = (0, 1), episodes: int = 0, seed: int = 10000) -> dict:
+           seeds: tuple[int, ...] = (0, 1), episodes: int = 0, seed: int = 10000,
+           proposals: tuple[int, ...] = ()) -> dict:
     if last < 1:
         raise ConfigError(f"--last must be at least 1, got {last}")
     trials = [load(d) for d in run_directories(paths)]
+    if proposals and episodes <= 0:
+        raise ConfigError("--proposals plays validation episodes at each K: give --episodes N too")
+    if any(k < 1 for k in proposals):
+        raise ConfigError(f"--proposals: every K must be at least 1, got {list(proposals)}")
     if episodes > 0:
-        evaluate_finished(trials, episodes, seed)
+        evaluate_finished(trials, episodes, seed, proposals)
     text = markdown(trials, last)
     print(text)
     if out is not None:
@@ -183,7 +224,9 @@ def screen(paths: list[Path], last: int = 2, out: Path | None = None, rerun: Pat
                          + yaml.safe_dump(rerun_grid(trials, last, list(seeds)), sort_keys=False))
     return {"last": last, "knobs": differing(trials),
             "trials": [{"run": str(t.path), "method": t.method, "curve": t.curve, "score": t.score(last),
-                        "evaluated": t.evaluated, "finished": t.finished, "chosen": best.get(t.method) is t,
+                        "evaluated": t.evaluated, "acting_k": acting_k(t),
+                        "by_k": {str(k): r["success"] for k, r in sorted(t.by_k.items())},
+                        "finished": t.finished, "chosen": best.get(t.method) is t,
                         "versus_chosen": versus_chosen(t, best)}
                        for t in trials],
             "chosen": {m: str(t.path) for m, t in best.items()}}
@@ -199,9 +242,18 @@ def add_arguments(p) -> None:
     p.add_argument("--episodes", type=int, default=0, help="score each finished trial on this many validation "
                                                            "episodes from its offline end (default 0: the curve)")
     p.add_argument("--seed", type=int, default=10000, help="first seed of those episodes (validation: 10000+)")
+    p.add_argument("--proposals", default="", help="with --episodes: play them at each K of this list (1,8) and "
+                                                   "score each trial at its best K, the K its rerun acts at")
 
 
 def run(args) -> dict:
     return screen([Path(p).expanduser() for p in args.paths], args.last, Path(args.out) if args.out else None,
                   Path(args.rerun_grid) if args.rerun_grid else None, tuple(int(s) for s in args.seeds.split(",")),
-                  args.episodes, args.seed)
+                  args.episodes, args.seed, _int_list(args.proposals, "--proposals"))
+
+
+def _int_list(text: str, flag: str) -> tuple[int, ...]:
+    try:
+        return tuple(int(v) for v in text.split(",") if v.strip())
+    except ValueError:
+        raise ConfigError(f"{flag}: expected integers separated by commas, got {text!r}") from None
