@@ -1,4 +1,6 @@
 """Dataset generation, loading through ogbench itself, and QAM's chunk semantics."""
+import os
+
 import numpy as np
 import ogbench
 import pytest
@@ -30,6 +32,33 @@ def test_generation_is_seeded(tmp_path):
         assert not np.array_equal(fa["actions"], fc["actions"])
     from trainer.data.generate import content_digest
     assert content_digest(a) == content_digest(b) != content_digest(c)
+
+
+def test_generation_gives_the_same_arrays_whatever_simd_the_cpu_has(tmp_path):
+    # A Zen 3 runs numpy's AVX2 kernels, a Zen 4 or 5 its AVX-512 ones, which round differently (cube-double's
+    # episodes parted at step 70): the caller here runs the CPU's own kernels, the subprocess's only AVX2's.
+    import subprocess
+    import sys
+
+    from trainer.data.generate import content_digest
+    here, _ = generate_play_dataset("cube-double", 1, tmp_path / "here", seed=0, episode_steps=150, progress=False)
+    code = ("import sys; from trainer.data.generate import generate_play_dataset as g; "
+            "g('cube-double', 1, sys.argv[1], seed=0, episode_steps=150, progress=False)")
+    env = {**os.environ, "NPY_DISABLE_CPU_FEATURES": "X86_V4 AVX512_ICL AVX512_SPR AVX512F AVX512_SKX"}
+    subprocess.run([sys.executable, "-c", code, str(tmp_path / "avx2")], env=env, check=True, timeout=120)
+    assert content_digest(here) == content_digest(tmp_path / "avx2" / "cube-double-play-v0.npz")
+
+
+def test_the_generation_worker_disables_only_numpys_targets_above_avx2(monkeypatch):
+    from trainer.data import generate
+    monkeypatch.setattr(generate, "_numpy_dispatch", lambda: (
+        ["X86_V3", "X86_V4", "AVX512_ICL", "AVX512_SPR"], {"X86_V3": True, "X86_V4": True, "AVX512_ICL": True}))
+    monkeypatch.setenv("NPY_DISABLE_CPU_FEATURES", "AVX512_ICL")
+    assert generate.portable_numpy_env() == {"NPY_DISABLE_CPU_FEATURES": "AVX512_ICL X86_V4 AVX512_SPR"}
+    assert generate.generation_simd()["simd"] == ["X86_V3"]
+    monkeypatch.delenv("NPY_DISABLE_CPU_FEATURES")
+    monkeypatch.setattr(generate, "_numpy_dispatch", lambda: (["ASIMDHP", "ASIMDDP"], {"ASIMDHP": True}))
+    assert generate.portable_numpy_env() == {}  # aarch64: nothing above the portable level to disable
 
 
 @pytest.mark.parametrize("domain,obs_dim", [("cube-double", 37), ("scene", 40), ("puzzle-3x3", 55)])

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import json
 
-from trainer.data.generate import content_digest, generate_play_dataset
+from trainer.data.generate import content_digest, generate_play_dataset, generation_simd
 from trainer.envs import GENERATABLE
 
 # What `preflow data` does, by name. A word, not a nested subparser, so the arguments every command gets
@@ -32,6 +32,7 @@ def generate(args) -> dict:
     train_path, val_path = generate_play_dataset(args.domain, args.episodes, args.out, seed=args.seed,
                                                  episode_steps=args.episode_steps)
     result = {"train": str(train_path), "val": str(val_path), "episodes": args.episodes, "seed": args.seed,
-              "content_sha256": {"train": content_digest(train_path), "val": content_digest(val_path)}}
+              "content_sha256": {"train": content_digest(train_path), "val": content_digest(val_path)},
+              "generated_with": generation_simd()}
     print(json.dumps(result, indent=2))
     return result

@@ -5,12 +5,17 @@
 Follows the semantics of OGBench's official `generate_manipspace.py` (see docs/ogbench-data.md):
 PlanOracles with noise 0.1 and smoothing 0.5, no random actions, subtask chaining via
 `set_new_target(p_stack)`, the scene health check, 1001-step episodes, and a `-val` file with
-episodes//10 more episodes. Unlike the official script, runs are seeded and reproducible.
-Files are written in OGBench's npz format, atomically (temp file, fsync, rename).
+episodes//10 more episodes. Unlike the official script, runs are seeded and reproducible: the same seed gives the
+same arrays on any x86-64 CPU with AVX2 (see `portable_numpy_env`). Files are written in OGBench's npz format,
+atomically (temp file, fsync, rename).
 """
 from __future__ import annotations
 
+import multiprocessing
+import os
 from collections import defaultdict
+from concurrent.futures import ProcessPoolExecutor
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -21,6 +26,37 @@ from trainer.envs import GENERATABLE, UnknownEnvError
 from trainer.errors import ConfigError
 
 EPISODE_STEPS = 1001
+
+# numpy picks its SIMD kernels (sin, arctan2, ... in the oracles and the env's observations) for the CPU it runs on,
+# and its AVX-512 kernels round differently from its AVX2 ones: the same seed gave other cube-double episodes on a
+# Zen 4 or Zen 5 EPYC than on a Zen 3 from step 70 on, so a run could not resume on another machine's data
+# (docs/ogbench-data.md). The episodes are therefore collected in a fresh interpreter whose numpy stops at x86-64-v3
+# (AVX2 + FMA), which every x86-64 server of the last decade runs.
+_ABOVE_PORTABLE_SIMD = ("AVX512", "X86_V4")
+
+
+def _numpy_dispatch() -> tuple[list[str], dict[str, bool]]:
+    """numpy's dispatched SIMD targets and which of them this process runs."""
+    try:
+        from numpy._core._multiarray_umath import __cpu_dispatch__, __cpu_features__
+    except ImportError:  # numpy 1.x
+        from numpy.core._multiarray_umath import __cpu_dispatch__, __cpu_features__
+    return list(__cpu_dispatch__), dict(__cpu_features__)
+
+
+def portable_numpy_env() -> dict[str, str]:
+    """The environment for a generation worker: numpy's targets above AVX2 disabled (none where numpy has none)."""
+    dispatch, _ = _numpy_dispatch()
+    disabled = os.environ.get("NPY_DISABLE_CPU_FEATURES", "").split()
+    disabled += [t for t in dispatch if t.startswith(_ABOVE_PORTABLE_SIMD) and t not in disabled]
+    return {"NPY_DISABLE_CPU_FEATURES": " ".join(disabled)} if disabled else {}
+
+
+def generation_simd() -> dict:
+    """What a generation worker's numpy computes with: its version and the dispatched targets it may use."""
+    dispatch, features = _numpy_dispatch()
+    disabled = portable_numpy_env().get("NPY_DISABLE_CPU_FEATURES", "").split()
+    return {"numpy": np.__version__, "simd": [t for t in dispatch if features.get(t) and t not in disabled]}
 
 
 def _p_stack(domain: str, rng: np.random.RandomState) -> float:
@@ -114,12 +150,35 @@ def generate_play_dataset(domain: str, num_episodes: int, out_dir: str | Path, s
                           episode_steps: int = EPISODE_STEPS, progress: bool = True) -> tuple[Path, Path]:
     """Generate ``<out_dir>/<domain>-play-v0.npz`` (num_episodes) and its ``-val.npz`` (num_episodes//10).
 
-    Returns the two paths. The output loads with ``ogbench.make_env_and_datasets(..., dataset_path=)``.
+    Returns the two paths. The output loads with ``ogbench.make_env_and_datasets(..., dataset_path=)``. The episodes
+    are collected in a spawned worker under `portable_numpy_env`; its errors are raised here.
     """
     if domain not in GENERATABLE:
         raise UnknownEnvError(f"cannot generate data for {domain!r}; generatable domains: {list(GENERATABLE)}")
     if num_episodes < 1:
         raise ConfigError(f"num_episodes must be >= 1, got {num_episodes}")
+    args = (domain, num_episodes, out_dir, seed, noise, noise_smoothing, episode_steps, progress)
+    with _environment(portable_numpy_env()):  # a spawned worker takes os.environ as it is at its start
+        with ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn")) as worker:
+            return worker.submit(_generate_here, *args).result()
+
+
+@contextmanager
+def _environment(values: dict[str, str]):
+    saved = {k: os.environ.get(k) for k in values}
+    os.environ.update(values)
+    try:
+        yield
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
+def _generate_here(domain: str, num_episodes: int, out_dir: str | Path, seed: int, noise: float,
+                   noise_smoothing: float, episode_steps: int, progress: bool) -> tuple[Path, Path]:
     import gymnasium
     import ogbench.manipspace  # noqa: F401  (registers the envs)
 
