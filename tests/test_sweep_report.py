@@ -143,6 +143,26 @@ def test_grid_values_carry_their_own_settings_and_the_comparison_grid_parses(tmp
 
 
 @pytest.mark.unit
+def test_a_trial_another_process_trains_is_left_to_it_and_the_status_file_merged(tmp_path):
+    from trainer import run_lock
+    from trainer.studies.sweep import _write_status, sweep
+
+    (tmp_path / "seed=1").mkdir()
+    (tmp_path / "seed=0").mkdir()
+    (tmp_path / "seed=0" / "summary.json").write_text("{}")
+    lane = run_lock.hold(tmp_path / "seed=1")  # the other lane's trainer
+    try:
+        results = sweep([{"seed": "0"}, {"seed": "1"}], ["seed"], tmp_path, workers=1)
+    finally:
+        lane.close()
+    assert [r["name"] for r in results] == ["seed=0"]  # seed=1 not started: no Ray, no second trainer
+    assert not run_lock.busy(tmp_path / "seed=1")
+    # The other lane wrote its result after this sweep read the status file (previous): it must survive.
+    (tmp_path / "sweep.json").write_text(json.dumps([*results, {"name": "seed=1", "status": "done"}]))
+    _write_status(tmp_path / "sweep.json", [{"name": "seed=3", "status": "failed"}], previous={})
+    assert [t["name"] for t in json.loads((tmp_path / "sweep.json").read_text())] == ["seed=0", "seed=1", "seed=3"]
+
+
 def test_a_set_value_keeps_its_commas_while_a_grid_value_splits_on_them():
     """`--set agent.hidden=32,32` is one value for every trial (it used to keep only the `32` before the comma)."""
     from trainer.errors import ConfigError

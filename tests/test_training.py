@@ -15,6 +15,7 @@ from safetensors.torch import load_file
 from trainer.checkpoint import load_checkpoint
 from trainer.errors import ConfigError
 from trainer.evaluation import evaluate
+from trainer import run_lock
 from trainer.policy import Policy
 from trainer.train import train
 
@@ -64,7 +65,7 @@ def _cli(*args, **kw):
                           timeout=300, **kw)
 
 
-def test_killed_run_resumes_from_last_checkpoint(tiny_dataset, tmp_path):
+def test_killed_run_resumes_from_last_checkpoint_and_no_second_trainer_joins_it(tiny_dataset, tmp_path):
     out = tmp_path / "run"
     args = ["train", "--env", TINY_ENV, "--dataset-path", str(tiny_dataset), "--out", str(out), "--steps", "100000",
             "--no-progress", "--eval_episodes", "0", "--save_interval", "20", "--log_interval", "20", "--threads", "1"]
@@ -75,8 +76,13 @@ def test_killed_run_resumes_from_last_checkpoint(tiny_dataset, tmp_path):
     while time.time() < deadline and not (out / "checkpoint" / "config.json").exists():
         time.sleep(0.2)
     time.sleep(1.0)
+    # A second trainer on the running directory (a sweep started twice) stops at once and names the first.
+    second = _cli(*args, "--resume")
+    assert second.returncode != 0 and f'"pid": {proc.pid}' in second.stderr, second.stderr
+    assert proc.poll() is None and run_lock.busy(out)
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
+    assert not run_lock.busy(out)  # the kernel dropped the killed trainer's lock: --resume may start
     step = json.loads((out / "checkpoint" / "config.json").read_text())["step"]
     assert step >= 20 and step % 20 == 0
     load_checkpoint(out / "checkpoint")  # the checkpoint survived the kill intact

@@ -45,6 +45,7 @@ from trainer.machine import machine_info
 from trainer.policy import Policy
 from trainer.precision import compute_precision, preferred_precision
 from trainer.rollout import Step, chunk_steps
+from trainer.run_lock import hold as hold_run_lock
 from trainer.update import CapturedUpdate, EagerUpdate, make_optimizer
 
 # Online episodes start at env seed seed * 100000 + 50000 + env step: off the evaluation seeds (tests
@@ -107,6 +108,7 @@ class Run:
     eval_env: object = None
     provenance: dict = field(default_factory=dict)  # recorded into the checkpoint (bags it learned from)
     seconds_before: float = 0.0   # training wall time of the earlier segments (a resumed run's)
+    lock: object = None           # the run directory's lock (trainer/run_lock.py), held while this process trains
     started: float = field(default_factory=time.time)  # this segment's start
 
     @property
@@ -273,9 +275,21 @@ def _setup(cfg: TrainConfig, resume: bool, data_source: Callable[[TrainConfig], 
         agent = make_agent(data.obs_dim, data.action_dim, cfg.agent).to(device)
     run_dir = Path(cfg.out)
     run_dir.mkdir(parents=True, exist_ok=True)
+    lock = hold_run_lock(run_dir)  # before anything in it is read or written
+    try:
+        return _open_run(cfg, agent, data, run_dir, resume, lock)
+    except BaseException:
+        lock.close()
+        raise
+
+
+def _open_run(cfg: TrainConfig, agent: ActorCritic, data: TrainingData, run_dir: Path, resume: bool,
+              lock) -> Run:
+    device = torch.device(cfg.device)
     capture = cfg.cuda_graph and device.type == "cuda"
     run = Run(cfg, agent, make_optimizer(agent, capturable=capture), data.replay, data.val, data.offline_size,
-              data.dataset_id, run_dir, torch.Generator(device).manual_seed(cfg.seed), provenance=data.provenance)
+              data.dataset_id, run_dir, torch.Generator(device).manual_seed(cfg.seed), provenance=data.provenance,
+              lock=lock)
     if resume:
         _restore(run)
     if capture:  # the example batch only gives the graph its shapes: drawn off the run's sampler stream
@@ -393,7 +407,14 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True,
     """Offline, then (`online_steps`) online. `data_source(cfg)`: what to learn from (called once the
     seeds and threads are set, before the run directory exists); default the task's dataset."""
     run = _setup(cfg, resume, data_source)
-    t0 = time.time()
+    try:
+        return _train(run, progress)
+    finally:
+        run.lock.close()
+
+
+def _train(run: Run, progress: bool) -> dict:
+    cfg, t0 = run.cfg, time.time()
     if run.env_steps == 0 and run.step < cfg.steps:
         offline_phase(run, progress)
     offline_eval = dict(run.last_eval)

@@ -11,7 +11,9 @@ r"""Grids of training runs as Ray tasks: a local Ray instance by default, or an 
 Each trial is one `preflow train` in a fresh subprocess writing `<out>/<trial>/`. A trial is finished
 when its `summary.json` exists; running the same command again skips finished trials and retries the
 failed or killed ones (with `--resume` where a checkpoint exists). `<out>/sweep.json` records the
-status, return code, wall time and log file of every trial.
+status, return code, wall time and log file of every trial. Two sweeps may share one folder (two lanes, each
+with its own workers, a grid file each or the same): a trial another process trains (trainer/run_lock.py) is
+left to it, and each sweep merges its results into sweep.json as that file is when it writes.
 
 With `--gpus-per-trial G` each trial asks Ray for G GPUs (0.5: two trials share one) and trains with
 `device=cuda` (Ray sets CUDA_VISIBLE_DEVICES for it, so `cuda` is the GPU it was given); without it trials
@@ -23,6 +25,7 @@ tests do: `unshare --net sh -c 'ip link set lo up && exec preflow sweep ...'`.
 """
 from __future__ import annotations
 
+import fcntl
 import itertools
 import json
 import re
@@ -33,6 +36,8 @@ from pathlib import Path
 
 import yaml
 
+from trainer import run_lock
+from trainer.atomic import atomic_file
 from trainer.errors import ConfigError
 
 
@@ -135,6 +140,8 @@ def sweep(trials: list[dict[str, str]], grid_keys: list[str], out: Path, workers
         name = trial_name(trial, grid_keys)
         if (out / name / "summary.json").exists():
             results.append({**previous.get(name, {}), "name": name, "status": "done", "skipped": True})
+        elif run_lock.busy(out / name):  # another sweep (a second lane on this folder) trains it now
+            print(f"[sweep] {name}: trained by another process, left to it", flush=True)
         else:
             todo.append((name, train_command(with_device(trial, gpus_per_trial), out / name), str(out / name)))
     if todo:
@@ -161,8 +168,14 @@ def sweep(trials: list[dict[str, str]], grid_keys: list[str], out: Path, workers
 
 
 def _write_status(path: Path, results: list[dict], previous: dict) -> None:
-    merged = {**previous, **{r["name"]: r for r in results}}
-    path.write_text(json.dumps(list(merged.values()), indent=2))
+    """Merge this sweep's results into the status file as it is now: another sweep on the same folder (a second
+    lane) may have written its own since this one started."""
+    with open(path.with_name(".sweep.lock"), "a") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        current = {t["name"]: t for t in json.loads(path.read_text())} if path.exists() else previous
+        merged = {**current, **{r["name"]: r for r in results}}
+        with atomic_file(path) as f:
+            f.write(json.dumps(list(merged.values()), indent=2).encode())
 
 
 def add_arguments(p) -> None:
