@@ -12,10 +12,10 @@ import torch
 from conftest import TINY_AGENT, TINY_ENV, tiny_config
 from safetensors.torch import load_file
 
+from trainer import run_lock
 from trainer.checkpoint import load_checkpoint
 from trainer.errors import ConfigError
 from trainer.evaluation import evaluate
-from trainer import run_lock
 from trainer.policy import Policy
 from trainer.train import train
 
