@@ -10,10 +10,12 @@
 #    there is as far or further (a machine that kept its disk holds newer state than the archive);
 # 3. the data, generated if missing (35 min of one core), while the other core scores the finished screening trials
 #    on their 100 validation episodes (no data needed);
-# 4. two queues, one per core (1 thread, niced): the unfinished screening trials, shared so the queues end close
-#    together; when both are done, the comparison rerun (scripts/cube_double_rerun.sh) on both cores, its tables
-#    written into this checkout's docs/results/cube-double/; then the ship step (scripts/cube_double_ship.sh), which
-#    replaces this checkout's trainer/policies/cube-double-task1 only if a rerun PReFlow policy does better.
+# 4. two lanes, one per core (1 thread, niced): each runs its share of the unfinished screening trials (shared so
+#    the lanes end close together), then the comparison rerun's cells (scripts/cube_double_rerun.sh, a one-worker
+#    sweep each on the same folder): a method's as soon as its screen is finished, the rest once the whole screen
+#    is; when both lanes are done, the rerun's tables into this checkout's docs/results/cube-double/, then the ship
+#    step (scripts/cube_double_ship.sh), which replaces this checkout's trainer/policies/cube-double-task1 only if a
+#    rerun PReFlow policy does better.
 # Logs: RUNS/*.log. It refuses to start while a run of RUNS is going.
 set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
@@ -113,20 +115,41 @@ if [ -d "$TREE" ]; then git -C "$TREE" checkout -q --detach "$commit"; else git 
 mkdir -p "$RUNS" "$(dirname "$DATA")"
 cd "$TREE"
 export OMP_NUM_THREADS=1 ROOT RUNS DATA SCREEN QUEUE_A QUEUE_B
+# A method's screen is finished when every one of its trials is.
+screened() {
+  local name
+  for name in $(bash scripts/cube_double_screen.sh --list | awk -v m="$1" '$3 == m {print $1}'); do
+    [ -f "$SCREEN/$name/summary.json" ] || return 1
+  done
+}
+# One core's work, in order: its screening trials; the rerun cells of each method whose screen is finished (PReFlow's
+# need not wait for FEdit's last trial); once the whole screen is, every rerun cell the other lane is not training.
+lane() {
+  local method
+  # shellcheck disable=SC2086
+  [ -z "$1" ] || nice -n 10 bash scripts/cube_double_screen.sh $1
+  for method in preflow editor; do
+    if screened $method; then
+      RUNS="$RUNS/cube-double-rerun" OUT="$ROOT/docs/results/cube-double" METHODS=$method WORKERS=1 REPORT=0 \
+          nice -n 10 bash scripts/cube_double_rerun.sh
+    fi
+  done
+  until screened preflow && screened editor; do sleep 300; done
+  RUNS="$RUNS/cube-double-rerun" OUT="$ROOT/docs/results/cube-double" WORKERS=1 REPORT=0 \
+      nice -n 10 bash scripts/cube_double_rerun.sh
+}
 pipeline() {
   if [ ! -f "$DATA/cube-double-play-v0-val.npz" ]; then
     .venv/bin/preflow data generate --domain cube-double --episodes 1000 --seed 0 --out "$DATA" &
     nice -n 10 .venv/bin/preflow screen "$SCREEN" --episodes 100 --seed 10000 --proposals 1,8 || true
     wait
   fi
-  # shellcheck disable=SC2086
-  [ -z "$QUEUE_A" ] || nice -n 10 bash scripts/cube_double_screen.sh $QUEUE_A > "$RUNS/queue-a.log" 2>&1 &
-  # shellcheck disable=SC2086
-  [ -z "$QUEUE_B" ] || nice -n 10 bash scripts/cube_double_screen.sh $QUEUE_B > "$RUNS/queue-b.log" 2>&1 &
+  lane "$QUEUE_A" > "$RUNS/lane-a.log" 2>&1 &
+  lane "$QUEUE_B" > "$RUNS/lane-b.log" 2>&1 &
   wait
   RUNS="$RUNS/cube-double-rerun" OUT="$ROOT/docs/results/cube-double" nice -n 10 bash scripts/cube_double_rerun.sh
   RUNS="$RUNS/cube-double-rerun" DOCS="$ROOT/docs/results/cube-double" POLICY="$ROOT/trainer/policies/cube-double-task1" \
       nice -n 10 bash scripts/cube_double_ship.sh
 }
-nohup bash -c "$(declare -f pipeline); pipeline" > "$RUNS/continue.log" 2>&1 &
-echo "started (pid $!): tail -f $RUNS/continue.log $RUNS/queue-*.log"
+nohup bash -c "$(declare -f screened lane pipeline); pipeline" > "$RUNS/continue.log" 2>&1 &
+echo "started (pid $!): tail -f $RUNS/continue.log $RUNS/lane-*.log"

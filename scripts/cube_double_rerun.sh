@@ -31,7 +31,15 @@ fi
 mkdir -p "$RUNS"
 preflow screen "$SCREEN" --episodes 100 --seed 10000 --proposals 1,8 --out $OUT/screen --json $OUT/screen/screen.json \
     --rerun-grid "$RUNS/grid.yaml" --seeds 0,1
-for method in $(python -c "import yaml; print(' '.join(yaml.safe_load(open('$RUNS/grid.yaml'))['grid']['method']))"); do
+# METHODS="preflow": only those methods' cells (a lane, scripts/cube_double_continue.sh: a method whose screening
+# trials have all finished need not wait for the other's); the grid file is the full one with its method axis cut.
+GRID=$RUNS/grid.yaml
+if [ -n "${METHODS:-}" ]; then
+  GRID=$RUNS/grid-${METHODS// /-}.yaml
+  python -c "import sys, yaml; g = yaml.safe_load(open(sys.argv[1])); g['grid']['method'] = sys.argv[3].split(); \
+yaml.safe_dump(g, open(sys.argv[2], 'w'), sort_keys=False)" "$RUNS/grid.yaml" "$GRID" "$METHODS"
+fi
+for method in $(python -c "import yaml; print(' '.join(yaml.safe_load(open('$GRID'))['grid']['method']))"); do
     src=$(python -c "import yaml; print(yaml.safe_load(open('$RUNS/grid.yaml'))['screened']['$method']['run'])")
     dst="$RUNS/seed=0__method=$method"
     if [ ! -d "$dst" ]; then
@@ -39,7 +47,9 @@ for method in $(python -c "import yaml; print(' '.join(yaml.safe_load(open('$RUN
         cp -r "$src" "$dst" && rm -f "$dst/summary.json"  # unfinished for the sweep: it resumes into online
     fi
 done
-in_netns preflow sweep --grid-file "$RUNS/grid.yaml" --workers 2 --set config="$RECIPE" \
+# WORKERS=1 for a lane: two sweeps may share this folder, each leaving the cells the other trains to it.
+in_netns preflow sweep --grid-file "$GRID" --workers "${WORKERS:-2}" --set config="$RECIPE" \
     --set dataset_path="$DATA/cube-double-play-v0.npz" --out "$RUNS"
+[ "${REPORT:-1}" = 1 ] || exit 0
 preflow compare "$RUNS" --episodes 100 --seed 0 --out $OUT/rerun --json $OUT/rerun/comparison.json
 preflow report "$RUNS" --out $OUT/rerun/curves --json $OUT/rerun/curves/report.json

@@ -144,23 +144,28 @@ def test_grid_values_carry_their_own_settings_and_the_comparison_grid_parses(tmp
 
 @pytest.mark.unit
 def test_a_trial_another_process_trains_is_left_to_it_and_the_status_file_merged(tmp_path):
+    # Two sweeps on one folder (two lanes): what a trial needs is decided as its worker starts it.
     from trainer import run_lock
-    from trainer.studies.sweep import _write_status, sweep
+    from trainer.studies.sweep import ELSEWHERE, _write_status, run_trial
 
-    (tmp_path / "seed=1").mkdir()
     (tmp_path / "seed=0").mkdir()
     (tmp_path / "seed=0" / "summary.json").write_text("{}")
+    (tmp_path / "seed=1").mkdir()
     lane = run_lock.hold(tmp_path / "seed=1")  # the other lane's trainer
     try:
-        results = sweep([{"seed": "0"}, {"seed": "1"}], ["seed"], tmp_path, workers=1)
+        assert run_trial("seed=1", {"seed": "1"}, str(tmp_path / "seed=1")) == {"name": "seed=1", "status": ELSEWHERE}
     finally:
         lane.close()
-    assert [r["name"] for r in results] == ["seed=0"]  # seed=1 not started: no Ray, no second trainer
     assert not run_lock.busy(tmp_path / "seed=1")
-    # The other lane wrote its result after this sweep read the status file (previous): it must survive.
-    (tmp_path / "sweep.json").write_text(json.dumps([*results, {"name": "seed=1", "status": "done"}]))
-    _write_status(tmp_path / "sweep.json", [{"name": "seed=3", "status": "failed"}], previous={})
-    assert [t["name"] for t in json.loads((tmp_path / "sweep.json").read_text())] == ["seed=0", "seed=1", "seed=3"]
+    finished = run_trial("seed=0", {"seed": "0"}, str(tmp_path / "seed=0"))
+    assert finished == {"name": "seed=0", "status": "done", "skipped": True}
+    # The other lane wrote its records after this sweep read the status file (previous): they survive, and
+    # neither this sweep's left-alone trial nor its bare "finished" record replaces them.
+    theirs = [{"name": "seed=0", "status": "done", "wall_time_s": 9.0}, {"name": "seed=1", "status": "done"}]
+    (tmp_path / "sweep.json").write_text(json.dumps(theirs))
+    _write_status(tmp_path / "sweep.json", [finished, {"name": "seed=1", "status": ELSEWHERE},
+                                            {"name": "seed=3", "status": "failed"}], previous={})
+    assert json.loads((tmp_path / "sweep.json").read_text()) == [*theirs, {"name": "seed=3", "status": "failed"}]
 
 
 def test_a_set_value_keeps_its_commas_while_a_grid_value_splits_on_them():

@@ -94,13 +94,24 @@ def train_command(trial: dict[str, str], run_dir: Path) -> list[str]:
     return cmd
 
 
-def run_trial(name: str, cmd: list[str], run_dir: str) -> dict:
-    """Executed inside a Ray worker: one training subprocess, its output to <run_dir>/train.log."""
+ELSEWHERE = "trained elsewhere"  # a trial another process trains: reported by it, not here
+
+
+def run_trial(name: str, trial: dict[str, str], run_dir: str) -> dict:
+    """Executed inside a Ray worker: one training subprocess, its output to <run_dir>/train.log. What to do is
+    decided here, as the trial starts, not when it was queued: another sweep on this folder may have finished the
+    trial, be training it, or have left a checkpoint to resume since."""
     run_dir = Path(run_dir)
+    if (run_dir / "summary.json").exists():
+        return {"name": name, "status": "done", "skipped": True}
+    if run_lock.busy(run_dir):
+        return {"name": name, "status": ELSEWHERE}
     run_dir.mkdir(parents=True, exist_ok=True)
-    t0 = time.time()
+    cmd, t0 = train_command(trial, run_dir), time.time()
     with open(run_dir / "train.log", "ab") as log:
         rc = subprocess.run(cmd, stdout=log, stderr=subprocess.STDOUT).returncode
+    if rc != 0 and run_lock.busy(run_dir):  # the other sweep took it between the check and the start
+        return {"name": name, "status": ELSEWHERE}
     return {"name": name, "returncode": rc, "wall_time_s": time.time() - t0, "log": str(run_dir / "train.log"),
             "resumed": "--resume" in cmd,
             "status": "done" if rc == 0 and (run_dir / "summary.json").exists() else "failed"}
@@ -140,10 +151,8 @@ def sweep(trials: list[dict[str, str]], grid_keys: list[str], out: Path, workers
         name = trial_name(trial, grid_keys)
         if (out / name / "summary.json").exists():
             results.append({**previous.get(name, {}), "name": name, "status": "done", "skipped": True})
-        elif run_lock.busy(out / name):  # another sweep (a second lane on this folder) trains it now
-            print(f"[sweep] {name}: trained by another process, left to it", flush=True)
         else:
-            todo.append((name, train_command(with_device(trial, gpus_per_trial), out / name), str(out / name)))
+            todo.append((name, with_device(trial, gpus_per_trial), str(out / name)))
     if todo:
         ray = _init_ray(address, workers)
         try:
@@ -159,7 +168,8 @@ def sweep(trials: list[dict[str, str]], grid_keys: list[str], out: Path, workers
                     except Exception as e:  # a worker that died: the trial is reported, not the sweep
                         res = {"name": name, "status": "failed", "error": repr(e)}
                     results.append(res)
-                    print(f"[sweep] {res['name']}: {res['status']} ({res.get('wall_time_s', 0):.0f} s)", flush=True)
+                    print(f"[sweep] {name}: " + ("trained by another process, left to it" if res["status"] == ELSEWHERE
+                          else f"{res['status']} ({res.get('wall_time_s', 0):.0f} s)"), flush=True)
                     _write_status(status_path, results, previous)
         finally:
             ray.shutdown()
@@ -173,7 +183,10 @@ def _write_status(path: Path, results: list[dict], previous: dict) -> None:
     with open(path.with_name(".sweep.lock"), "a") as lock:
         fcntl.flock(lock, fcntl.LOCK_EX)
         current = {t["name"]: t for t in json.loads(path.read_text())} if path.exists() else previous
-        merged = {**current, **{r["name"]: r for r in results}}
+        # Another process's trial is its to report; a finished one found here keeps the record of its training.
+        ours = {r["name"]: r for r in results if r["status"] != ELSEWHERE
+                and not (r.get("skipped") and r["name"] in current)}
+        merged = {**current, **ours}
         with atomic_file(path) as f:
             f.write(json.dumps(list(merged.values()), indent=2).encode())
 
@@ -205,7 +218,9 @@ def run(args) -> dict:
         raise ConfigError("nothing to sweep: give --grid key=v1,v2 or --grid-file")
     results = sweep(expand_grid(grid, base, per_value), list(grid), Path(args.out), args.workers, args.address,
                     args.gpus_per_trial)
-    failed = [r["name"] for r in results if r["status"] != "done"]
-    print(f"[sweep] {len(results) - len(failed)}/{len(results)} trials done" +
+    failed = [r["name"] for r in results if r["status"] not in ("done", ELSEWHERE)]
+    elsewhere = [r["name"] for r in results if r["status"] == ELSEWHERE]
+    print(f"[sweep] {sum(r['status'] == 'done' for r in results)}/{len(results)} trials done" +
+          (f"; trained by another process: {elsewhere}" if elsewhere else "") +
           (f"; failed (rerun the same command to retry): {failed}" if failed else ""))
-    return {"out": args.out, "trials": results, "failed": failed}
+    return {"out": args.out, "trials": results, "failed": failed, "elsewhere": elsewhere}
