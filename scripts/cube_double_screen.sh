@@ -37,9 +37,10 @@ fi
 export OMP_NUM_THREADS=1
 SCREEN="${SCREEN:-$ROOT/runs/cube-double-screen}"
 DATA="${DATA:-$ROOT/data/cube-double-1000}"
-# The screen trains on the 1000-episode data as generated on a Zen 3 EPYC (AVX2): its arrays' sha256. Another CPU
-# can generate other episodes from the same seed (docs/results/cube-double/diagnosis/README.md#notes), and a trial
-# must not resume on other data than it started on.
+# The screen trains on the 1000-episode data as generated on a Zen 3 EPYC (AVX2): its arrays' sha256. `preflow data
+# generate` gives these arrays on any x86-64 CPU with AVX2 since its numpy stops at AVX2 (a Zen 5 reproduced them;
+# docs/ogbench-data.md); another numpy release could still differ, and a trial must not resume on other data than
+# it started on.
 SCREEN_DATA_SHA256=cc7f63aa77ca4cc62e8dcba4263aa9d8dd830f58baa40ff886c90043ef97441a
 [ -f "$DATA/cube-double-play-v0-val.npz" ] ||
     preflow data generate --domain cube-double --episodes 1000 --seed 0 --out "$DATA"
