@@ -203,3 +203,21 @@ def test_screen_plays_each_k_of_the_list_once_and_caches_each(tiny_checkpoint, t
     assert sorted(trial["by_k"]) == ["1", "2"] and trial["acting_k"] in (1, 2)
     assert sorted(p.name.split("_K")[1].split("_")[0] for p in (run / "screen-eval").glob("*.json")) == ["1", "2"]
     assert main(["screen", str(tmp_path / "screen"), "--proposals", "1,2"]) == 2  # K needs episodes to play
+
+
+@pytest.mark.unit
+def test_each_trial_says_what_it_cost_and_where_it_changed_precision(tmp_path):
+    _trial(tmp_path, "moved", "editor", 3.0, [(10, 0.0)])
+    _trial(tmp_path, "done", "editor", 3.0, [(10, 0.0), (20, 0.1)])
+    moved, done = tmp_path / "moved", tmp_path / "done"
+    (moved / "checkpoint").mkdir()
+    (moved / "checkpoint" / "train_state.json").write_text(json.dumps({"step": 10, "train_seconds": 5400.0}))
+    (moved / "segments.jsonl").write_text("\n".join(json.dumps({"step": s, "precision": p})
+                                                    for s, p in ((0, "fp32"), (7500, "fp32"), (20000, "bf16"))))
+    (done / "summary.json").write_text(json.dumps({"train_seconds": 1800.0}))
+    assert main(["screen", str(tmp_path), "--out", str(tmp_path / "md"), "--json", str(tmp_path / "s.json")]) == 0
+    text = (tmp_path / "md" / "screen.md").read_text()
+    assert "| 1.5 h, fp32, bf16 from 20k |" in text and "| 0.5 h |" in text
+    assert "Training: 2.0 core-hours over 2 trials" in text
+    trials = {t["run"]: t for t in json.loads((tmp_path / "s.json").read_text())["trials"]}
+    assert trials[str(moved)]["precisions"] == [[0, "fp32"], [20000, "bf16"]]

@@ -23,6 +23,7 @@ from trainer.envs import parse_env_name
 from trainer.errors import ConfigError
 from trainer.intervals import mean_ci95
 from trainer.studies.markdown import table
+from trainer.studies.run_cost import training_seconds
 
 
 @dataclass
@@ -67,10 +68,7 @@ def load_run(run_dir: Path) -> RunResult | None:
         return vals[-1] if vals else None
 
     curve = [(int(float(r["step"])), float(r["success"])) for r in rows]
-    summary = run_dir / "summary.json"
-    # train_seconds sums every --resume segment; wall_time_s (older summaries have only that) is the last one's.
-    done = json.loads(summary.read_text()) if summary.exists() else {}
-    wall = done.get("train_seconds", done.get("wall_time_s"))
+    wall = training_seconds(run_dir) if (run_dir / "summary.json").exists() else None
     online_start = int(cfg["steps"]) if cfg.get("online_steps") else None
     return RunResult(run_dir, spec.domain, spec.task, method_label(cfg), int(cfg.get("seed", 0)), last("offline"),
                      last("online"), wall, curve, online_start)

@@ -40,6 +40,7 @@ from trainer.studies.compare import run_directories
 from trainer.studies.compare_runs import read_csv
 from trainer.studies.markdown import table
 from trainer.studies.report import method_label
+from trainer.studies.run_cost import cost_text, precision_segments, training_seconds
 
 IGNORED_KNOBS = {"out", "seed", "dataset_path", "dataset_dir", "device", "threads", "agent.method", "agent.precision"}
 
@@ -169,7 +170,7 @@ def markdown(trials: list[ScreenTrial], last: int) -> str:
             else f"score = mean of the last {last}")
     header = ["trial", "method", *(k.removeprefix("agent.") for k in keys), *(f"{s // 1000}k" for s in steps),
               "score", *(["by K", "acting K"] if several_k else []), *(["− chosen (paired)"] if evaluated else []),
-              "chosen"]
+              "chosen", "training"]
     rows = []
     for t in trials:
         at = dict(t.curve)
@@ -177,9 +178,13 @@ def markdown(trials: list[ScreenTrial], last: int) -> str:
                      *(f"{at[s]:.2f}" if s in at else "" for s in steps), _score_text(t, t.score(last)),
                      *([_by_k_text(t), str(acting_k(t) or "")] if several_k else []),
                      *([_versus_text(versus_chosen(t, best))] if evaluated else []),
-                     "**yes**" if best.get(t.method) is t else ""])
+                     "**yes**" if best.get(t.method) is t else "", cost_text(t.path)])
+    hours = sum(training_seconds(t.path) or 0.0 for t in trials) / 3600
     lines = ["Offline screening: validation success (seeds 10000+) at every evaluation; "
-             f"{rule}; the best finished trial of each method is chosen.", "", *table(header, rows)]
+             f"{rule}; the best finished trial of each method is chosen.", "", *table(header, rows), "",
+             f"Training: {hours:.1f} core-hours over {len(trials)} trials (each trial's `train_seconds`, every "
+             "segment summed, 1 thread; the validation episodes played here are not included). The precision "
+             "column names where a trial resumed at another precision (a machine with bf16 kernels)."]
     return "\n".join(lines) + "\n"
 
 
@@ -227,6 +232,7 @@ def screen(paths: list[Path], last: int = 2, out: Path | None = None, rerun: Pat
                         "evaluated": t.evaluated, "acting_k": acting_k(t),
                         "by_k": {str(k): r["success"] for k, r in sorted(t.by_k.items())},
                         "finished": t.finished, "chosen": best.get(t.method) is t,
+                        "train_seconds": training_seconds(t.path), "precisions": precision_segments(t.path),
                         "versus_chosen": versus_chosen(t, best)}
                        for t in trials],
             "chosen": {m: str(t.path) for m, t in best.items()}}
