@@ -2,6 +2,9 @@
 
     preflow data generate --domain cube-single --episodes 100 --out data/cube-single
     preflow data generate --domain cube-double --episodes 1000 --seed 0 --out data/cube-double-1000
+
+One seed gives one dataset on any x86-64 CPU with AVX2 (numpy's kernels capped there; docs/ogbench-data.md): the
+printed `content_sha256` says whether two machines' files hold the same arrays.
 """
 from __future__ import annotations
 
