@@ -31,6 +31,7 @@ fi
 mkdir -p "$RUNS"
 preflow screen "$SCREEN" --episodes 100 --seed 10000 --proposals 1,8 --out $OUT/screen --json $OUT/screen/screen.json \
     --rerun-grid "$RUNS/grid.yaml" --seeds 0,1
+mkdir -p "$OUT/rerun" && cp "$RUNS/grid.yaml" "$OUT/rerun/grid.yaml"  # each method's chosen settings, in the docs
 # METHODS="preflow": only those methods' cells (a lane, scripts/cube_double_continue.sh: a method whose screening
 # trials have all finished need not wait for the other's); the grid file is the full one with its method axis cut.
 GRID=$RUNS/grid.yaml
