@@ -27,9 +27,20 @@ FOLDERS=(cube-double-screen cube-double-rerun)
 going() { pgrep -f -- "$RUNS/cube-double-" >/dev/null; }
 # shellcheck source=scripts/run_state.sh
 . "$ROOT/scripts/run_state.sh"
-# The rerun's PReFlow trials keep their online snapshots in the archive: the ship step chooses among them
-# (scripts/cube_double_ship.sh), so it can run on another machine than trained them (about 13 MB a snapshot).
-selecting() { [ "$1" = cube-double-rerun ] && echo 'seed=*__method=preflow' || true; }
+# The rerun's PReFlow trials keep their online snapshots in the archive until the ship step has chosen among them
+# (scripts/cube_double_ship.sh, SELECT_ONLY=1 as soon as a seed finishes), so it can run on another machine than
+# trained them (about 13 MB a snapshot); a selected seed keeps only its exported candidate (candidate-seedS).
+SHIP_OUT=$ROOT/docs/results/cube-double/rerun/ship
+selecting() {
+  [ "$1" = cube-double-rerun ] || return 0
+  local run seed unselected=""
+  for run in "$RUNS/$1"/seed=*__method=preflow; do
+    seed=${run##*/seed=}; seed=${seed%%__*}
+    [ -f "$SHIP_OUT/selection-seed$seed.json" ] && [ -f "$RUNS/$1/candidate-seed$seed/model.safetensors" ] ||
+        unselected+=$seed
+  done
+  [ -z "$unselected" ] || echo "seed=[$unselected]__method=preflow"
+}
 
 if [ "${1:-}" = "--archive" ]; then
   # Paused while copied, so no checkpoint is half-written; a save caught mid-way is retried after a few seconds.
@@ -46,6 +57,9 @@ if [ "${1:-}" = "--archive" ]; then
       [ $ok = 1 ] && break
       [ "$try" = 5 ] && { echo "error: $folder could not be archived" >&2; exit 2; }
       sleep 20
+    done
+    for candidate in "$RUNS/$folder"/candidate-seed*/; do  # a selected seed's exported policy (no config.yaml)
+      [ -f "$candidate/model.safetensors" ] && cp -r "$candidate" "$ROOT/runs-archive/$folder/"
     done
   done
   exit 0
@@ -67,6 +81,10 @@ for folder in "${FOLDERS[@]}"; do
     [ -d "$archived" ] || continue
     name=$(basename "$archived")
     here="$RUNS/$folder/$name"
+    if [[ "$name" == candidate-seed* ]]; then  # an exported policy: restored where missing
+      [ -d "$here" ] || { echo "$folder/$name: from the archive"; [ $plan = 1 ] || { mkdir -p "$RUNS/$folder"; cp -r "$archived" "$here"; }; }
+      continue
+    fi
     if [ "$(progress "$archived")" -gt "$(progress "$here")" ]; then
       echo "$folder/$name: from the archive ($(describe "$archived"); here: $(describe "$here"))"
       [ $plan = 1 ] || { rm -rf "$here"; mkdir -p "$RUNS/$folder"; cp -r "$archived" "$here"; }
@@ -134,9 +152,17 @@ lane() {
           nice -n 10 bash scripts/cube_double_rerun.sh
     fi
   done
+  select_finished
   until screened preflow && screened editor; do sleep 300; done
   RUNS="$RUNS/cube-double-rerun" OUT="$ROOT/docs/results/cube-double" WORKERS=1 REPORT=0 \
       nice -n 10 bash scripts/cube_double_rerun.sh
+  select_finished
+}
+# The ship step's selection of each PReFlow seed that has finished (its online snapshots need not be archived after).
+select_finished() {
+  # one lane at a time: the other finds the seeds it selected done
+  RUNS="$RUNS/cube-double-rerun" DOCS="$ROOT/docs/results/cube-double" SELECT_ONLY=1 flock "$RUNS/.ship.lock" \
+      nice -n 10 bash scripts/cube_double_ship.sh || true
 }
 pipeline() {
   if [ ! -f "$DATA/cube-double-play-v0-val.npz" ]; then
@@ -151,5 +177,5 @@ pipeline() {
   RUNS="$RUNS/cube-double-rerun" DOCS="$ROOT/docs/results/cube-double" POLICY="$ROOT/trainer/policies/cube-double-task1" \
       nice -n 10 bash scripts/cube_double_ship.sh
 }
-nohup bash -c "$(declare -f screened lane pipeline); pipeline" > "$RUNS/continue.log" 2>&1 &
+nohup bash -c "$(declare -f screened lane select_finished pipeline); pipeline" > "$RUNS/continue.log" 2>&1 &
 echo "started (pid $!): tail -f $RUNS/continue.log $RUNS/lane-*.log"

@@ -28,17 +28,26 @@ BAR="${BAR:-0.95}"                     # the test success the shipped policy mus
 mkdir -p "$OUT"
 
 shopt -s nullglob
+# SELECT_ONLY=1: select each finished seed now and stop (a seed selected as soon as it finishes needs only its
+# candidate kept, not its online snapshots, to ship on another machine). A seed already selected (its selection
+# JSON here and its candidate exported) is not selected again.
+selected() { [ -f "$OUT/selection-seed$1.json" ] && [ -f "$RUNS/candidate-seed$1/model.safetensors" ]; }
 seeds=()
 for run in "$RUNS"/seed=*__method=preflow; do   # one selection per core, side by side
-  [ -f "$run/summary.json" ] || { echo "error: $run has not finished: ship after the rerun" >&2; exit 2; }
   seed=${run##*/seed=}; seed=${seed%%__*}
+  if [ ! -f "$run/summary.json" ]; then
+    [ "${SELECT_ONLY:-0}" = 1 ] && continue
+    echo "error: $run has not finished: ship after the rerun" >&2; exit 2
+  fi
+  seeds+=("$seed")
+  selected "$seed" && continue
   preflow select --run "$run" --episodes "$EPISODES" --seed 10000 --min-step $(($(offline_steps "$run") + 1)) \
       -K 1,4,8,16 --delta 0,0.05,0.1,0.2 --markdown "$OUT/selection-seed$seed.md" --json "$OUT/selection-seed$seed.json" \
       --export "$RUNS/candidate-seed$seed" --no-progress > "$OUT/selection-seed$seed.log" 2>&1 &
-  seeds+=("$seed")
 done
-[ ${#seeds[@]} -gt 0 ] || { echo "error: no PReFlow run in $RUNS" >&2; exit 2; }
-for _ in "${seeds[@]}"; do wait -n || { echo "error: a selection failed (its log: $OUT/selection-seed*.log)" >&2; exit 2; }; done
+[ ${#seeds[@]} -gt 0 ] || { echo "error: no finished PReFlow run in $RUNS" >&2; exit 2; }
+while [ -n "$(jobs -p)" ]; do wait -n || { echo "error: a selection failed (its log: $OUT/selection-seed*.log)" >&2; exit 2; }; done
+[ "${SELECT_ONLY:-0}" = 1 ] && exit 0
 
 verdict() {  # the candidate seed, its score, the shipped policy's, and whether it beats it
   python3 - "$OUT" "$DOCS/selection.json" "${seeds[@]}" <<'EOF'
