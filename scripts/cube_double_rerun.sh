@@ -29,6 +29,9 @@ if [ "$got" != "$SCREEN_DATA_SHA256" ]; then
     exit 2
 fi
 mkdir -p "$RUNS"
+# Two lanes may start this at once: the grid files and the seed-0 copies are made by one at a time.
+exec 9> "$RUNS/.grid.lock"
+flock 9
 preflow screen "$SCREEN" --episodes 100 --seed 10000 --proposals 1,8 --out $OUT/screen --json $OUT/screen/screen.json \
     --rerun-grid "$RUNS/grid.yaml" --seeds 0,1
 mkdir -p "$OUT/rerun" && cp "$RUNS/grid.yaml" "$OUT/rerun/grid.yaml"  # each method's chosen settings, in the docs
@@ -48,6 +51,7 @@ for method in $(python -c "import yaml; print(' '.join(yaml.safe_load(open('$GRI
         cp -r "$src" "$dst" && rm -f "$dst/summary.json"  # unfinished for the sweep: it resumes into online
     fi
 done
+exec 9>&-  # the lock goes with the descriptor: the sweep below must not hold it
 # WORKERS=1 for a lane: two sweeps may share this folder, each leaving the cells the other trains to it.
 in_netns preflow sweep --grid-file "$GRID" --workers "${WORKERS:-2}" --set config="$RECIPE" \
     --set dataset_path="$DATA/cube-double-play-v0.npz" --out "$RUNS"
