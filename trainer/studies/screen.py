@@ -183,8 +183,8 @@ def markdown(trials: list[ScreenTrial], last: int) -> str:
     lines = ["Offline screening: validation success (seeds 10000+) at every evaluation; "
              f"{rule}; the best finished trial of each method is chosen.", "", *table(header, rows), "",
              f"Training: {hours:.1f} core-hours over {len(trials)} trials (each trial's `train_seconds`, every "
-             "segment summed, 1 thread; the validation episodes played here are not included). The precision "
-             "column names where a trial resumed at another precision (a machine with bf16 kernels)."]
+             "segment summed, 1 thread; the validation episodes played here are not included). The training "
+             "column also names where a trial resumed at another precision (a machine with bf16 kernels)."]
     return "\n".join(lines) + "\n"
 
 
