@@ -35,7 +35,7 @@ agent:
   - 256
   - 256
   activation: gelu
-  precision: fp32
+  precision: bf16
   num_critics: 10
   flow_steps: 10
   horizon: 5

@@ -1,0 +1,51 @@
+env: cube-double-play-singletask-task1-v0
+dataset_path: /root/preflow-data/cube-double-1000/cube-double-play-v0.npz
+dataset_dir: ~/.ogbench/data
+out: /root/preflow-runs/cube-double-rerun/seed=0__method=editor
+seed: 0
+steps: 50000
+online_steps: 50000
+online_warmup: 2000
+utd: 0.5
+online_share: 0.5
+online_delta: null
+batch_size: 256
+eval_interval: 5000
+eval_episodes: 20
+log_interval: 500
+save_interval: 2500
+snapshot_interval: 5000
+threads: 1
+device: cpu
+cuda_graph: true
+eval_batch: 1
+init_checkpoint: null
+agent:
+  refinement: flow
+  delta: 0.1
+  tau: 3.0
+  auto_tau: false
+  dispersion_target: 2.0
+  qam_inv_temp: 1.0
+  edit_scale: 0.2
+  editor_selection: edited
+  method: editor
+  hidden:
+  - 256
+  - 256
+  - 256
+  activation: gelu
+  precision: bf16
+  num_critics: 10
+  flow_steps: 10
+  horizon: 5
+  discount: 0.99
+  rho: 0.5
+  kappa: 0.5
+  num_proposals: 8
+  selection: argmax
+  lr: 0.0003
+  target_ema: 0.005
+  grad_clip: 1.0
+  clip_per_module: true
+  action_noise: 1.0
