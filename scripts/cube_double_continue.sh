@@ -35,9 +35,8 @@ selecting() {
   [ "$1" = cube-double-rerun ] || return 0
   local run seed unselected=""
   for run in "$RUNS/$1"/seed=*__method=preflow; do
-    seed=${run##*/seed=}; seed=${seed%%__*}
-    [ -f "$SHIP_OUT/selection-seed$seed.json" ] && [ -f "$RUNS/$1/candidate-seed$seed/model.safetensors" ] ||
-        unselected+=$seed
+    seed=$(run_seed "$run")
+    seed_selected "$SHIP_OUT" "$RUNS/$1" "$seed" || unselected+=$seed
   done
   [ -z "$unselected" ] || echo "seed=[$unselected]__method=preflow"
 }

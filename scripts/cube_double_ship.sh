@@ -31,16 +31,15 @@ shopt -s nullglob
 # SELECT_ONLY=1: select each finished seed now and stop (a seed selected as soon as it finishes needs only its
 # candidate kept, not its online snapshots, to ship on another machine). A seed already selected (its selection
 # JSON here and its candidate exported) is not selected again.
-selected() { [ -f "$OUT/selection-seed$1.json" ] && [ -f "$RUNS/candidate-seed$1/model.safetensors" ]; }
 seeds=()
 for run in "$RUNS"/seed=*__method=preflow; do   # one selection per core, side by side
-  seed=${run##*/seed=}; seed=${seed%%__*}
+  seed=$(run_seed "$run")
   if [ ! -f "$run/summary.json" ]; then
     [ "${SELECT_ONLY:-0}" = 1 ] && continue
     echo "error: $run has not finished: ship after the rerun" >&2; exit 2
   fi
   seeds+=("$seed")
-  selected "$seed" && continue
+  seed_selected "$OUT" "$RUNS" "$seed" && continue
   preflow select --run "$run" --episodes "$EPISODES" --seed 10000 --min-step $(($(offline_steps "$run") + 1)) \
       -K 1,4,8,16 --delta 0,0.05,0.1,0.2 --markdown "$OUT/selection-seed$seed.md" --json "$OUT/selection-seed$seed.json" \
       --export "$RUNS/candidate-seed$seed" --no-progress > "$OUT/selection-seed$seed.log" 2>&1 &
