@@ -31,9 +31,8 @@ def precision_segments(run: Path) -> list[tuple[int, str]]:
     return changes
 
 
-def cost_text(run: Path) -> str:
-    """'2.5 h, fp32' or '1.9 h, fp32, bf16 from 20k'."""
-    seconds, changes = training_seconds(run), precision_segments(run)
+def cost_text(seconds: float | None, changes: list[tuple[int, str]]) -> str:
+    """A run's `training_seconds` and `precision_segments` as '2.5 h, fp32' or '1.9 h, fp32, bf16 from 20k'."""
     parts = [f"{seconds / 3600:.1f} h"] if seconds is not None else []
     parts += [p if step == 0 else f"{p} from {step / 1000:g}k" for step, p in changes]
     return ", ".join(parts)

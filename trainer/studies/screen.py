@@ -54,6 +54,8 @@ class ScreenTrial:
     curve: list[tuple[int, float]]  # (step, validation success), offline evaluations only
     evaluated: dict | None = None   # `--episodes`: its offline end on that many validation episodes, at its best K
     by_k: dict = dataclasses.field(default_factory=dict)  # K -> that evaluation at K (`--proposals`)
+    train_seconds: float | None = None  # what it cost (trainer/studies/run_cost.py)
+    precisions: list = dataclasses.field(default_factory=list)
 
     @property
     def finished(self) -> bool:
@@ -73,7 +75,8 @@ def load(run: Path) -> ScreenTrial:
     cfg = yaml.safe_load((run / "config.yaml").read_text())
     rows = read_csv(run / "eval.csv") if (run / "eval.csv").exists() else []
     curve = [(int(float(r["step"])), float(r["success"])) for r in rows if r["phase"] == "offline"]
-    return ScreenTrial(run, method_label(cfg), int(cfg["steps"]), flatten(cfg), curve)
+    return ScreenTrial(run, method_label(cfg), int(cfg["steps"]), flatten(cfg), curve,
+                       train_seconds=training_seconds(run), precisions=precision_segments(run))
 
 
 def record_rank(record: dict) -> tuple[float, float]:
@@ -178,8 +181,8 @@ def markdown(trials: list[ScreenTrial], last: int) -> str:
                      *(f"{at[s]:.2f}" if s in at else "" for s in steps), _score_text(t, t.score(last)),
                      *([_by_k_text(t), str(acting_k(t) or "")] if several_k else []),
                      *([_versus_text(versus_chosen(t, best))] if evaluated else []),
-                     "**yes**" if best.get(t.method) is t else "", cost_text(t.path)])
-    hours = sum(training_seconds(t.path) or 0.0 for t in trials) / 3600
+                     "**yes**" if best.get(t.method) is t else "", cost_text(t.train_seconds, t.precisions)])
+    hours = sum(t.train_seconds or 0.0 for t in trials) / 3600
     lines = ["Offline screening: validation success (seeds 10000+) at every evaluation; "
              f"{rule}; the best finished trial of each method is chosen.", "", *table(header, rows), "",
              f"Training: {hours:.1f} core-hours over {len(trials)} trials (each trial's `train_seconds`, every "
@@ -232,7 +235,7 @@ def screen(paths: list[Path], last: int = 2, out: Path | None = None, rerun: Pat
                         "evaluated": t.evaluated, "acting_k": acting_k(t),
                         "by_k": {str(k): r["success"] for k, r in sorted(t.by_k.items())},
                         "finished": t.finished, "chosen": best.get(t.method) is t,
-                        "train_seconds": training_seconds(t.path), "precisions": precision_segments(t.path),
+                        "train_seconds": t.train_seconds, "precisions": t.precisions,
                         "versus_chosen": versus_chosen(t, best)}
                        for t in trials],
             "chosen": {m: str(t.path) for m, t in best.items()}}
