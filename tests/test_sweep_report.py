@@ -143,6 +143,24 @@ def test_grid_values_carry_their_own_settings_and_the_comparison_grid_parses(tmp
 
 
 @pytest.mark.unit
+def test_the_embedded_rerun_grid_is_the_grid_the_screen_wrote_for_the_rerun():
+    # Issue 32's recipe as a config a user reruns, and the file `preflow screen --rerun-grid` wrote and the rerun ran.
+    import yaml
+    from pathlib import Path
+
+    from trainer.studies.sweep import expand_grid
+
+    repo = Path(__file__).resolve().parents[1]
+    embedded = yaml.safe_load((repo / "trainer/configs/embedded/cube-double-task1-rerun-grid.yaml").read_text())
+    written = yaml.safe_load((repo / "docs/results/cube-double/rerun/grid.yaml").read_text())
+    assert embedded["grid"] == written["grid"]
+    assert embedded["per_value"] == written["per_value"]
+    assert (repo / embedded["base"]["config"]).is_file()
+    trials = expand_grid(embedded["grid"], embedded["base"], embedded["per_value"])
+    assert len(trials) == 4 and {t["method"] for t in trials} == {"preflow", "editor"}
+
+
+@pytest.mark.unit
 def test_a_trial_another_process_trains_is_left_to_it_and_the_status_file_merged(tmp_path):
     # Two sweeps on one folder (two lanes): what a trial needs is decided as its worker starts it.
     from trainer import run_lock
