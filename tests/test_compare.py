@@ -33,18 +33,18 @@ def test_compare_a_sweep_of_methods_offline_to_online(tiny_dataset, tmp_path):
     assert main(args) == 0
     result = json.loads(result_path.read_text())
     trials = {(t["method"], t["seed"]): t for t in result["trials"]}
-    assert set(trials) == {("PReFlow (K=8)", 0), ("PReFlow (K=8)", 1), ("QAM", 0), ("FEdit", 0)}
+    assert set(trials) == {("PReFlow (K=8)", 0), ("PReFlow (K=8)", 1), ("QAM", 0), ("FEdit (K=8)", 0)}
     for key in [("PReFlow (K=8)", 0), ("PReFlow (K=8)", 1), ("QAM", 0)]:
         t = trials[key]
         assert t["status"] == "finished" and t["offline"]["step"] == 4 and t["online"]["step"] > 4
         assert len(t["online"]["successes"]) == 2
-    running = trials[("FEdit", 0)]
+    running = trials[("FEdit (K=8)", 0)]
     assert running["online"] is None and running["offline"]["step"] == 4   # its offline snapshot is evaluated
     diffs = {(d["phase"], d["other"]) for d in result["paired_differences"]}
-    assert diffs == {("offline", "QAM"), ("offline", "FEdit"), ("online", "QAM")}
+    assert diffs == {("offline", "QAM"), ("offline", "FEdit (K=8)"), ("online", "QAM")}
     text = (out / "comparison.md").read_text()
     assert "| PReFlow (K=8) | 2 |" in text and "(n=2)" in text and "PReFlow (K=8) − QAM" in text
-    fedit_row = next(line for line in text.splitlines() if line.startswith("| FEdit | 1 |"))
+    fedit_row = next(line for line in text.splitlines() if line.startswith("| FEdit (K=8) | 1 |"))
     assert "(n=1) | – |" in fedit_row   # offline measured on its one seed, online not reached yet
     assert (out / "online_curves.png").read_bytes()[:4] == b"\x89PNG"
     with open(out / "curves.csv") as f:

@@ -41,7 +41,8 @@ class RunResult:
 
 
 def method_label(cfg: dict) -> str:
-    """The name a table shows for a run's method: PReFlow (K=8), QAM, QAM-E, FEdit, ..."""
+    """The name a table shows for a run's method: PReFlow (K=8), QAM, QAM-E, FEdit, FEdit (K=8), ...; K where a
+    method acts on more than one proposal (FEdit at K > 1 picks among edited chunks, trainer/agents/editor.py)."""
     agent = cfg.get("agent", {})
     method = agent.get("method", "preflow")
     if method == "preflow":
@@ -49,7 +50,8 @@ def method_label(cfg: dict) -> str:
         return f"{name} (K={agent.get('num_proposals', 1)})"
     if method == "qam":
         return "QAM-E" if agent.get("edit_scale", 0) > 0 else "QAM"
-    return "FEdit"
+    k = agent.get("num_proposals", 1)
+    return f"FEdit (K={k})" if k > 1 else "FEdit"
 
 
 def load_run(run_dir: Path) -> RunResult | None:
