@@ -145,8 +145,9 @@ def test_grid_values_carry_their_own_settings_and_the_comparison_grid_parses(tmp
 @pytest.mark.unit
 def test_the_embedded_rerun_grid_is_the_grid_the_screen_wrote_for_the_rerun():
     # Issue 32's recipe as a config a user reruns, and the file `preflow screen --rerun-grid` wrote and the rerun ran.
-    import yaml
     from pathlib import Path
+
+    import yaml
 
     from trainer.studies.sweep import expand_grid
 
